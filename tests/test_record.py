@@ -132,3 +132,52 @@ def test_several_tasks_cycle_in_one_dataset_with_padded_objects(tmp_path):
     assert first["sim.object_valid"].tolist() == [False, False, False]
     assert last["sim.object_valid"].tolist() == [True, True, True]
     assert first["sim.object_poses"].abs().sum() == 0 and last["sim.object_poses"].abs().sum() > 0
+
+
+def test_hold_steps_record_the_expert_holding_after_success():
+    from lerobot_gstvla.scripts.interrupt import StopRequest
+    from lerobot_gstvla.scripts.record import run_episode
+
+    env = GstvlaFetchEnv("reach", observation_height=32, observation_width=32)
+    try:
+        with StopRequest() as stop:
+            plain, ok = run_episode(env, "reach", 3, False, stop, 0)
+            held, ok_held = run_episode(env, "reach", 3, False, stop, 0, hold_steps=4)
+    finally:
+        env.close()
+    assert ok and ok_held and len(held) == len(plain) + 4
+    for a, b in zip(plain, held):  # the same episode up to the success step
+        np.testing.assert_array_equal(a["action"], b["action"])
+    goal = held[-1]["sim.goal"]
+    for frame in held[len(plain):]:  # at the goal (within the 5 cm success radius), moving less and less
+        assert np.linalg.norm(frame["sim.ee_pose"][:3] - goal) < 0.05
+    moves = [np.abs(f["action"][:3]).max() for f in held[len(plain):]]
+    assert moves[-1] < moves[0] and moves[-1] < 0.2
+
+
+def test_action_noise_executes_a_perturbed_action_and_records_the_experts():
+    from lerobot_gstvla.envs.experts import STEP_M, make_expert
+    from lerobot_gstvla.scripts.interrupt import StopRequest
+    from lerobot_gstvla.scripts.record import run_episode
+
+    env = GstvlaFetchEnv("pick_place", observation_height=32, observation_width=32)
+    try:
+        with StopRequest() as stop:
+            clean, _ = run_episode(env, "pick_place", 11, False, stop, 1)
+            noisy, _ = run_episode(env, "pick_place", 11, False, stop, 1, action_noise=0.3)
+            again, _ = run_episode(env, "pick_place", 11, False, stop, 1, action_noise=0.3)
+    finally:
+        env.close()
+    assert [f["action"].tolist() for f in noisy] == [f["action"].tolist() for f in again]  # seeded by the episode
+    # the second frame's state differs from the clean run's by the noise of the first step (5 cm per unit)
+    shift = np.linalg.norm(noisy[1]["sim.ee_pose"][:3] - clean[1]["sim.ee_pose"][:3])
+    assert 0.002 < shift < 0.05
+    # each recorded action is the expert's answer to the state the frame shows: in the approach phase,
+    # 0.8 of the gap to 8 cm above the cube per 5 cm action unit, clipped (hand formula of PickPlaceExpert)
+    approach = [f for f in noisy if f["sim.expert_phase"][0] == 0]
+    assert len(approach) >= 2
+    for f in approach:
+        ee, cube = f["sim.ee_pose"][:3], f["sim.object_poses"][0, :3]
+        expected = np.clip(0.8 * (cube + [0, 0, 0.08] - ee) / STEP_M, -1, 1)
+        np.testing.assert_allclose(f["action"][:3], expected, atol=1e-5)
+        assert f["action"][3] == 1.0  # fingers open, never noised

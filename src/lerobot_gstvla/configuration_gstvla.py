@@ -70,6 +70,9 @@ class GSTVLAConfig(PreTrainedConfig):
     # its tied head and final norm frozen the DA-CoT loss stays above ~4.4 nats per token. The paper's
     # stage 2 (a pretrained LM, base frozen) is the None of an LM loaded by name.
     stage2_train_lm_base: bool | None = None
+    # Memory (MiB) for the frozen encoders' outputs kept between training steps, keyed by the dataset's
+    # frame index (model.encoders.FrozenFeatureCache); 0 = encode every frame at every step.
+    feature_cache_mb: int = 0
     weight_decay: float = 1e-2
     grad_clip_norm: float = 1.0
     # Cosine schedule with linear warmup; LeRobot shrinks both to runs shorter than decay steps.
@@ -110,6 +113,8 @@ class GSTVLAConfig(PreTrainedConfig):
                 "temporal ensembling (expert.temporal_ensemble_coeff) queries the policy every step: set "
                 "n_action_steps=1, or expert.temporal_ensemble_coeff=null to execute chunks open loop"
             )
+        if self.feature_cache_mb < 0:
+            raise ValueError(f"feature_cache_mb={self.feature_cache_mb} must be >= 0 (0 turns the cache off)")
         if self.depth_unit not in ("m", "mm"):
             raise ValueError(f"depth_unit={self.depth_unit!r}; expected 'm' or 'mm'")
 
@@ -123,7 +128,7 @@ class GSTVLAConfig(PreTrainedConfig):
         # learned in about 150 steps of batch 8-16 (tests/test_stage2_learns.py); 5e-4 learns it several times slower.
         defaults = dict(encoder=m.encoder, gst=m.gst, render=m.render, reasoning=m.reasoning, expert=m.expert,
                         loss=m.loss, n_action_steps=5, scheduler_warmup_steps=20, scheduler_decay_steps=2000,
-                        stage1_lr=1e-3, stage2_lr=2e-3, stage3_lr=2e-4)
+                        stage1_lr=1e-3, stage2_lr=2e-3, stage3_lr=2e-4, feature_cache_mb=2048)
         defaults["expert"].temporal_ensemble_coeff = None
         return cls(**{**defaults, **overrides})
 

@@ -23,6 +23,7 @@ from torch import Tensor, nn
 from .configuration_gstvla import OBS_DACOT_MASK, OBS_DACOT_TOKENS, OBS_DEPTH, OBS_INTRINSICS, GSTVLAConfig
 from .dacot.schema import parse
 from .model.ensembling import TemporalEnsembler
+from .model.encoders import FrozenFeatureCache
 from .model.gstvla import LOSS_KEYS, GSTVLAModel, ModelInputs
 
 # Which parameter roles train in each stage (DESIGN.md). Encoders never train.
@@ -51,6 +52,8 @@ class GSTVLAPolicy(PreTrainedPolicy):
         self.model = GSTVLAModel(config.model_config())
         if config.dtype is not None:
             self.model.to(config.dtype)
+        if config.feature_cache_mb > 0:
+            self.model.feature_cache = FrozenFeatureCache(config.feature_cache_mb * 2**20)
         self.apply_stage()
         self.last_cot: list[str] = []
         self.init_rtc_processor()
@@ -172,6 +175,7 @@ class GSTVLAPolicy(PreTrainedPolicy):
                 x.actions = x.actions.to(dtype)
             x.action_is_pad = batch.get(f"{ACTION}_is_pad", torch.zeros(x.actions.shape[:2], dtype=torch.bool,
                                                                        device=x.actions.device))
+            x.frame_ids = batch.get("index")  # the dataset's frame index: the feature cache's key
             if self.config.stage >= 2 and self.config.reasoning.use_cot and self.config.loss.cot_weight > 0:
                 x.cot_ids = self._require(
                     batch, OBS_DACOT_TOKENS,

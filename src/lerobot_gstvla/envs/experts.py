@@ -30,9 +30,11 @@ class ReachExpert:
 
 
 class PushExpert:
-    """Push the cube along the cube-to-goal line with the closed fingers, re-aligning when it drifts."""
+    """Push the cube along the cube-to-goal line with the closed fingers, re-aligning when it drifts, and
+    stop once the cube is on the goal."""
 
-    PHASES = ("lift", "above_prepush", "descend", "push")
+    PHASES = ("lift", "above_prepush", "descend", "push", "hold")
+    ON_GOAL = 0.01  # cube-to-goal distance (xy) at which pushing stops
     CONTACT = 0.055  # grip-site to cube-centre distance when standing off behind the cube
     CLEARANCE = 0.06  # height above the cube centre when moving around it
 
@@ -41,6 +43,11 @@ class PushExpert:
 
     def act(self, s: dict) -> np.ndarray:
         ee, obj, goal = s["ee_pos"], s["object_poses"][s["target_object"], :3], s["goal"]
+        if self.phase >= 3 and np.linalg.norm(goal[:2] - obj[:2]) < self.ON_GOAL:
+            self.phase = 4
+            return np.zeros(4)
+        if self.phase == 4:  # the cube left the goal: push again
+            self.phase = 3
         d = goal[:2] - obj[:2]
         d = d / max(np.linalg.norm(d), 1e-6)
         prepush = np.array([*(obj[:2] - self.CONTACT * d), obj[2]])

@@ -255,3 +255,59 @@ def build_depth_expert(cfg: EncoderConfig) -> MetricDepthExpert | None:
     if cfg.depth_source == "expert":
         return MetricDepthExpert.from_config(cfg)
     raise ValueError(f"EncoderConfig.depth_source={cfg.depth_source!r}: expected 'observation' or 'expert'")
+
+
+class FrozenFeatureCache:
+    """Outputs of the frozen encoders kept between training steps, keyed by the dataset's frame index.
+
+    The encoders are constants of the trainable model, so a frame's patch features (and the depth
+    expert's depth) are the same at every epoch; on the tiny preset at batch 16 they cost about 15 % of
+    a CPU training step. An entry is reused only when the image it was computed from still matches: the
+    frame's image is fingerprinted by its sum and every 61st value, so an augmented image (LeRobot's
+    ``--dataset.image_transforms``) is recomputed, not served stale. Entries are kept in insertion order
+    up to ``max_bytes``; later frames are computed every step.
+    """
+
+    STRIDE = 61
+
+    def __init__(self, max_bytes: int):
+        self.max_bytes = max_bytes
+        self.bytes = 0
+        self.entries: dict[tuple[str, int], tuple[Tensor, tuple[Tensor, ...]]] = {}
+        self.hits = self.misses = 0
+
+    @classmethod
+    def fingerprint(cls, image: Tensor) -> Tensor:
+        flat = image.detach().reshape(-1)
+        return torch.cat([flat[:: cls.STRIDE], flat.sum(dtype=torch.float64).to(flat.dtype)[None]])
+
+    def __call__(self, frame_ids: Tensor, images: Tensor, compute, tag: str) -> tuple[Tensor, ...]:
+        """``compute(images[subset]) -> tuple of (b, ...) tensors``; returns the same tuple for the batch.
+        ``tag`` names what ``compute`` returns (entries of different tags never mix)."""
+        ids = [(tag, int(i)) for i in frame_ids.reshape(-1).tolist()]
+        if len(ids) != images.shape[0]:
+            raise ValueError(f"{len(ids)} frame ids for {images.shape[0]} images")
+        prints = [self.fingerprint(im) for im in images]
+        missing = [k for k, (i, fp) in enumerate(zip(ids, prints))
+                   if i not in self.entries or not torch.equal(self.entries[i][0], fp)]
+        self.misses += len(missing)
+        self.hits += len(ids) - len(missing)
+        fresh = compute(images[missing]) if missing else None
+        rows: list[tuple[Tensor, ...] | None] = [None] * len(ids)
+        for j, k in enumerate(missing):
+            row = tuple(t[j] for t in fresh)
+            rows[k] = row
+            self._store(ids[k], prints[k], row)
+        for k, i in enumerate(ids):
+            if rows[k] is None:
+                rows[k] = self.entries[i][1]
+        return tuple(torch.stack(parts) for parts in zip(*rows))
+
+    def _store(self, frame_id: tuple[str, int], fp: Tensor, row: tuple[Tensor, ...]) -> None:
+        old = self.entries.pop(frame_id, None)
+        if old is not None:
+            self.bytes -= sum(t.numel() * t.element_size() for t in old[1])
+        size = sum(t.numel() * t.element_size() for t in row)
+        if self.bytes + size <= self.max_bytes:
+            self.entries[frame_id] = (fp, tuple(t.clone() for t in row))
+            self.bytes += size

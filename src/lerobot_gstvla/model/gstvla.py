@@ -20,7 +20,7 @@ from torch import Tensor, nn
 
 from .action_expert import FlowMatchingActionExpert
 from .config import GSTVLAModelConfig
-from .encoders import build_depth_expert, build_semantic_encoder
+from .encoders import FrozenFeatureCache, build_depth_expert, build_semantic_encoder
 from .gst import GaussianSpatialTokenizer, GSTOutput
 from .reasoning import ReasoningCore, ReasoningOutput
 from .render import depth_render_loss
@@ -42,6 +42,7 @@ class ModelInputs:
     cot_mask: Tensor | None = None  # (B, Lc) bool
     actions: Tensor | None = None  # (B, T, A) normalised targets (training)
     action_is_pad: Tensor | None = None  # (B, T) bool
+    frame_ids: Tensor | None = None  # (B,) dataset frame indices: keys of the frozen-feature cache (training)
 
 
 @dataclass
@@ -70,6 +71,7 @@ class GSTVLAModel(nn.Module):
         self.gst = GaussianSpatialTokenizer(cfg.gst, C, grid, self.semantic_encoder.patch_size)
         self.reasoning = ReasoningCore(cfg.reasoning, cfg.gst.token_dim, C, cfg.state_dim, tokenizer)
         self.expert = FlowMatchingActionExpert(cfg.expert, cfg.action_dim, cfg.state_dim, self.reasoning.hidden_size)
+        self.feature_cache: FrozenFeatureCache | None = None  # set by the trainer (GSTVLAConfig.feature_cache_mb)
 
     @property
     def tokenizer(self):
@@ -80,17 +82,24 @@ class GSTVLAModel(nn.Module):
 
     # ---- perception --------------------------------------------------------------------------------
 
-    def encode(self, images: Tensor, depth: Tensor | None) -> tuple[Tensor, Tensor]:
-        """Frozen encoders: patch features (B, N_p, C) and the metric depth (B, 1, H, W) to tokenise."""
+    def encode(self, images: Tensor, depth: Tensor | None, frame_ids: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """Frozen encoders: patch features (B, N_p, C) and the metric depth (B, 1, H, W) to tokenise.
+        With ``frame_ids`` and a feature cache, frames seen before are not encoded again."""
+        if depth is None and self.depth_expert is None:
+            raise ValueError(
+                "no depth in the inputs and encoder.depth_source='observation': give "
+                "observation.depth.<cam>, or set encoder.depth_source='expert'"
+            )
         with torch.no_grad():  # the encoders are frozen constants of the trainable model
-            semantic = self.semantic_encoder(images)
             if depth is None:
-                if self.depth_expert is None:
-                    raise ValueError(
-                        "no depth in the inputs and encoder.depth_source='observation': give "
-                        "observation.depth.<cam>, or set encoder.depth_source='expert'"
-                    )
-                depth = self.depth_expert(images)
+                run, tag = (lambda im: (self.semantic_encoder(im), self.depth_expert(im))), "semantic+depth"
+            else:
+                run, tag = (lambda im: (self.semantic_encoder(im),)), "semantic"
+            if self.feature_cache is not None and frame_ids is not None:
+                out = self.feature_cache(frame_ids, images, run, tag)
+            else:
+                out = run(images)
+            semantic, depth = out if depth is None else (out[0], depth)
         if depth.shape[-2:] != images.shape[-2:]:
             raise ValueError(f"depth {tuple(depth.shape[-2:])} and image {tuple(images.shape[-2:])} sizes differ")
         return semantic, depth
@@ -98,8 +107,9 @@ class GSTVLAModel(nn.Module):
     def tokenize(self, semantic: Tensor, depth: Tensor, intrinsics: Tensor) -> Perception:
         return Perception(semantic, depth, self.gst(semantic, depth, intrinsics))
 
-    def perceive(self, images: Tensor, intrinsics: Tensor, depth: Tensor | None) -> Perception:
-        return self.tokenize(*self.encode(images, depth), intrinsics)
+    def perceive(self, images: Tensor, intrinsics: Tensor, depth: Tensor | None,
+                 frame_ids: Tensor | None = None) -> Perception:
+        return self.tokenize(*self.encode(images, depth, frame_ids), intrinsics)
 
     def reason(self, p: Perception, x: ModelInputs, **kw) -> ReasoningOutput:
         g = p.gst
@@ -113,7 +123,7 @@ class GSTVLAModel(nn.Module):
         if x.actions is None or x.action_is_pad is None:
             raise ValueError("training needs actions and action_is_pad")
         w = self.cfg.loss
-        p = self.perceive(x.images, x.intrinsics, x.depth)
+        p = self.perceive(x.images, x.intrinsics, x.depth, x.frame_ids)
         use_cot = self.cfg.reasoning.use_cot and x.cot_ids is not None and w.cot_weight > 0
         r = self.reason(p, x, cot_ids=x.cot_ids if use_cot else None, cot_mask=x.cot_mask if use_cot else None)
         flow, aux = self.expert.loss(x.actions, x.action_is_pad, x.state, r.hidden, r.hidden_mask, r.action_tokens)

@@ -39,6 +39,10 @@ class DemoConfig:
     tasks: str = "reach,push,pick_place,pick_color"
     episodes: int = 48  # training demonstrations, cycling through the tasks
     heldout_episodes: int = 8  # demonstrations for the DA-CoT accuracy (never trained on)
+    # training demonstrations only (gstvla-record's docs): frames after the success step with the expert
+    # holding, and noise on the executed displacement with the expert's clean action recorded
+    hold_steps: int = 5
+    action_noise: float = 0.2
     image_size: int = 128  # recorded resolution (the tiny preset's model resolution); RGB stored as PNG
     # frames, not video: random access to video frames costs more than a training step here
     # optimizer steps of stages 1, 2, 3: 0.43-0.49 s each at batch 16 on a 2-core CPU (about 19 min in all);
@@ -92,10 +96,12 @@ class Demo:
     def record(self) -> None:
         c = self.cfg
         size = [f"--env.observation_height={c.image_size}", f"--env.observation_width={c.image_size}"]
-        for name, episodes, seed in (("train_raw", c.episodes, DEMO_SEED), ("heldout_raw", c.heldout_episodes, HELDOUT_SEED)):
+        coverage = [f"--hold_steps={c.hold_steps}", f"--action_noise={c.action_noise}"]
+        for name, episodes, seed, extra in (("train_raw", c.episodes, DEMO_SEED, coverage),
+                                            ("heldout_raw", c.heldout_episodes, HELDOUT_SEED, [])):
             self.run(f"record_{name}", [str(self.bin / "gstvla-record"), "--env.type=gstvla_fetch", f"--env.task={c.tasks}",
                                         *size, f"--episodes={episodes}", f"--seed={seed}", "--dataset.video=false",
-                                        *self.data(name)])
+                                        *extra, *self.data(name)])
         for name in ("train", "heldout"):
             annotated = self.out / "data" / f"{name}_annotated"
             self.run(f"annotate_{name}", [str(self.bin / "gstvla-annotate"), *self.data(f"{name}_raw"),

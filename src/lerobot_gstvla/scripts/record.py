@@ -15,6 +15,18 @@ Episode ``k`` of a run is the env reset with seed ``--seed + k``. Only successfu
 unless ``--keep_failed=true``. Restarting with the same root resumes: the seeds already tried are
 skipped (``meta/gstvla_record.json``), so episodes are neither duplicated nor lost; Ctrl-C (SIGINT) or
 SIGTERM drops only the episode in progress and finalizes the dataset.
+
+Two settings make the demonstrations cover what a learned policy meets (both off by default):
+
+- ``--hold_steps=N`` records N more frames after the success step, with the expert holding the goal.
+  An episode that ends at its first success has no action targets after it, so a policy that executes
+  an action chunk open-loop learns nothing for the chunk's tail near the goal (on reach, whose expert
+  succeeds in 3-5 steps, most of the chunk); the hold frames are the expert's own answer there.
+- ``--action_noise=S`` executes the expert's displacement plus Gaussian noise of standard deviation S
+  (action units, 1 = 5 cm) while recording the expert's clean action at the state actually reached
+  (noise injection in the manner of DART, Laskey et al. 2017): the data then shows how the expert
+  corrects small deviations, the states a learned policy drifts into. The gripper command is not noised;
+  the noise of episode ``k`` is seeded by its env seed, so a recording is reproducible.
 """
 
 import json
@@ -58,6 +70,14 @@ class RecordConfig:
     keep_failed: bool = False  # also keep episodes where the expert failed
     segmentation: bool = True  # write sim.segmentation.front (one extra render pass per frame)
     max_attempts: int | None = None  # give up after this many tries in total; None = 2 * episodes + 10
+    hold_steps: int = 0  # frames recorded after the success step with the expert holding (module docstring)
+    action_noise: float = 0.0  # std of the noise added to the executed displacement, action units (DART)
+
+    def __post_init__(self):
+        if self.hold_steps < 0:
+            raise ValueError(f"--hold_steps={self.hold_steps} must be >= 0")
+        if not 0.0 <= self.action_noise <= 1.0:
+            raise ValueError(f"--action_noise={self.action_noise} must be in [0, 1] (action units, 1 = 5 cm)")
 
 
 def dataset_features(envs: list[GstvlaFetchEnv], segmentation: bool, video: bool) -> dict:
@@ -133,7 +153,8 @@ def _settings(cfg: RecordConfig) -> dict:
     env.pop("features", None)
     env.pop("features_map", None)
     return {"env_type": cfg.env.type, "env": env, "seed": cfg.seed, "keep_failed": cfg.keep_failed,
-            "segmentation": cfg.segmentation, "video": cfg.dataset.video}
+            "segmentation": cfg.segmentation, "video": cfg.dataset.video, "hold_steps": cfg.hold_steps,
+            "action_noise": cfg.action_noise}
 
 
 def _save_progress(root: Path, progress: dict) -> None:
@@ -182,20 +203,33 @@ def _open_dataset(cfg: RecordConfig, envs: list[GstvlaFetchEnv], root: Path | No
     return ds, progress
 
 
-def run_episode(env: GstvlaFetchEnv, task: str, seed: int, segmentation: bool, stop: StopRequest, n_objects: int):
-    """Roll out the expert from ``reset(seed)``; returns (frames, success) or (None, False) if stopped."""
+def run_episode(env: GstvlaFetchEnv, task: str, seed: int, segmentation: bool, stop: StopRequest, n_objects: int,
+                hold_steps: int = 0, action_noise: float = 0.0):
+    """Roll out the expert from ``reset(seed)``; returns (frames, success) or (None, False) if stopped.
+
+    Each frame records the expert's action; the env executes it plus ``action_noise`` on the displacement.
+    After the first success ``hold_steps`` more frames are recorded (the env's termination is ignored
+    for them), unless the episode's time limit comes first."""
     expert = make_expert(task)
+    rng = np.random.default_rng(seed)
     obs, _ = env.reset(seed=seed)
-    frames = []
-    for _ in range(env._max_episode_steps):
+    frames, succeeded_at = [], None
+    for step in range(env._max_episode_steps):
         if stop.requested:
             return None, False
         action = expert.act(env.sim_state())
         frames.append(frame_dict(env, obs, action, expert.phase, seed, segmentation, n_objects))
-        obs, _, terminated, truncated, info = env.step(action)
-        if terminated or truncated:
-            return frames, bool(info["is_success"])
-    return frames, False
+        executed = action.copy()
+        if action_noise > 0:
+            executed[:3] = np.clip(executed[:3] + rng.normal(0.0, action_noise, 3), -1.0, 1.0)
+        obs, _, terminated, truncated, info = env.step(executed)
+        if succeeded_at is None and terminated:
+            succeeded_at = step
+        if succeeded_at is not None and step - succeeded_at >= hold_steps:
+            return frames, True
+        if truncated:
+            return frames, succeeded_at is not None
+    return frames, succeeded_at is not None
 
 
 @parser.wrap()
@@ -224,7 +258,8 @@ def record(cfg: RecordConfig) -> Path:
                 while len(kept) < cfg.episodes and len(tried) < max_attempts and not stop.requested:
                     seed = cfg.seed + len(tried)
                     i = len(kept) % len(tasks)  # kept episodes cycle through the tasks
-                    frames, success = run_episode(envs[i], tasks[i], seed, cfg.segmentation, stop, n_objects)
+                    frames, success = run_episode(envs[i], tasks[i], seed, cfg.segmentation, stop, n_objects,
+                                                  cfg.hold_steps, cfg.action_noise)
                     if frames is None:
                         break  # stopped mid-episode: nothing of it was written
                     if success or cfg.keep_failed:
