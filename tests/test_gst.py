@@ -168,3 +168,21 @@ def test_an_image_without_any_valid_depth_stays_finite():
     out = gst(feats, depth, K)
     assert not out.raw_mask[1].any()
     assert torch.isfinite(out.pooled).all() and torch.equal(out.pooled[1], torch.zeros(8, 32))
+
+
+def test_dense_depth_tokens_at_the_papers_patch_size_14():
+    torch.manual_seed(0)
+    gst = GaussianSpatialTokenizer(replace(SMALL, token_type="dense_depth"), feature_dim=C, grid=(2, 3), patch_size=14)
+    depth = 0.5 + torch.rand(1, 1, 28, 42)
+    bins = gst.depth_bins(depth, torch.ones_like(depth[:, 0], dtype=torch.bool))
+    assert bins.shape == (1, 6, 16)
+    log_d = depth[0, 0].log()
+    # 14 px into 4 adaptive cells: rows/cols [0, 4), [3, 7), [7, 11), [10, 14) of each patch
+    assert math.isclose(bins[0, 0, 0].item(), log_d[0:4, 0:4].mean().item(), rel_tol=1e-5)
+    assert math.isclose(bins[0, 0, 5].item(), log_d[3:7, 3:7].mean().item(), rel_tol=1e-5)
+    # patch 4 = row 1, column 1 (pixels 14-27 x 14-27); its last cell is [24, 28) x [24, 28)
+    assert math.isclose(bins[0, 4, 15].item(), log_d[24:28, 24:28].mean().item(), rel_tol=1e-5)
+    feats = torch.randn(1, 6, C)
+    K = torch.tensor([[[30.0, 0, 21], [0, 30.0, 14], [0, 0, 1]]])
+    out = gst(feats, depth, K)
+    assert out.pooled.shape == (1, 8, 32) and torch.isfinite(out.pooled).all()

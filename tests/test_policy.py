@@ -266,3 +266,32 @@ def test_a_checkpoint_that_does_not_match_the_config_is_an_error(built, tmp_path
     save_file(state, tmp_path / "model.safetensors")
     with pytest.raises(RuntimeError, match="missing"):
         GSTVLAPolicy.from_pretrained(tmp_path)
+
+
+def test_depth_resize_is_centred_on_pixels_like_the_rescaled_K():
+    """A tilted plane rendered at 480 x 640 through K, resized to 224: each resized depth pixel must be
+    the plane's depth along the ray of its own centre through the rescaled K, within half a source pixel."""
+    H, W = 480, 640
+    K = torch.tensor([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    n, d = torch.tensor([0.3, -0.2, 1.0]), 1.2  # plane n . X = d
+
+    def plane_depth(K, h, w):
+        v, u = torch.meshgrid(torch.arange(h) + 0.5, torch.arange(w) + 0.5, indexing="ij")
+        rays = torch.stack([u, v, torch.ones_like(u)], -1) @ torch.linalg.inv(K).T  # z = 1
+        return d / (rays @ n)  # z of the hit point
+
+    step = GSTVLACameraProcessorStep(camera="front", image_size=224)
+    obs = step.observation({
+        "observation.images.front": torch.zeros(1, 3, H, W),
+        "observation.depth.front": plane_depth(K, H, W)[None, None],
+        "observation.intrinsics.front": K[None],
+    })
+    expected = plane_depth(obs["observation.intrinsics.front"][0], 224, 224)
+    got = obs["observation.depth.front"][0, 0]
+    # half a source pixel of the plane's depth gradient bounds the error of the centred rule
+    du = (plane_depth(K, H, W)[:, 1:] - plane_depth(K, H, W)[:, :-1]).abs().max()
+    dv = (plane_depth(K, H, W)[1:] - plane_depth(K, H, W)[:-1]).abs().max()
+    assert (got - expected).abs().max() <= 0.5 * (du + dv) + 1e-5
+    # the floor rule (plain nearest) is off by more than that: shifted towards the top-left
+    floor = torch.nn.functional.interpolate(plane_depth(K, H, W)[None, None], size=(224, 224), mode="nearest")[0, 0]
+    assert (floor - expected).abs().max() > 0.5 * (du + dv) + 1e-5

@@ -198,3 +198,15 @@ def test_rendering_keeps_no_rays_by_gaussians_tensor_for_backward():
     depth.sum().backward()
     assert max(saved) <= 2 * 2000 * 3  # the ray directions are the largest saved tensor
     assert all(torch.isfinite(t.grad).all() and t.grad.abs().sum() > 0 for t in leaves)
+
+
+def test_silog_is_finite_when_masked_out_targets_are_nan_or_inf():
+    t = torch.tensor([[2.0, float("nan"), 2.0, float("inf")]])
+    pred = torch.tensor([[2.0, 1.0, 4.0, 1.0]], requires_grad=True)
+    valid = torch.tensor([[True, False, True, False]])
+    loss = silog_loss(pred, t, valid, 0.5, 1e-3)
+    # hand value over the two valid pixels: d = (0, log 2); mean d^2 - 0.5 (mean d)^2
+    d2 = math.log(2.0)
+    assert math.isclose(loss.item(), d2**2 / 2 - 0.5 * (d2 / 2) ** 2, rel_tol=1e-6)
+    loss.backward()
+    assert torch.isfinite(pred.grad).all() and pred.grad[0, 1] == 0 and pred.grad[0, 3] == 0

@@ -62,7 +62,10 @@ class GSTVLACameraProcessorStep(ObservationProcessorStep):
       the image size as stored); no K at all is an error.
     - depth: converted to metres from ``depth_unit``; 0, negative and non-finite values become 0
       (invalid); a median outside PLAUSIBLE_MEDIAN_DEPTH_M is an error naming the unit setting.
-    - resize: RGB bilinear (antialiased), depth nearest (no mixed depths at edges), K rescaled.
+    - resize: RGB bilinear (antialiased), depth nearest (no mixed depths at edges), K rescaled. Both
+      are centred on pixels (pixel j covers [j, j+1), centre j + 0.5): depth takes the source pixel
+      under the target pixel's centre (``nearest-exact``; plain ``nearest`` floors ``j * scale`` and
+      shifts depth towards the top-left by up to a source pixel), the frame K is rescaled in.
     """
 
     camera: str = "front"
@@ -90,7 +93,7 @@ class GSTVLACameraProcessorStep(ObservationProcessorStep):
             if depth.shape[-2:] != (H, W):
                 raise ValueError(f"{key_depth} is {tuple(depth.shape[-2:])} but {key_img} is {(H, W)}: sizes must agree")
             depth = self.to_metres(depth, key_depth)
-            obs[key_depth] = F.interpolate(depth, size=size, mode="nearest") if (H, W) != size else depth
+            obs[key_depth] = F.interpolate(depth, size=size, mode="nearest-exact") if (H, W) != size else depth
         elif self.require_depth:
             raise KeyError(f"{key_depth} missing (encoder.depth_source='observation'); keys: {sorted(obs)}")
         if (H, W) != size:

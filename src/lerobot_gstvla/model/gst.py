@@ -208,14 +208,14 @@ class GaussianSpatialTokenizer(nn.Module):
         return GSTOutput(raw, valid, pooled, attn, field)
 
     def depth_bins(self, depth: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-        """Dense-depth ablation: the patch's depth as DENSE_DEPTH_BINS^2 log-depth scalars: (B, N_p, bins^2)."""
+        """Dense-depth ablation: the patch's depth as DENSE_DEPTH_BINS^2 masked-mean log-depth scalars,
+        (B, N_p, bins^2). Bins are adaptive-pooling cells: with a patch size not divisible by the bin count
+        (14 px into 4 bins) neighbouring cells share a pixel row, but no cell crosses a patch border."""
         b = DENSE_DEPTH_BINS
-        if self.patch_size % b:
-            raise ValueError(f"patch size {self.patch_size} is not divisible into {b}x{b} depth bins")
+        gh, gw = self.grid
         w = valid.to(depth.dtype)[:, None]
         log_d = torch.where(valid[:, None], depth.clamp_min(1e-3).log(), torch.zeros_like(depth))
-        cell = self.patch_size // b
-        binned = F.avg_pool2d(log_d * w, cell) / F.avg_pool2d(w, cell).clamp_min(1e-6)  # (B, 1, gh*b, gw*b)
-        gh, gw = self.grid
+        out = (gh * b, gw * b)
+        binned = F.adaptive_avg_pool2d(log_d * w, out) / F.adaptive_avg_pool2d(w, out).clamp_min(1e-6)
         binned = binned.view(depth.shape[0], gh, b, gw, b).permute(0, 1, 3, 2, 4)
         return binned.reshape(depth.shape[0], gh * gw, b * b)

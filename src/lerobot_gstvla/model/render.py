@@ -120,7 +120,8 @@ def silog_loss(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor, la
     pred, target, valid: (B, R). (1 - lam) (log s)^2 for a prediction uniformly scaled by s.
     """
     w = valid.to(pred.dtype)
-    d = (pred.clamp_min(min_depth).log() - target.clamp_min(min_depth).log()) * w
+    # where, not a product with the mask: a masked-out NaN or inf target would still give NaN (0 * NaN)
+    d = torch.where(valid, pred.clamp_min(min_depth).log() - target.clamp_min(min_depth).log(), 0.0)
     n = w.sum(-1)
     has = n > 0
     n = n.clamp_min(1.0)
