@@ -50,6 +50,26 @@ def test_two_gaussians_on_one_ray_composite_front_to_back():
     assert math.isclose(depth.item(), 1.2, rel_tol=1e-6) and math.isclose(acc.item(), 0.8, rel_tol=1e-6)
 
 
+def test_per_ray_order_composites_along_the_ray_where_the_z_order_differs():
+    # ray d = (1, 0, 1)/sqrt 2. A: z = 1.0 but 1.34 m along the ray; B: z = 1.2 but 0.64 m along it
+    d = torch.tensor([[[1.0, 0.0, 1.0]]], dtype=torch.float64) / math.sqrt(2)
+    A, B, sigma = [0.9, 0.0, 1.0], [-0.3, 0.0, 1.2], 0.8
+    f = field([A, B], [[math.log(sigma)] * 3] * 2, [0.6, 0.7], dtype=torch.float64)
+    cfg = replace(CFG, distance="perpendicular", compare_z_depth=False)
+
+    def alpha_and_proj(c, opacity):  # the ray opacity by hand: rho^2 = |c|^2 - (c.d)^2
+        proj = (c[0] + c[2]) / math.sqrt(2)
+        return opacity * math.exp(-0.5 * (sum(x * x for x in c) - proj**2) / sigma**2), proj
+
+    (aA, pA), (aB, pB) = alpha_and_proj(A, 0.6), alpha_and_proj(B, 0.7)
+    by_ray = aB * pB + (1 - aB) * aA * pA  # B first along the ray
+    by_z = aA * pA + (1 - aA) * aB * pB  # A first by camera z
+    got_ray, acc = render_rays(f, d, replace(cfg, order="ray"))
+    got_z, _ = render_rays(f, d, replace(cfg, order="z"))
+    assert math.isclose(got_ray.item(), by_ray, rel_tol=1e-9) and math.isclose(got_z.item(), by_z, rel_tol=1e-9)
+    assert math.isclose(acc.item(), aB + (1 - aB) * aA, rel_tol=1e-9) and abs(by_ray - by_z) > 0.05
+
+
 def test_ray_opacity_follows_the_gaussian_falloff():
     sigma = 0.1
     c = torch.tensor([0.05, 0.0, 1.0], dtype=torch.float64)
@@ -112,9 +132,9 @@ def random_field(B=2, N=12, dtype=torch.float32, seed=0):
     )
 
 
-@pytest.mark.parametrize("distance", ["paper", "perpendicular"])
-def test_chunked_rendering_equals_the_reference_forward_and_backward(distance):
-    cfg = replace(CFG, ray_chunk=7, distance=distance)
+@pytest.mark.parametrize("distance,order", [("paper", "z"), ("perpendicular", "z"), ("perpendicular", "ray")])
+def test_chunked_rendering_equals_the_reference_forward_and_backward(distance, order):
+    cfg = replace(CFG, ray_chunk=7, distance=distance, order=order)
     f = random_field(dtype=torch.float64)
     leaves = [t.clone().requires_grad_(True) for t in f[:3]]
     dirs = F.normalize(torch.randn(2, 30, 3, dtype=torch.float64) * 0.2 + torch.tensor([0, 0, 1.0], dtype=torch.float64), dim=-1)
@@ -128,11 +148,11 @@ def test_chunked_rendering_equals_the_reference_forward_and_backward(distance):
         assert torch.allclose(a, b, atol=1e-10)
 
 
-@pytest.mark.parametrize("distance", ["paper", "perpendicular"])
-def test_render_gradcheck_through_mu_sigma_alpha(distance):
+@pytest.mark.parametrize("distance,order", [("paper", "z"), ("perpendicular", "z"), ("perpendicular", "ray")])
+def test_render_gradcheck_through_mu_sigma_alpha(distance, order):
     f = random_field(B=1, N=3, dtype=torch.float64, seed=1)
     dirs = F.normalize(torch.randn(1, 4, 3, dtype=torch.float64) * 0.2 + torch.tensor([0, 0, 1.0], dtype=torch.float64), dim=-1)
-    cfg = replace(CFG, ray_chunk=2, distance=distance, alpha_max=0.999)
+    cfg = replace(CFG, ray_chunk=2, distance=distance, alpha_max=0.999, order=order)
     leaves = [t.clone().requires_grad_(True) for t in f[:3]]
     fn = lambda m, s, a: render_rays(GaussianField(m, s, a, f.valid), dirs, cfg)[0]
     assert torch.autograd.gradcheck(fn, leaves)

@@ -101,6 +101,10 @@ class RenderConfig:
     target_downsample: int = 1
     # Offset in the ray opacity: "paper" (t_k - c_k . d) or "perpendicular" (exact ray-to-centre distance).
     distance: str = "paper"
+    # Compositing order: "z" sorts each image's Gaussians once by camera-frame depth (as 3D Gaussian
+    # Splatting does); "ray" sorts them per ray by the distance along the ray c_k . d (the paper's
+    # front-to-back order on each ray; costs a sort of (rays x Gaussians) per step).
+    order: str = "z"
     # Normalise the compositing weights to sum to one (expected depth) instead of the raw sum.
     normalize_weights: bool = False
     # Upper clamp of per-ray opacity, for numerical safety.
@@ -113,6 +117,12 @@ class RenderConfig:
     ray_chunk: int = 4096
     # SILog lambda (paper: 0.85).
     silog_lambda: float = 0.85
+
+    def __post_init__(self):
+        if self.distance not in ("paper", "perpendicular"):
+            raise ValueError(f"render.distance={self.distance!r}; expected 'paper' or 'perpendicular'")
+        if self.order not in ("z", "ray"):
+            raise ValueError(f"render.order={self.order!r}; expected 'z' (per image) or 'ray' (per ray)")
 
 
 @dataclass

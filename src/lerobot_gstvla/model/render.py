@@ -6,7 +6,8 @@ For a camera ray with origin o = 0 (the camera centre) and unit direction d:
     alpha_k^(r) = alpha_k exp(-1/2 (t_k - c_k . d)^2 / (d^T Sigma_k d)),   t_k = ||c_k - o||,
 
 with the Gaussians ordered front to back. Options (``RenderConfig``), the paper's reading first:
-- order: sorted once per image by camera-frame depth z (as 3D Gaussian Splatting does);
+- ``order``: "z" sorts once per image by camera-frame depth z (as 3D Gaussian Splatting does); "ray"
+  sorts per ray by c_k . d, the distance along that ray (the two differ for off-axis rays);
 - ``distance``: "paper" uses (t_k - c_k . d); "perpendicular" uses the exact ray-to-centre distance
   ||c_k - (c_k . d) d||. (The paper's term is a proxy: for a centre at perpendicular distance rho
   it is about rho^2 / (2 t), so the paper's falloff is much wider than the Gaussian.)
@@ -58,6 +59,9 @@ def composite(field: GaussianField, dirs: torch.Tensor, cfg: RenderConfig) -> tu
     in_front = field.valid[:, None, :] & (proj > 0)
     alpha = field.opacities[:, None, :] * torch.exp(-0.5 * offset2 / ray_var)
     alpha = torch.where(in_front, alpha.clamp(max=cfg.alpha_max), torch.zeros_like(alpha))
+    if cfg.order == "ray":  # front to back along each ray; Gaussians behind the camera last
+        order = proj.masked_fill(~in_front, float("inf")).argsort(dim=-1)
+        alpha, proj = alpha.gather(-1, order), proj.gather(-1, order)
     transmittance = torch.cumprod(1 - alpha, dim=-1)
     transmittance = torch.cat([torch.ones_like(transmittance[..., :1]), transmittance[..., :-1]], dim=-1)
     weights = alpha * transmittance  # w_k, (B, R, N)
