@@ -1,0 +1,73 @@
+"""Every shipped ``policies_config/ablation_*.json`` trains: one optimizer step on the paper's shapes.
+
+The policy of each file is decoded as ``lerobot-train --config_path`` decodes it, then built with
+random weights (no downloads) at the paper's widths, patch size and image size, with one block in the
+SigLIP encoder and in the LM so that a CPU builds each in seconds: shape bugs of an ablation (a patch size
+of 14, a 16 x 16 grid, a 1152-wide feature) show up, the depth of the stacks does not matter for them.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import draccus
+import pytest
+import torch
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot.policies.factory import make_policy, make_pre_post_processors
+
+import lerobot_policy_gstvla  # noqa: F401
+from lerobot_gstvla.model.reasoning import QWEN25_05B_CONFIG
+from synthetic_data import make_dataset
+
+REPO = Path(__file__).resolve().parents[1]
+ABLATIONS = sorted(p.name for p in (REPO / "policies_config").glob("ablation_*.json"))
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("ds") / "synthetic"
+    make_dataset(root, episodes=1, frames=4)
+    return LeRobotDataset("local/synthetic_rgbd", root=root, depth_output_unit="m",
+                          delta_timestamps={"action": [i / 10 for i in range(10)]})
+
+
+def paper_shapes_random_weights(cfg):
+    enc = cfg.encoder
+    siglip = {**enc.semantic_config_overrides, "num_hidden_layers": 1}
+    cfg.encoder = replace(enc, semantic_random_init=True, semantic_config_overrides=siglip)
+    # the DA-CoT BPE tokenizer of the random-weight paper preset has 1024 tokens: the LM vocabulary matches it
+    lm = {**QWEN25_05B_CONFIG, "num_hidden_layers": 1, "vocab_size": 1024}
+    cfg.reasoning = replace(cfg.reasoning, lm_config=lm,
+                            tokenizer="dacot_bpe")
+    return cfg
+
+
+def test_every_ablation_file_is_tested():
+    assert len(ABLATIONS) >= 18 and "ablation_tokens_dense_depth.json" in ABLATIONS
+
+
+@pytest.mark.parametrize("name", ABLATIONS)
+def test_ablation_file_trains_one_step_on_the_papers_shapes(name, dataset):
+    policy_dict = json.loads((REPO / "policies_config" / name).read_text())["policy"]
+    cfg = draccus.decode(PreTrainedConfig, policy_dict)
+    cfg = paper_shapes_random_weights(cfg)
+    cfg.device = "cpu"
+    assert cfg.encoder.image_size == 224 and cfg.encoder.semantic_config_overrides["patch_size"] == 14
+    torch.manual_seed(0)
+    policy = make_policy(cfg, ds_meta=dataset.meta)
+    pre, _ = make_pre_post_processors(cfg, dataset_stats=dataset.meta.stats)
+    batch = pre(next(iter(torch.utils.data.DataLoader(dataset, batch_size=2))))
+    params = [p for group in policy.get_optim_params() for p in group["params"]]
+    before = [p.detach().clone() for p in params]
+    opt = torch.optim.AdamW(params, lr=1e-4)
+    policy.train()
+    loss, terms = policy.forward(batch)
+    assert torch.isfinite(loss) and loss.item() > 0, terms
+    loss.backward()
+    opt.step()
+    changed = sum(not torch.equal(a, p.detach()) for a, p in zip(before, params))
+    assert changed > 0.5 * len(params), f"{name}: only {changed} of {len(params)} trainable tensors moved"
