@@ -12,6 +12,7 @@ CPU preset.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 from lerobot.configs.policies import PreTrainedConfig
@@ -115,6 +116,12 @@ class GSTVLAConfig(PreTrainedConfig):
             )
         if self.feature_cache_mb < 0:
             raise ValueError(f"feature_cache_mb={self.feature_cache_mb} must be >= 0 (0 turns the cache off)")
+        for cam, K in self.intrinsics.items():
+            square = isinstance(K, (list, tuple)) and len(K) == 3 and all(
+                isinstance(r, (list, tuple)) and len(r) == 3 for r in K)
+            if not square or not all(isinstance(v, (int, float)) and math.isfinite(v) for r in K for v in r):
+                raise ValueError(f"--policy.intrinsics[{cam!r}]={K!r}: give a finite 3 x 3 K, "
+                                 f"[[fx, 0, cx], [0, fy, cy], [0, 0, 1]] in pixels")
         if self.depth_unit not in ("m", "mm"):
             raise ValueError(f"depth_unit={self.depth_unit!r}; expected 'm' or 'mm'")
 
@@ -205,6 +212,15 @@ class GSTVLAConfig(PreTrainedConfig):
             raise ValueError(
                 f"no intrinsics for camera {cam!r}: the data has no {OBS_INTRINSICS}.{cam} and "
                 f"--policy.intrinsics has no entry {cam!r}; give K as --policy.intrinsics='{{{cam}: [[fx,0,cx],[0,fy,cy],[0,0,1]]}}'"
+            )
+
+    def set_dataset_feature_metadata(self, features: dict) -> None:
+        """Called by LeRobot's ``make_policy`` with the training dataset's features (lerobot-train), before
+        any step: stages 2 and 3 train the DA-CoT, so the dataset must carry its annotations."""
+        if self.stage >= 2 and self.reasoning.use_cot and self.loss.cot_weight > 0 and OBS_DACOT not in features:
+            raise ValueError(
+                f"--policy.stage={self.stage} trains the DA-CoT but the dataset has no {OBS_DACOT}: annotate it "
+                f"with gstvla-annotate, or set --policy.reasoning.use_cot=false for the no-DA-CoT ablation"
             )
 
     def model_config(self) -> GSTVLAModelConfig:

@@ -41,6 +41,10 @@ OPTIM_GROUPS = {
 }
 
 
+def _idx(mask: Tensor) -> list[int]:
+    return [int(i) for i in torch.nonzero(mask).flatten().tolist()]
+
+
 class GSTVLAPolicy(PreTrainedPolicy):
     config_class = GSTVLAConfig
     name = "gstvla"
@@ -188,8 +192,29 @@ class GSTVLAPolicy(PreTrainedPolicy):
     # ---- training ----------------------------------------------------------------------------------
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
-        loss, terms = self.model(self._inputs(batch, training=True))
+        """Composite loss and its terms. A non-finite action target or loss is an error naming the key
+        and the frames (episode_index, frame_index): one optimizer step on it would poison every weight."""
+        x = self._inputs(batch, training=True)
+        pad = x.action_is_pad[..., None] if x.action_is_pad is not None else False
+        bad = ~(torch.isfinite(x.actions) | pad)  # padded targets are masked out of the loss
+        if bad.any():
+            raise ValueError(f"{ACTION}: non-finite targets at {self._frames(batch, bad.flatten(1).any(1))}; "
+                             "clean the dataset (a NaN action reaches every weight in one step)")
+        loss, terms = self.model(x)
+        if not torch.isfinite(loss):
+            broken = [k for k in LOSS_KEYS if not torch.isfinite(terms[k])]
+            raise FloatingPointError(f"non-finite loss terms {broken} on the batch of frames "
+                                     f"{self._frames(batch, None)}; not stepping the optimizer")
         return loss, {k: float(terms[k].detach()) for k in LOSS_KEYS}
+
+    @staticmethod
+    def _frames(batch: dict, rows: Tensor | None) -> list[tuple[int, int]] | str:
+        """(episode_index, frame_index) of the rows (all when None), as far as the batch carries them."""
+        if "episode_index" not in batch or "frame_index" not in batch:
+            return "(no episode_index / frame_index in the batch)" if rows is None else str(_idx(rows))
+        ep, fr = batch["episode_index"].reshape(-1), batch["frame_index"].reshape(-1)
+        keep = range(len(ep)) if rows is None else _idx(rows)
+        return [(int(ep[i]), int(fr[i])) for i in keep]
 
     # ---- inference ---------------------------------------------------------------------------------
 

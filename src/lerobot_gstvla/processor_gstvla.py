@@ -1,8 +1,9 @@
 """Pre- and post-processing pipelines of the ``gstvla`` policy.
 
-Pre:  rename_observations -> to_batch -> gstvla_camera (intrinsics, depth unit and validity, resize to
-      the model resolution with K rescaled) -> gstvla_text (instruction and DA-CoT target tokens)
-      -> device -> normalizer (observation.state and action only)
+Pre:  rename_observations -> to_batch -> gstvla_observation_check (RGB dtype, layout, range and
+      finiteness; state width and finiteness) -> gstvla_camera (intrinsics checked, depth unit and
+      validity, resize to the model resolution with K rescaled) -> gstvla_text (instruction and DA-CoT
+      target tokens) -> device -> normalizer (observation.state and action only)
 Post: unnormalizer -> cpu
 
 LeRobot's four standard steps keep their registry names (lerobot-train and lerobot-eval pass
@@ -30,7 +31,7 @@ from lerobot.processor import (
     make_default_policy_processor_steps,
     make_policy_processor_pipelines,
 )
-from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
+from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS, OBS_STATE
 from tokenizers import Tokenizer
 from transformers import PreTrainedTokenizerFast
 
@@ -51,6 +52,97 @@ from .model.text import build_tokenizer, encode_dacot, encode_instructions
 # Plausible median metric depth of a scene seen by a manipulation camera (metres): outside it the
 # depth is in the wrong unit, and that is an error rather than a silent 1000x.
 PLAUSIBLE_MEDIAN_DEPTH_M = (0.02, 30.0)
+# Depth that carries geometry: at least this share of an image's pixels valid (finite, > 0) ...
+MIN_VALID_DEPTH_FRACTION = 0.05
+# ... and a median within this factor of the training data's median depth (dataset stats q50), when known:
+# a depth stream in the wrong scale (x10, x0.1) is caught although its median is a plausible distance.
+DEPTH_SCALE_TOLERANCE = 4.0
+# DA-CoT target values are metres and unit vectors; anything larger is a corrupt annotation.
+DACOT_MAX_ABS = 10.0
+
+
+def _rows(mask: torch.Tensor) -> list[int]:
+    return [int(i) for i in torch.nonzero(mask).flatten().tolist()]
+
+
+def check_intrinsics(K: torch.Tensor, key: str, height: int, width: int) -> None:
+    """K (B, 3, 3) of images of (height, width) pixels: finite, fx, fy > 0, last row [0, 0, 1], nothing
+    below the diagonal (a transposed K has cx, cy there), principal point inside the image."""
+    fix = "give the pinhole K of the image as stored: [[fx, s, cx], [0, fy, cy], [0, 0, 1]] in pixels"
+    if not torch.isfinite(K).all():
+        raise ValueError(f"{key}: K has non-finite entries in rows {_rows(~torch.isfinite(K).flatten(1).all(1))}; {fix}")
+    if (K[:, 0, 0] <= 0).any() or (K[:, 1, 1] <= 0).any():
+        raise ValueError(f"{key}: focal lengths fx, fy must be > 0, got fx={K[:, 0, 0].tolist()}, "
+                         f"fy={K[:, 1, 1].tolist()}; {fix}")
+    lower = torch.stack([K[:, 1, 0], K[:, 2, 0], K[:, 2, 1]], -1)
+    if lower.abs().max() > 1e-6 or (K[:, 2, 2] - 1).abs().max() > 1e-6:
+        raise ValueError(f"{key}: K must be upper triangular with last row [0, 0, 1], got {K[0].tolist()} "
+                         f"(a transposed K?); {fix}")
+    cx, cy = K[:, 0, 2], K[:, 1, 2]
+    if (cx < 0).any() or (cx > width).any() or (cy < 0).any() or (cy > height).any():
+        raise ValueError(f"{key}: principal point (cx, cy) = ({cx.tolist()}, {cy.tolist()}) lies outside the "
+                         f"{width} x {height} image: K of another resolution? {fix}")
+
+
+@ProcessorStepRegistry.register(name="gstvla_observation_check")
+@dataclass
+class GSTVLAObservationCheckStep(ObservationProcessorStep):
+    """The policy's input boundary for RGB and state, before anything is resized or normalised.
+
+    - RGB ``observation.images.<cam>``: uint8 becomes float in [0, 1] (its one meaning); float16/64
+      become float32; anything else, channels-last layouts, values outside [0, 1] (0-255 floats) and
+      non-finite pixels are errors naming the key.
+    - ``observation.state``: the width the policy was built for, finite.
+    - an empty batch is an error.
+    """
+
+    camera: str = "front"
+    state_dim: int | None = None
+
+    def observation(self, obs: dict[str, Any]) -> dict[str, Any]:
+        key = f"observation.images.{self.camera}"
+        if key in obs:
+            obs[key] = self.check_rgb(obs[key], key)
+        if OBS_STATE in obs:
+            self.check_state(obs[OBS_STATE])
+        return obs
+
+    def check_rgb(self, img: torch.Tensor, key: str) -> torch.Tensor:
+        if img.ndim != 4:
+            raise ValueError(f"{key}: expected (B, 3, H, W), got shape {tuple(img.shape)}")
+        if img.shape[0] == 0:
+            raise ValueError(f"{key}: the batch is empty (batch size 0)")
+        if img.shape[1] != 3:
+            hint = ": channels-last (B, H, W, 3)? permute to (B, 3, H, W)" if img.shape[-1] == 3 else ""
+            raise ValueError(f"{key}: expected 3 colour channels in dim 1, got shape {tuple(img.shape)}{hint}")
+        if img.dtype == torch.uint8:
+            return img.float() / 255.0
+        if not img.is_floating_point():
+            raise TypeError(f"{key}: dtype {img.dtype}; give uint8 (0-255) or float (0-1) RGB")
+        img = img.to(torch.float32) if img.dtype in (torch.float16, torch.float64) else img
+        finite = torch.isfinite(img)
+        if not finite.all():
+            raise ValueError(f"{key}: {int((~finite).sum())} non-finite pixel values in images "
+                             f"{_rows(~finite.flatten(1).all(1))}; RGB must be finite")
+        lo, hi = float(img.min()), float(img.max())
+        if lo < -1e-3 or hi > 1 + 1e-3:
+            raise ValueError(f"{key}: values in [{lo:.4g}, {hi:.4g}]; float RGB must be in [0, 1] "
+                             f"(divide 0-255 values by 255, or pass uint8)")
+        return img
+
+    def check_state(self, state: torch.Tensor) -> None:
+        if self.state_dim is not None and state.shape[-1] != self.state_dim:
+            raise ValueError(f"{OBS_STATE}: width {state.shape[-1]} but the policy was trained with "
+                             f"{self.state_dim} (shape {tuple(state.shape)}); give the same proprioception")
+        finite = torch.isfinite(state)
+        if not finite.all():
+            raise ValueError(f"{OBS_STATE}: non-finite values in rows {_rows(~finite.reshape(state.shape[0], -1).all(1))}")
+
+    def get_config(self) -> dict[str, Any]:
+        return {"camera": self.camera, "state_dim": self.state_dim}
+
+    def transform_features(self, features):
+        return features
 
 
 @ProcessorStepRegistry.register(name="gstvla_camera_processor")
@@ -73,6 +165,7 @@ class GSTVLACameraProcessorStep(ObservationProcessorStep):
     depth_unit: str = "m"
     intrinsics: list[list[float]] | None = None
     require_depth: bool = True
+    reference_median_m: float | None = None  # median depth of the training data (its stats' q50), metres
 
     def observation(self, obs: dict[str, Any]) -> dict[str, Any]:
         cam = self.camera
@@ -86,7 +179,10 @@ class GSTVLACameraProcessorStep(ObservationProcessorStep):
             if self.intrinsics is None:
                 raise KeyError(f"{key_k} missing and no --policy.intrinsics entry for camera {cam!r}")
             K = torch.tensor(self.intrinsics, dtype=torch.float32, device=img.device).expand(B, 3, 3)
+        if K.numel() != B * 9:
+            raise ValueError(f"{key_k}: shape {tuple(K.shape)}; expected (B, 3, 3) or (3, 3) for a batch of {B}")
         K = K.to(torch.float32).reshape(B, 3, 3)
+        check_intrinsics(K, key_k if key_k in obs else f"--policy.intrinsics[{cam!r}]", H, W)
         size = (self.image_size, self.image_size)
         if key_depth in obs:
             depth = obs[key_depth].to(torch.float32).reshape(B, 1, *obs[key_depth].shape[-2:])
@@ -103,24 +199,40 @@ class GSTVLACameraProcessorStep(ObservationProcessorStep):
         return obs
 
     def to_metres(self, depth: torch.Tensor, key: str) -> torch.Tensor:
+        """Depth in metres with invalid pixels 0; an error when an image's depth carries no geometry
+        (too few valid pixels), is in the wrong unit or scale, or looks normalised to [0, 1]."""
         valid = valid_depth_mask(depth)
         depth = torch.where(valid, depth, torch.zeros_like(depth))
         if self.depth_unit == "mm":
             depth = depth / 1000.0
-        if valid.any():
-            median = depth[valid].median().item()
-            lo, hi = PLAUSIBLE_MEDIAN_DEPTH_M
+        unit = (f"LeRobot datasets read depth in mm unless --dataset.depth_output_unit=m (then keep "
+                f"--policy.depth_unit=m), simulated envs give metres")
+        frac = valid.flatten(1).float().mean(1)
+        if (frac < MIN_VALID_DEPTH_FRACTION).any():
+            i = int(frac.argmin())
+            raise ValueError(f"{key}: image {i} has {100 * frac[i]:.2f}% valid depth pixels (finite and > 0; at "
+                             f"least {100 * MIN_VALID_DEPTH_FRACTION:.0f}% needed): it carries no geometry. Check "
+                             f"that the depth stream is recorded and read (all zero, NaN or inf is no depth)")
+        medians = torch.where(valid, depth, float("nan")).flatten(1).nanmedian(dim=1).values
+        lo, hi = PLAUSIBLE_MEDIAN_DEPTH_M
+        for i, median in enumerate(medians.tolist()):
             if not lo <= median <= hi:
-                raise ValueError(
-                    f"{key}: median depth {median:.4g} m after reading it as '{self.depth_unit}' is implausible; "
-                    f"LeRobot datasets read depth in mm unless --dataset.depth_output_unit=m (then keep "
-                    f"--policy.depth_unit=m), simulated envs give metres"
-                )
+                raise ValueError(f"{key}: median depth {median:.4g} m (image {i}) after reading it as "
+                                 f"'{self.depth_unit}' is implausible; {unit}")
+            ref = self.reference_median_m
+            if ref and not ref / DEPTH_SCALE_TOLERANCE <= median <= ref * DEPTH_SCALE_TOLERANCE:
+                raise ValueError(f"{key}: median depth {median:.4g} m (image {i}) is {median / ref:.3g} x the "
+                                 f"training data's {ref:.4g} m: depth in another scale or unit? {unit}")
+        vmax = torch.where(valid, depth, 0.0).flatten(1).amax(1)
+        if (vmax == 1.0).any():  # a metric map whose farthest point is exactly 1.000000 m is improbable
+            raise ValueError(f"{key}: depth peaks at exactly 1.0: it looks normalised to [0, 1], not metric; "
+                             f"give depth in metres (or mm with --policy.depth_unit=mm)")
         return depth
 
     def get_config(self) -> dict[str, Any]:
         return {"camera": self.camera, "image_size": self.image_size, "depth_unit": self.depth_unit,
-                "intrinsics": self.intrinsics, "require_depth": self.require_depth}
+                "intrinsics": self.intrinsics, "require_depth": self.require_depth,
+                "reference_median_m": self.reference_median_m}
 
     def transform_features(self, features):
         obs = features[PipelineFeatureType.OBSERVATION]
@@ -171,7 +283,16 @@ class GSTVLATextProcessorStep(ObservationProcessorStep):
         task = comp.get("task")
         if task is None:
             raise KeyError("the instruction 'task' is missing from the batch (a LeRobotDataset gives it per frame)")
+        batch = self._batch_size(obs)
         texts = [task] if isinstance(task, str) else list(task)
+        if len(texts) == 1:  # one instruction for the whole batch (LeRobot's to_batch wraps a string in a list)
+            texts = texts * batch
+        if len(texts) != batch:
+            raise ValueError(f"'task' has {len(texts)} instructions for a batch of {batch}: give one per frame, "
+                             f"or one string for all")
+        empty = [i for i, t in enumerate(texts) if not isinstance(t, str) or not t.strip()]
+        if empty:
+            raise ValueError(f"'task' is empty (or not a string) for frames {empty}; GST-VLA needs an instruction")
         ids, mask = encode_instructions(self.tokenizer, texts, self.max_instruction_tokens)
         obs[OBS_LANGUAGE_TOKENS], obs[OBS_LANGUAGE_ATTENTION_MASK] = ids, mask
         if self.use_cot and OBS_DACOT in obs:
@@ -179,10 +300,23 @@ class GSTVLATextProcessorStep(ObservationProcessorStep):
                 raise KeyError(f"{OBS_DACOT} is present without {OBS_DACOT_VALID}")
             vec = np.atleast_2d(obs[OBS_DACOT].detach().cpu().float().numpy())  # (B, D); a single frame is B = 1
             valid = np.atleast_2d(obs[OBS_DACOT_VALID].detach().cpu().bool().numpy())
+            bad = ~(np.isfinite(vec) & (np.abs(vec) <= DACOT_MAX_ABS)) & valid
+            if bad.any():
+                rows = sorted(set(np.nonzero(bad)[0].tolist()))
+                raise ValueError(f"{OBS_DACOT}: valid entries that are non-finite or beyond +-{DACOT_MAX_ABS} "
+                                 f"(metres, unit vectors) in rows {rows} of the batch (e.g. {vec[bad][:3].tolist()}): "
+                                 f"a corrupt annotation; re-run gstvla-annotate or mark them invalid")
             text_cfg = ReasoningConfig(thoughts=tuple(self.thoughts), cot_decimals=self.cot_decimals,
                                        max_cot_tokens=self.max_cot_tokens)
             obs[OBS_DACOT_TOKENS], obs[OBS_DACOT_MASK] = encode_dacot(self.tokenizer, vec, valid, text_cfg)
         return obs
+
+    @staticmethod
+    def _batch_size(obs: dict[str, Any]) -> int:
+        for value in obs.values():
+            if isinstance(value, torch.Tensor) and value.ndim >= 1:
+                return value.shape[0]
+        return 1
 
     def get_config(self) -> dict[str, Any]:
         return {
@@ -208,18 +342,28 @@ def make_gstvla_pre_post_processors(
     steps = make_default_policy_processor_steps(config, dataset_stats)
     steps.normalize.normalize_observation_keys = set(NORMALIZED_OBSERVATION_KEYS)
     r = config.reasoning
+    depth_stats = (dataset_stats or {}).get(f"{OBS_DEPTH}.{cam}", {})
+    q50 = depth_stats.get("q50")
+    reference = float(np.asarray(q50, dtype=np.float64).mean()) if q50 is not None else None
+    if reference is not None and config.depth_unit == "mm":
+        reference /= 1000.0
+    check_step = GSTVLAObservationCheckStep(
+        camera=cam, state_dim=config.input_features[OBS_STATE].shape[0] if OBS_STATE in config.input_features else None
+    )
     camera_step = GSTVLACameraProcessorStep(
         camera=cam,
         image_size=config.encoder.image_size,
         depth_unit=config.depth_unit,
         intrinsics=config.intrinsics.get(cam),
         require_depth=config.encoder.depth_source == "observation",
+        reference_median_m=reference if reference and reference > 0 else None,
     )
     text_step = GSTVLATextProcessorStep.from_tokenizer(
         tokenizer if tokenizer is not None else build_tokenizer(r),
         max_instruction_tokens=r.max_instruction_tokens, max_cot_tokens=r.max_cot_tokens,
         thoughts=list(r.thoughts), cot_decimals=r.cot_decimals, use_cot=r.use_cot,
     )
-    input_steps = [steps.rename_observations, steps.add_batch_dim, camera_step, text_step, steps.to_device, steps.normalize]
+    input_steps = [steps.rename_observations, steps.add_batch_dim, check_step, camera_step, text_step, steps.to_device,
+                   steps.normalize]
     output_steps = [steps.unnormalize, steps.to_cpu]
     return make_policy_processor_pipelines(input_steps=input_steps, output_steps=output_steps)
