@@ -15,7 +15,9 @@ Hub push (which uploads only json / safetensors files) carries it.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -367,3 +369,64 @@ def make_gstvla_pre_post_processors(
                    steps.normalize]
     output_steps = [steps.unnormalize, steps.to_cpu]
     return make_policy_processor_pipelines(input_steps=input_steps, output_steps=output_steps)
+
+
+def check_processor_file(path: Path) -> None:
+    """A saved pipeline may name only registered steps of LeRobot or of this package.
+
+    LeRobot builds each step of a ``policy_*processor.json`` from its ``registry_name`` or, failing
+    that, by importing the ``class`` path it names, before any type check; a checkpoint from an
+    unreviewed source could so run code of its author's choosing (LeRobot issue #4219). Every GST-VLA
+    step is registered, so a GST-VLA checkpoint never needs an import path: one that has one, or names
+    a step nobody registered, is refused before anything is constructed.
+    """
+    try:
+        entries = json.loads(path.read_text())["steps"]
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise ValueError(f"{path}: not a readable processor pipeline file ({err}); re-save the checkpoint") from err
+    for i, entry in enumerate(entries):
+        name = entry.get("registry_name") if isinstance(entry, dict) else None
+        if name is None:
+            raise ValueError(f"{path}: step {i} names no registered step (import path {entry.get('class')!r} "
+                             f"if any); GST-VLA checkpoints contain registered steps only: refusing to import it")
+        try:
+            cls = ProcessorStepRegistry.get(name)
+        except KeyError as err:
+            raise ValueError(f"{path}: step {i} {name!r} is not a registered processor step") from err
+        if not cls.__module__.startswith(("lerobot.", "lerobot_gstvla.")):
+            raise ValueError(f"{path}: step {i} {name!r} is registered by {cls.__module__}, neither LeRobot nor "
+                             f"GST-VLA; refusing it")
+
+
+def make_gstvla_pre_post_processors_from_pretrained(
+    config: GSTVLAConfig,
+    pretrained_path: str | Path,
+    *,
+    revision: str | None = None,
+    preprocessor_overrides: dict[str, Any] | None = None,
+    postprocessor_overrides: dict[str, Any] | None = None,
+    preprocessor_config_filename: str = "policy_preprocessor.json",
+    postprocessor_config_filename: str = "policy_postprocessor.json",
+    **_,
+):
+    """LeRobot's hook for loading this policy's saved processors (``make_pre_post_processors`` with a
+    pretrained path, as ``lerobot-eval`` and ``lerobot-train --policy.path`` call it): each pipeline file
+    is checked by :func:`check_processor_file` first, then loaded with remote code refused."""
+    from lerobot.processor import load_pretrained_policy_processors
+
+    for filename in (preprocessor_config_filename, postprocessor_config_filename):
+        local = Path(pretrained_path) / filename
+        if not local.is_file():
+            from huggingface_hub import hf_hub_download
+
+            try:
+                local = Path(hf_hub_download(str(pretrained_path), filename, revision=revision))
+            except Exception as err:  # noqa: BLE001  (offline, missing repo or file: name it)
+                raise FileNotFoundError(f"{filename} of {pretrained_path}: not a local file and not downloadable "
+                                        f"({type(err).__name__}: {err})") from err
+        check_processor_file(local)
+    return load_pretrained_policy_processors(
+        pretrained_path, revision=revision, preprocessor_overrides=preprocessor_overrides,
+        postprocessor_overrides=postprocessor_overrides, preprocessor_config_filename=preprocessor_config_filename,
+        postprocessor_config_filename=postprocessor_config_filename, trust_remote_code=False,
+    )

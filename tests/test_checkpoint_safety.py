@@ -1,0 +1,72 @@
+"""A checkpoint's processor files can only name registered steps of LeRobot or GST-VLA: an import path
+(LeRobot issue #4219: a step naming subprocess.Popen runs its command) is refused before anything is
+constructed, through LeRobot's own factory as lerobot-eval calls it."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot.policies.factory import make_policy, make_pre_post_processors
+
+import lerobot_policy_gstvla  # noqa: F401
+from lerobot_gstvla.configuration_gstvla import GSTVLAConfig
+from synthetic_data import make_dataset
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    root = tmp_path_factory.mktemp("ds") / "synthetic"
+    make_dataset(root, episodes=1, frames=4)
+    ds = LeRobotDataset("local/synthetic_rgbd", root=root, depth_output_unit="m")
+    cfg = GSTVLAConfig.tiny(device="cpu", push_to_hub=False)
+    torch.manual_seed(0)
+    policy = make_policy(cfg, ds_meta=ds.meta)
+    pre, post = make_pre_post_processors(cfg, dataset_stats=ds.meta.stats)
+    out = tmp_path_factory.mktemp("ckpt")
+    policy.save_pretrained(out)
+    pre.save_pretrained(out)
+    post.save_pretrained(out)
+    return cfg, out
+
+
+def test_a_clean_checkpoint_loads_its_processors(checkpoint):
+    cfg, path = checkpoint
+    pre, post = make_pre_post_processors(cfg, pretrained_path=str(path))
+    names = [type(s).__name__ for s in pre.steps]
+    assert "GSTVLACameraProcessorStep" in names and "GSTVLAObservationCheckStep" in names
+    assert pre.steps[names.index("GSTVLACameraProcessorStep")].reference_median_m == pytest.approx(0.8, abs=0.1)
+
+
+@pytest.mark.parametrize("trust", [False, True])
+def test_an_import_path_step_is_refused_before_it_runs(checkpoint, tmp_path, trust):
+    cfg, path = checkpoint
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    for f in path.iterdir():
+        (bad / f.name).write_bytes(f.read_bytes())
+    marker = tmp_path / "pwned"
+    spec = json.loads((bad / "policy_preprocessor.json").read_text())
+    spec["steps"].insert(0, {"class": "subprocess.Popen", "config": {"args": ["touch", str(marker)]}})
+    (bad / "policy_preprocessor.json").write_text(json.dumps(spec))
+    with pytest.raises(ValueError, match=r"policy_preprocessor.json: step 0 names no registered step .*subprocess.Popen"):
+        make_pre_post_processors(cfg, pretrained_path=str(bad), trust_remote_code=trust)
+    assert not marker.exists()
+
+
+def test_an_unknown_step_name_and_a_broken_file_name_the_file(checkpoint, tmp_path):
+    cfg, path = checkpoint
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    for f in path.iterdir():
+        (bad / f.name).write_bytes(f.read_bytes())
+    spec = json.loads((bad / "policy_postprocessor.json").read_text())
+    spec["steps"][0]["registry_name"] = "not_a_step"
+    (bad / "policy_postprocessor.json").write_text(json.dumps(spec))
+    with pytest.raises(ValueError, match="policy_postprocessor.json: step 0 'not_a_step' is not a registered"):
+        make_pre_post_processors(cfg, pretrained_path=str(bad))
+    (bad / "policy_preprocessor.json").write_text('{"steps": [')
+    with pytest.raises(ValueError, match="policy_preprocessor.json: not a readable processor pipeline file"):
+        make_pre_post_processors(cfg, pretrained_path=str(bad))
