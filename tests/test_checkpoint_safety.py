@@ -70,3 +70,65 @@ def test_an_unknown_step_name_and_a_broken_file_name_the_file(checkpoint, tmp_pa
     (bad / "policy_preprocessor.json").write_text('{"steps": [')
     with pytest.raises(ValueError, match="policy_preprocessor.json: not a readable processor pipeline file"):
         make_pre_post_processors(cfg, pretrained_path=str(bad))
+
+
+def _copy(path, to):
+    to.mkdir()
+    for f in path.iterdir():
+        (to / f.name).write_bytes(f.read_bytes())
+    return to
+
+
+def test_the_architecture_is_recorded_and_a_different_one_is_refused(checkpoint, tmp_path):
+    from dataclasses import replace
+
+    from lerobot_gstvla.configuration_gstvla import ARCHITECTURE_FILE
+    from lerobot_gstvla.modeling_gstvla import GSTVLAPolicy
+
+    cfg, path = checkpoint
+    recorded = json.loads((path / ARCHITECTURE_FILE).read_text())
+    assert recorded["expert.num_heads"] == 4 and recorded["gst.token_type"] == "gaussian"
+    assert "loss" not in recorded and "reasoning.max_cot_tokens" not in recorded
+    loaded = GSTVLAPolicy.from_pretrained(path)  # the same architecture loads
+    assert loaded.config.expert.num_heads == 4
+    other = GSTVLAPolicy.config_class.from_pretrained(path)
+    other.expert = replace(other.expert, num_heads=8)  # same tensor shapes, another function
+    with pytest.raises(ValueError, match=r"expert.num_heads: checkpoint 4, config 8"):
+        GSTVLAPolicy.from_pretrained(path, config=other)
+    runtime = GSTVLAPolicy.config_class.from_pretrained(path)
+    runtime.reasoning = replace(runtime.reasoning, max_cot_tokens=40)  # a run-time knob is not architecture
+    assert GSTVLAPolicy.from_pretrained(path, config=runtime).config.reasoning.max_cot_tokens == 40
+
+
+def test_nan_weights_and_a_truncated_file_name_the_file(checkpoint, tmp_path):
+    from safetensors.torch import load_file, save_file
+
+    from lerobot_gstvla.modeling_gstvla import GSTVLAPolicy
+
+    _, path = checkpoint
+    nan = _copy(path, tmp_path / "nan")
+    state = load_file(nan / "model.safetensors")
+    name = next(k for k in state if k.startswith("model.expert."))
+    state[name] = torch.full_like(state[name], float("nan"))
+    save_file(state, nan / "model.safetensors")
+    with pytest.raises(RuntimeError, match=rf"model.safetensors: non-finite values in \['{name}'\]"):
+        GSTVLAPolicy.from_pretrained(nan)
+    cut = _copy(path, tmp_path / "cut")
+    data = (cut / "model.safetensors").read_bytes()
+    (cut / "model.safetensors").write_bytes(data[: len(data) // 2])
+    with pytest.raises(RuntimeError, match=r"model.safetensors cannot be read .*truncated"):
+        GSTVLAPolicy.from_pretrained(cut)
+
+
+def test_normaliser_statistics_of_another_shape_fail_at_load(checkpoint, tmp_path):
+    from safetensors.torch import load_file, save_file
+
+    cfg, path = checkpoint
+    bad = _copy(path, tmp_path / "stats")
+    stats_file = next(bad.glob("policy_preprocessor_step_*_normalizer_processor.safetensors"))
+    stats = load_file(stats_file)
+    key = "observation.state.mean"
+    stats[key] = stats[key][:3]
+    save_file(stats, stats_file)
+    with pytest.raises(ValueError, match=rf"{stats_file.name}: observation.state .* shape \(3,\), the policy's is \(8,\)"):
+        make_pre_post_processors(cfg, pretrained_path=str(bad))

@@ -12,8 +12,9 @@ CPU preset.
 
 from __future__ import annotations
 
+import json
 import math
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import FeatureType, NormalizationMode
@@ -43,6 +44,14 @@ NORMALIZED_OBSERVATION_KEYS = (OBS_STATE,)
 # Dataset features that only training reads (DA-CoT targets): never input features of a saved policy,
 # so lerobot-eval does not look for them in a simulator.
 TRAINING_ONLY_KEYS = (OBS_DACOT, OBS_DACOT_VALID)
+# Written next to model.safetensors: the settings that define what the weights compute (architecture()).
+ARCHITECTURE_FILE = "gstvla_architecture.json"
+# Settings of the model config that do not change what trained weights compute: training-only terms
+# and run-time knobs. Everything else is architecture.
+NOT_ARCHITECTURE = ("loss", "render", "reasoning.max_cot_tokens", "reasoning.lora_dropout",
+                    "expert.num_inference_steps", "expert.temporal_ensemble_coeff", "expert.load_balance_weight",
+                    "expert.time_sampling", "expert.time_beta_alpha", "expert.time_beta_beta", "expert.time_min",
+                    "reasoning.lm_name")  # the LM's weights are in the checkpoint; the encoders' are not
 
 
 @PreTrainedConfig.register_subclass("gstvla")
@@ -222,6 +231,17 @@ class GSTVLAConfig(PreTrainedConfig):
                 f"--policy.stage={self.stage} trains the DA-CoT but the dataset has no {OBS_DACOT}: annotate it "
                 f"with gstvla-annotate, or set --policy.reasoning.use_cot=false for the no-DA-CoT ablation"
             )
+
+    def architecture(self) -> dict:
+        """Flat {"section.field": value} of the model config minus NOT_ARCHITECTURE (JSON-ready)."""
+        flat = {}
+        for section, value in asdict(self.model_config()).items():
+            items = value.items() if isinstance(value, dict) else [(None, value)]
+            for name, v in items:
+                key = section if name is None else f"{section}.{name}"
+                if section not in NOT_ARCHITECTURE and key not in NOT_ARCHITECTURE:
+                    flat[key] = json.loads(json.dumps(v, default=str))
+        return flat
 
     def model_config(self) -> GSTVLAModelConfig:
         state = self.input_features[OBS_STATE].shape[0]

@@ -8,6 +8,8 @@ chunking (LeRobot's RTC guidance wrapped around the expert's flow). No maths her
 
 from __future__ import annotations
 
+import json
+import logging
 from collections import deque
 from pathlib import Path
 
@@ -20,7 +22,7 @@ from lerobot.utils.device_utils import resolve_safetensors_device
 from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS, OBS_STATE
 from torch import Tensor, nn
 
-from .configuration_gstvla import OBS_DACOT_MASK, OBS_DACOT_TOKENS, OBS_DEPTH, OBS_INTRINSICS, GSTVLAConfig
+from .configuration_gstvla import ARCHITECTURE_FILE, OBS_DACOT_MASK, OBS_DACOT_TOKENS, OBS_DEPTH, OBS_INTRINSICS, GSTVLAConfig
 from .dacot.schema import parse
 from .model.ensembling import TemporalEnsembler
 from .model.encoders import FrozenFeatureCache
@@ -135,12 +137,23 @@ class GSTVLAPolicy(PreTrainedPolicy):
             super()._save_pretrained(save_directory)
         finally:
             hook.remove()
+        (Path(save_directory) / ARCHITECTURE_FILE).write_text(json.dumps(self.config.architecture(), indent=2) + "\n")
 
     @classmethod
     def _load_checkpoint(cls, model: "GSTVLAPolicy", checkpoint, map_location: str, strict: bool):
         """Strict about everything the checkpoint must hold (LeRobot's default only warns). A tied weight
         (the LM's embedding and output head) is stored once and counts as loaded under either name."""
-        state = checkpoint.load_state_dict(device=resolve_safetensors_device(map_location))
+        files = ", ".join(map(str, checkpoint.files))
+        try:
+            state = checkpoint.load_state_dict(device=resolve_safetensors_device(map_location))
+        except Exception as err:  # noqa: BLE001  (safetensors raises several types; name the file)
+            raise RuntimeError(f"{files} cannot be read ({type(err).__name__}: {err}): truncated or not a "
+                               "safetensors file; download or save the checkpoint again") from err
+        cls._check_architecture(model, Path(str(checkpoint.files[0])).parent)
+        broken = [k for k, t in state.items() if t.is_floating_point() and not torch.isfinite(t).all()]
+        if broken:
+            raise RuntimeError(f"{files}: non-finite values in {broken[:8]} ({len(broken)} tensors); the checkpoint "
+                               "was saved after a diverged step: use an earlier one")
         _, unexpected = model.load_state_dict(state, strict=False)
         storage = {name: t.untyped_storage().data_ptr() for name, t in model.state_dict().items()}
         loaded = {storage[k] for k in state if k in storage}
@@ -152,6 +165,23 @@ class GSTVLAPolicy(PreTrainedPolicy):
                 "config values?"
             )
         return model
+
+    @staticmethod
+    def _check_architecture(model: "GSTVLAPolicy", folder: Path) -> None:
+        """The checkpoint's recorded architecture must equal the config it is loaded into: settings that
+        change what the weights compute without changing their shapes (attention heads, token type,
+        DA-CoT text format, ...) would otherwise load silently and act differently."""
+        path = folder / ARCHITECTURE_FILE
+        if not path.is_file():  # checkpoints of versions before the record: loadable, but unchecked
+            logging.warning("%s missing: the checkpoint does not record its architecture, so a config that "
+                            "differs from the one it was trained with cannot be detected; save it again", path)
+            return
+        saved, now = json.loads(path.read_text()), model.config.architecture()
+        diff = {k: (saved.get(k), now.get(k)) for k in sorted(set(saved) | set(now)) if saved.get(k) != now.get(k)}
+        if diff:
+            lines = "; ".join(f"{k}: checkpoint {a!r}, config {b!r}" for k, (a, b) in list(diff.items())[:8])
+            raise ValueError(f"{path}: the checkpoint was trained with another architecture ({lines}); drop the "
+                             "overrides that change it")
 
     # ---- batch -> model inputs ---------------------------------------------------------------------
 

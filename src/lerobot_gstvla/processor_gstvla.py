@@ -425,8 +425,38 @@ def make_gstvla_pre_post_processors_from_pretrained(
                 raise FileNotFoundError(f"{filename} of {pretrained_path}: not a local file and not downloadable "
                                         f"({type(err).__name__}: {err})") from err
         check_processor_file(local)
-    return load_pretrained_policy_processors(
+    pre, post = load_pretrained_policy_processors(
         pretrained_path, revision=revision, preprocessor_overrides=preprocessor_overrides,
         postprocessor_overrides=postprocessor_overrides, preprocessor_config_filename=preprocessor_config_filename,
         postprocessor_config_filename=postprocessor_config_filename, trust_remote_code=False,
     )
+    check_normaliser_stats(config, pre, post, pretrained_path)
+    return pre, post
+
+
+def check_normaliser_stats(config: GSTVLAConfig, pre, post, where) -> None:
+    """The saved state and action statistics fit the policy's features and are finite (else the first
+    inference would fail inside the normaliser, or act on NaN)."""
+    from lerobot.processor import NormalizerProcessorStep, UnnormalizerProcessorStep
+
+    features = {**config.input_features, **config.output_features}
+    for pipeline in (pre, post):
+        for i, step in enumerate(pipeline.steps):
+            if not isinstance(step, (NormalizerProcessorStep, UnnormalizerProcessorStep)):
+                continue
+            file = f"{pipeline.name}_step_{i}_{step.__class__.__name__}"
+            for fname in Path(where).glob(f"{pipeline.name}_step_{i}_*.safetensors") if Path(where).is_dir() else []:
+                file = fname.name
+            for key, stats in (step.stats or {}).items():
+                if key not in features or key not in (*NORMALIZED_OBSERVATION_KEYS, "action"):
+                    continue  # only state and action are normalised
+                shape = tuple(features[key].shape)
+                for name, value in stats.items():
+                    value = torch.as_tensor(value)
+                    if name == "count":
+                        continue
+                    if tuple(value.shape) != shape:
+                        raise ValueError(f"{file}: {key} statistic {name!r} has shape {tuple(value.shape)}, the "
+                                         f"policy's is {shape}: statistics of another dataset; re-save the checkpoint")
+                    if not torch.isfinite(value).all():
+                        raise ValueError(f"{file}: {key} statistic {name!r} is not finite; recompute the dataset stats")
