@@ -418,3 +418,16 @@ def test_centroid_through_the_grasp_covers_most_frames_within_1cm_of_the_simulat
                 errors.append(np.linalg.norm(col["observation.dacot"][i, SLICES["centroid"]] - true))
     assert np.mean(covered) >= 0.8, np.mean(covered)
     assert np.median(errors) < 0.01 and np.percentile(errors, 90) < 0.02
+
+
+def test_bad_inputs_are_refused_before_anything_is_created(recorded, tmp_path):
+    out = tmp_path / "out"
+    with pytest.raises(FileNotFoundError, match=r"--dataset.root=.*missing does not exist.*does not download"):
+        script.annotate(_cfg(tmp_path / "missing", out))
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(FileNotFoundError, match="is not a LeRobot dataset"):
+        script.annotate(_cfg(tmp_path / "empty", out))
+    wrong = AnnotateConfig(dataset=InputDatasetConfig(repo_id="local/other", root=str(recorded)), output_root=str(out))
+    with pytest.raises(ValueError, match="--dataset.repo_id=local/other but .* was recorded as local/pp"):
+        script.annotate(wrong)
+    assert not out.exists() and not (tmp_path / ".out.partial").exists()

@@ -375,6 +375,24 @@ def _finish(partial: Path, out: Path, backup: Path | None) -> None:
     os.rename(partial, out)
 
 
+def check_input(root: Path, repo_id: str, given_root: bool) -> None:
+    """Before anything is created: the input must be a local LeRobot dataset, of the id given when its
+    recorder wrote one down. gstvla-annotate never downloads (download with ``hf download --repo-type
+    dataset <id> --local-dir <dir>`` first)."""
+    where = f"--dataset.root={root}" if given_root else f"{root} (HF_LEROBOT_HOME/--dataset.repo_id)"
+    if not (root / "meta" / "info.json").is_file():
+        what = "does not exist" if not root.exists() else "is not a LeRobot dataset (no meta/info.json)"
+        raise FileNotFoundError(f"{where} {what}; give the root of a local dataset (gstvla-annotate does not "
+                                f"download: fetch a Hub dataset first, e.g. hf download --repo-type dataset "
+                                f"{repo_id} --local-dir DIR)")
+    record = root / "meta" / "gstvla_record.json"
+    if record.is_file():
+        recorded = json.loads(record.read_text()).get("repo_id")
+        if recorded is not None and recorded != repo_id:
+            raise ValueError(f"--dataset.repo_id={repo_id} but {root} was recorded as {recorded}; pass "
+                             f"--dataset.repo_id={recorded} (the output is stamped with it)")
+
+
 @parser.wrap()
 def annotate(cfg: AnnotateConfig) -> Path:
     """Annotate every episode; returns the output root."""
@@ -382,6 +400,7 @@ def annotate(cfg: AnnotateConfig) -> Path:
     from lerobot.utils.constants import HF_LEROBOT_HOME
 
     input_root = Path(cfg.dataset.root).resolve() if cfg.dataset.root else HF_LEROBOT_HOME / cfg.dataset.repo_id
+    check_input(input_root, cfg.dataset.repo_id, given_root=cfg.dataset.root is not None)
     out, partial, backup = _paths(cfg, input_root)
     progress_path = partial / PROGRESS_FILE
     if progress_path.exists() and json.loads(progress_path.read_text()).get("complete"):

@@ -179,7 +179,8 @@ def _open_dataset(cfg: RecordConfig, envs: list[GstvlaFetchEnv], root: Path | No
         feats = dataset_features(envs, cfg.segmentation, cfg.dataset.video)
         ds = LeRobotDataset.create(cfg.dataset.repo_id, FPS, feats, root=root, robot_type="fetch",
                                    use_videos=cfg.dataset.video, image_writer_threads=cfg.dataset.image_writer_threads)
-        progress = {"settings": _settings(cfg), "tried_seeds": [], "kept_seeds": [], "pending_seed": None}
+        progress = {"settings": _settings(cfg), "repo_id": cfg.dataset.repo_id, "tried_seeds": [], "kept_seeds": [],
+                    "pending_seed": None}
         _save_progress(root, progress)
         return ds, progress
     if not progress_path.exists():
