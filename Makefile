@@ -11,7 +11,7 @@ export HF_HUB_OFFLINE ?= 1
 export MUJOCO_GL ?= egl
 export TOKENIZERS_PARALLELISM ?= false
 
-.PHONY: setup test bench demo baseline clean-venv
+.PHONY: setup test bench demo demo-long baseline clean-venv
 
 $(STAMP): pyproject.toml requirements/libero-nodeps.txt
 	@# ffmpeg lets torchcodec (LeRobot's video decoder) load; without it every process prints a traceback.
@@ -35,6 +35,10 @@ demo: $(STAMP)
 
 baseline: $(STAMP)
 	$(VENV)/bin/gstvla-demo --output_dir=outputs/demo --baseline=true
+
+# the longer profile: twice the demonstrations, 2.5 x the optimizer steps (about 50 min on 2 CPU cores)
+demo-long: $(STAMP)
+	$(VENV)/bin/gstvla-demo --output_dir=outputs/demo_long --episodes=96 --steps='[1500,3000,1500]'
 
 bench: $(STAMP)
 	$(PY) -m lerobot_gstvla.scripts.bench --out outputs/bench.json

@@ -255,8 +255,12 @@ def test_killed_run_leaves_the_input_intact_and_a_rerun_completes(recorded, anno
     proc.wait(timeout=60)
     assert json.loads(progress.read_text())["episodes_done"] < 3, "the run finished before it could be killed"
     assert not out.exists() and _digest(recorded) == before
+    killed_at = json.loads(progress.read_text())["episodes_done"]
+    partial = LeRobotDataset("local/pp", root=tmp_path / ".out.partial")  # every saved episode is on disk
+    assert partial.meta.total_episodes >= killed_at >= 1
     rerun = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=180)
     assert rerun.returncode == 0, rerun.stderr[-3000:]
+    assert "starting over" not in rerun.stderr  # resumed after the saved episodes, as after SIGINT
     hf = LeRobotDataset("local/pp", root=out).hf_dataset.with_format("numpy")
     np.testing.assert_array_equal(np.stack(hf["observation.dacot"]), np.stack(annotated[1]["observation.dacot"]))
     assert _digest(recorded) == before

@@ -101,7 +101,7 @@ def test_interrupted_run_resumes_without_duplicates(tmp_path):
         time.sleep(0.05)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 0, err[-2000:]
+    assert proc.returncode == 130, err[-2000:]  # interrupted: finalized, but not done
     kept_first = _progress(root)["kept_seeds"]
     assert 2 <= len(kept_first) < 6, "the run was not interrupted early enough to test resuming"
     rerun = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=180)
@@ -181,3 +181,30 @@ def test_action_noise_executes_a_perturbed_action_and_records_the_experts():
         expected = np.clip(0.8 * (cube + [0, 0, 0.08] - ee) / STEP_M, -1, 1)
         np.testing.assert_allclose(f["action"][:3], expected, atol=1e-5)
         assert f["action"][3] == 1.0  # fingers open, never noised
+
+
+def test_a_killed_run_keeps_every_saved_episode_loadable_and_resumes(tmp_path):
+    root = tmp_path / "reach"
+    cmd = [sys.executable, "-m", "lerobot_gstvla.scripts.record", "--env.type=gstvla_fetch", "--env.task=reach",
+           "--env.observation_height=64", "--env.observation_width=64", "--episodes=6", "--segmentation=false",
+           "--dataset.repo_id=local/reach", f"--dataset.root={root}", "--dataset.video=false"]
+    env = dict(os.environ, MUJOCO_GL="egl", HF_HUB_OFFLINE="1")
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline and proc.poll() is None:
+        p = _progress(root)
+        if p and len(p["kept_seeds"]) >= 2:
+            break
+        time.sleep(0.02)
+    proc.kill()  # SIGKILL: no handler, no finalize
+    proc.wait(timeout=60)
+    kept = _progress(root)["kept_seeds"]
+    assert 2 <= len(kept) < 6, "the run was not killed early enough"
+    ds = LeRobotDataset("local/reach", root=root, depth_output_unit="m")  # loadable as it is
+    assert ds.meta.total_episodes in (len(kept), len(kept) + 1)  # + the episode saved as the kill came
+    assert len(ds) == ds.meta.total_frames and int(ds[len(ds) - 1]["episode_index"]) == ds.meta.total_episodes - 1
+    rerun = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=180)
+    assert rerun.returncode == 0, rerun.stderr[-2000:]
+    ds = LeRobotDataset("local/reach", root=root, depth_output_unit="m")
+    assert ds.meta.total_episodes == 6
+    assert sorted({int(ds[i]["sim.seed"]) for i in range(len(ds))}) == [0, 1, 2, 3, 4, 5]

@@ -38,6 +38,7 @@ from lerobot_gstvla.dacot.locators import (
     parse_instruction,
 )
 from lerobot_gstvla.dacot.schema import DACOT_DIM, FIELDS, THOUGHTS
+from lerobot_gstvla.scripts.durable import commit_episode
 from lerobot_gstvla.scripts.interrupt import StopRequest
 
 PROGRESS_FILE = "meta/gstvla_annotate.json"
@@ -444,7 +445,7 @@ def annotate(cfg: AnnotateConfig) -> Path:
                     dst.add_frame(to_output(f, feats))
                 progress["pending"] = ep
                 _save_progress(partial, progress)
-                dst.save_episode()
+                dst = commit_episode(dst)
                 progress.update(episodes_done=ep + 1, pending=None)
                 _save_progress(partial, progress)
                 for th, cols in THOUGHT_COLUMNS.items():

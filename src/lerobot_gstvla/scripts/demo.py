@@ -40,9 +40,10 @@ class DemoConfig:
     episodes: int = 48  # training demonstrations, cycling through the tasks
     heldout_episodes: int = 8  # demonstrations for the DA-CoT accuracy (never trained on)
     # training demonstrations only (gstvla-record's docs): frames after the success step with the expert
-    # holding, and noise on the executed displacement with the expert's clean action recorded
-    hold_steps: int = 5
-    action_noise: float = 0.2
+    # holding, and noise on the executed displacement with the expert's clean action recorded. Off: at
+    # this budget 5 hold steps with 0.2 noise lowered success from 20 % to 12.5 % (README, measured)
+    hold_steps: int = 0
+    action_noise: float = 0.0
     image_size: int = 128  # recorded resolution (the tiny preset's model resolution); RGB stored as PNG
     # frames, not video: random access to video frames costs more than a training step here
     # optimizer steps of stages 1, 2, 3: 0.43-0.49 s each at batch 16 on a 2-core CPU (about 19 min in all);

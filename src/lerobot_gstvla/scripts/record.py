@@ -14,7 +14,9 @@ are padded to the task with the most objects, with ``sim.object_valid`` marking 
 Episode ``k`` of a run is the env reset with seed ``--seed + k``. Only successful episodes are kept
 unless ``--keep_failed=true``. Restarting with the same root resumes: the seeds already tried are
 skipped (``meta/gstvla_record.json``), so episodes are neither duplicated nor lost; Ctrl-C (SIGINT) or
-SIGTERM drops only the episode in progress and finalizes the dataset.
+SIGTERM drops only the episode in progress, finalizes the dataset and exits with status 130. Each saved
+episode is durable (:mod:`lerobot_gstvla.scripts.durable`): after a hard kill the dataset loads with
+every episode saved before it, and the same command resumes.
 
 Two settings make the demonstrations cover what a learned policy meets (both off by default):
 
@@ -46,6 +48,7 @@ from lerobot_gstvla.envs.config import GstvlaFetchEnvConfig
 from lerobot_gstvla.envs.experts import make_expert
 from lerobot_gstvla.envs.fetch import CAMERA, STATE_NAMES, GstvlaFetchEnv
 from lerobot_gstvla.envs.tasks import FPS
+from lerobot_gstvla.scripts.durable import commit_episode
 from lerobot_gstvla.scripts.interrupt import StopRequest
 
 PROGRESS_FILE = "meta/gstvla_record.json"
@@ -268,7 +271,7 @@ def record(cfg: RecordConfig) -> Path:
                             ds.add_frame(frame)
                         progress["pending_seed"] = seed
                         _save_progress(root, progress)
-                        ds.save_episode()
+                        ds = commit_episode(ds, image_writer_threads=cfg.dataset.image_writer_threads)
                         kept.append(seed)
                         bar.update(1)
                         n_frames += len(frames)
@@ -285,6 +288,7 @@ def record(cfg: RecordConfig) -> Path:
         if stop.requested:
             logging.warning("stopped by signal with %d/%d episodes in %s; rerun the same command to resume",
                             len(kept), cfg.episodes, root)
+            raise SystemExit(130)
         elif len(kept) < cfg.episodes:
             raise RuntimeError(f"only {len(kept)} successful episodes in {len(tried)} attempts (--max_attempts); "
                                f"the dataset in {root} is valid and can be resumed")
