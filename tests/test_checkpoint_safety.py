@@ -132,3 +132,19 @@ def test_normaliser_statistics_of_another_shape_fail_at_load(checkpoint, tmp_pat
     save_file(stats, stats_file)
     with pytest.raises(ValueError, match=rf"{stats_file.name}: observation.state .* shape \(3,\), the policy's is \(8,\)"):
         make_pre_post_processors(cfg, pretrained_path=str(bad))
+
+
+def test_a_broken_config_json_names_the_file(checkpoint, tmp_path):
+    from lerobot_gstvla.modeling_gstvla import GSTVLAPolicy
+
+    _, path = checkpoint
+    bad = _copy(path, tmp_path / "cfg")
+    text = (bad / "config.json").read_text()
+    (bad / "config.json").write_text(text[: len(text) // 3])
+    with pytest.raises(ValueError, match=r"cfg/config.json cannot be read as a GST-VLA config \(JSONDecodeError"):
+        GSTVLAPolicy.from_pretrained(bad)
+    spec = json.loads(text)
+    spec["expert"]["num_heads"] = "four"
+    (bad / "config.json").write_text(json.dumps(spec))
+    with pytest.raises(ValueError, match=r"cfg/config.json cannot be read as a GST-VLA config"):
+        GSTVLAPolicy.from_pretrained(bad)

@@ -135,6 +135,17 @@ class GSTVLAConfig(PreTrainedConfig):
             raise ValueError(f"depth_unit={self.depth_unit!r}; expected 'm' or 'mm'")
 
     @classmethod
+    def from_pretrained(cls, pretrained_name_or_path, **kwargs) -> "GSTVLAConfig":
+        """LeRobot's loader, with a broken ``config.json`` named in the error (JSON or field errors)."""
+        from draccus.utils import DraccusException
+
+        try:
+            return super().from_pretrained(pretrained_name_or_path, **kwargs)
+        except (json.JSONDecodeError, DraccusException) as err:
+            raise ValueError(f"{pretrained_name_or_path}/config.json cannot be read as a GST-VLA config "
+                             f"({type(err).__name__}: {err}); download or save the checkpoint again") from err
+
+    @classmethod
     def tiny(cls, **overrides) -> "GSTVLAConfig":
         """The offline CPU preset (see lerobot_gstvla.model.presets); keyword arguments override fields."""
         from .model.presets import tiny_model_config  # heavy (transformers); only when asked for

@@ -140,6 +140,16 @@ class GSTVLAPolicy(PreTrainedPolicy):
         (Path(save_directory) / ARCHITECTURE_FILE).write_text(json.dumps(self.config.architecture(), indent=2) + "\n")
 
     @classmethod
+    def from_pretrained(cls, pretrained_name_or_path, *, config: GSTVLAConfig | None = None, **kwargs):
+        """LeRobot's loader; the config is read by GSTVLAConfig.from_pretrained, which names a broken
+        ``config.json`` in its error."""
+        if config is None:
+            hub = ("force_download", "resume_download", "proxies", "token", "cache_dir", "local_files_only", "revision")
+            config = GSTVLAConfig.from_pretrained(pretrained_name_or_path, **{k: kwargs[k] for k in hub if k in kwargs},
+                                                  trust_remote_code=bool(kwargs.get("trust_remote_code")))
+        return super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)
+
+    @classmethod
     def _load_checkpoint(cls, model: "GSTVLAPolicy", checkpoint, map_location: str, strict: bool):
         """Strict about everything the checkpoint must hold (LeRobot's default only warns). A tied weight
         (the LM's embedding and output head) is stored once and counts as loaded under either name."""

@@ -24,12 +24,11 @@ THOUGHT_OF = {f.name: f.thought for f in FIELDS}
 def cot_accuracy_and_latency(ckpt: Path, root: Path, repo_id: str, n_frames: int) -> dict:
     import lerobot_policy_gstvla  # noqa: F401
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
-    from lerobot.processor import PolicyProcessorPipeline
-
     from lerobot_gstvla.modeling_gstvla import GSTVLAPolicy
+    from lerobot_gstvla.processor_gstvla import make_gstvla_pre_post_processors_from_pretrained
 
     policy = GSTVLAPolicy.from_pretrained(ckpt).eval()
-    pre = PolicyProcessorPipeline.from_pretrained(ckpt, config_filename="policy_preprocessor.json")
+    pre, _ = make_gstvla_pre_post_processors_from_pretrained(policy.config, ckpt)  # registered steps only
     ds = LeRobotDataset(repo_id, root=root, depth_output_unit="m")
     thoughts = set(policy.config.reasoning.thoughts)
     rows, parsed_ok, phases, tokens = [], [], {k: [] for k in ("pre", "encode", "gst", "cot", "ode", "total")}, []

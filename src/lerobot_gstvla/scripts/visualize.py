@@ -95,10 +95,9 @@ def env_observation(cfg: VisualizeConfig) -> dict:
 
 
 def main_config(cfg: VisualizeConfig) -> Path:
-    from lerobot.processor import PolicyProcessorPipeline
-
     from lerobot_gstvla.dacot.schema import DaCoT
     from lerobot_gstvla.modeling_gstvla import GSTVLAPolicy
+    from lerobot_gstvla.processor_gstvla import make_gstvla_pre_post_processors_from_pretrained
     from lerobot_gstvla.visualize import capture, log_rerun, save_field_figure, single_frame_batch
 
     cfg.validate()
@@ -110,8 +109,8 @@ def main_config(cfg: VisualizeConfig) -> Path:
     frame = env_observation(cfg) if cfg.env is not None else dataset_observation(cfg, cfg.policy.depth_unit)
     path = cfg.policy.pretrained_path
     policy = GSTVLAPolicy.from_pretrained(path, config=cfg.policy).to(cfg.device).eval()
-    pre = PolicyProcessorPipeline.from_pretrained(path, config_filename="policy_preprocessor.json",
-                                                  overrides={"device_processor": {"device": cfg.device}})
+    pre, _ = make_gstvla_pre_post_processors_from_pretrained(  # registered steps only (docs/reliability.md)
+        policy.config, path, preprocessor_overrides={"device_processor": {"device": cfg.device}})
     cam = policy.config.camera_name
     image_key = f"observation.images.{cam}"
     if image_key not in frame:
