@@ -4,8 +4,11 @@ LeRobot keeps the current data file's Parquet writer and a buffer of episode met
 ``finalize()``: a process killed (SIGKILL, power loss) after ``save_episode`` leaves a dataset that
 cannot be loaded, and the saved episodes are lost. :func:`commit_episode` finalizes after every episode
 and reopens the dataset with ``LeRobotDataset.resume``, which starts the next episode in a new data
-file: after each saved episode the dataset on disk is complete and loadable, at the cost of one data
-file per episode and about half a second per episode (finalize and reopen) on a 2-core CPU.
+file: after each saved episode the dataset on disk is complete and loadable. The cost is one data and
+one metadata file per episode, and reopening rereads the metadata: measured on a 2-core CPU, 0.09 s
+after the first episode growing to 0.34 s after the 40th (``save_episode`` itself takes 0.04 s), so a
+recording of thousands of episodes should be split over several datasets until LeRobot can flush its
+writers without closing the dataset.
 """
 
 from __future__ import annotations
