@@ -37,6 +37,7 @@ def built(dataset):
     cfg = GSTVLAConfig.tiny(device="cpu", push_to_hub=False, stage=2)
     policy = make_policy(cfg, ds_meta=dataset.meta)
     pre, post = make_pre_post_processors(cfg, dataset_stats=dataset.meta.stats)
+    pre(next(iter(torch.utils.data.DataLoader(dataset, batch_size=2))))  # as training does: the reference depth
     return cfg, policy, pre
 
 
@@ -81,8 +82,8 @@ ERRORS = [
     ("depth all NaN", set_(DEPTH, lambda d: torch.full_like(d, float("nan"))), ValueError, "valid depth pixels"),
     ("depth all inf", set_(DEPTH, lambda d: torch.full_like(d, float("inf"))), ValueError, "valid depth pixels"),
     ("depth one valid pixel", set_(DEPTH, _one_valid), ValueError, "carries no geometry"),
-    ("depth x10", set_(DEPTH, lambda d: d * 10), ValueError, "x the training data's"),
-    ("depth x0.1", set_(DEPTH, lambda d: d * 0.1), ValueError, "x the training data's"),
+    ("depth x10", set_(DEPTH, lambda d: d * 10), ValueError, "of the data this policy was trained on"),
+    ("depth x0.1", set_(DEPTH, lambda d: d * 0.1), ValueError, "of the data this policy was trained on"),
     ("depth in mm read as m", set_(DEPTH, lambda d: d * 1000), ValueError, "depth_output_unit=m"),
     ("depth normalised to 0-1", set_(DEPTH, lambda d: torch.where(d > 0, d / d.max(), d)), ValueError, "normalised"),
     ("K NaN", set_(KEY_K, _K(lambda k: k[:, 0, 0].fill_(float("nan")))), ValueError, "non-finite"),

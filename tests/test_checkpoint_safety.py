@@ -25,6 +25,7 @@ def checkpoint(tmp_path_factory):
     torch.manual_seed(0)
     policy = make_policy(cfg, ds_meta=ds.meta)
     pre, post = make_pre_post_processors(cfg, dataset_stats=ds.meta.stats)
+    pre(next(iter(torch.utils.data.DataLoader(ds, batch_size=2))))  # a training batch sets the reference depth
     out = tmp_path_factory.mktemp("ckpt")
     policy.save_pretrained(out)
     pre.save_pretrained(out)

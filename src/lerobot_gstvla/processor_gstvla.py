@@ -56,7 +56,7 @@ from .model.text import build_tokenizer, encode_dacot, encode_instructions
 PLAUSIBLE_MEDIAN_DEPTH_M = (0.02, 30.0)
 # Depth that carries geometry: at least this share of an image's pixels valid (finite, > 0) ...
 MIN_VALID_DEPTH_FRACTION = 0.05
-# ... and a median within this factor of the training data's median depth (dataset stats q50), when known:
+# ... and a median within this factor of the median depth of the data the policy was trained on:
 # a depth stream in the wrong scale (x10, x0.1) is caught although its median is a plausible distance.
 DEPTH_SCALE_TOLERANCE = 4.0
 # DA-CoT target values are metres and unit vectors; anything larger is a corrupt annotation.
@@ -167,7 +167,10 @@ class GSTVLACameraProcessorStep(ObservationProcessorStep):
     depth_unit: str = "m"
     intrinsics: list[list[float]] | None = None
     require_depth: bool = True
-    reference_median_m: float | None = None  # median depth of the training data (its stats' q50), metres
+    # Median depth (metres) of the first good batch this step processed, kept in the checkpoint: in
+    # training that is the training data, so inference on depth of another scale is caught. (LeRobot's
+    # dataset statistics are not used: dataset tools can rewrite them in another unit than the frames.)
+    reference_median_m: float | None = None
 
     def observation(self, obs: dict[str, Any]) -> dict[str, Any]:
         cam = self.camera
@@ -224,11 +227,14 @@ class GSTVLACameraProcessorStep(ObservationProcessorStep):
             ref = self.reference_median_m
             if ref and not ref / DEPTH_SCALE_TOLERANCE <= median <= ref * DEPTH_SCALE_TOLERANCE:
                 raise ValueError(f"{key}: median depth {median:.4g} m (image {i}) is {median / ref:.3g} x the "
-                                 f"training data's {ref:.4g} m: depth in another scale or unit? {unit}")
+                                 f"{ref:.4g} m of the data this policy was trained on: depth in another scale "
+                                 f"or unit? {unit}")
         vmax = torch.where(valid, depth, 0.0).flatten(1).amax(1)
         if (vmax == 1.0).any():  # a metric map whose farthest point is exactly 1.000000 m is improbable
             raise ValueError(f"{key}: depth peaks at exactly 1.0: it looks normalised to [0, 1], not metric; "
                              f"give depth in metres (or mm with --policy.depth_unit=mm)")
+        if self.reference_median_m is None:
+            self.reference_median_m = float(medians.median())
         return depth
 
     def get_config(self) -> dict[str, Any]:
@@ -344,11 +350,6 @@ def make_gstvla_pre_post_processors(
     steps = make_default_policy_processor_steps(config, dataset_stats)
     steps.normalize.normalize_observation_keys = set(NORMALIZED_OBSERVATION_KEYS)
     r = config.reasoning
-    depth_stats = (dataset_stats or {}).get(f"{OBS_DEPTH}.{cam}", {})
-    q50 = depth_stats.get("q50")
-    reference = float(np.asarray(q50, dtype=np.float64).mean()) if q50 is not None else None
-    if reference is not None and config.depth_unit == "mm":
-        reference /= 1000.0
     check_step = GSTVLAObservationCheckStep(
         camera=cam, state_dim=config.input_features[OBS_STATE].shape[0] if OBS_STATE in config.input_features else None
     )
@@ -358,7 +359,6 @@ def make_gstvla_pre_post_processors(
         depth_unit=config.depth_unit,
         intrinsics=config.intrinsics.get(cam),
         require_depth=config.encoder.depth_source == "observation",
-        reference_median_m=reference if reference and reference > 0 else None,
     )
     text_step = GSTVLATextProcessorStep.from_tokenizer(
         tokenizer if tokenizer is not None else build_tokenizer(r),
