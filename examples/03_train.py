@@ -4,7 +4,7 @@ that ``GSTVLAPolicy.from_pretrained``, ``lerobot-eval --policy.path`` and ``gstv
     python examples/03_train.py [--steps 20] [--stage 1] [--output_dir /tmp/gstvla_example_ckpt]
 
 The same run with LeRobot's trainer: ``lerobot-train --policy.type=gstvla --dataset.repo_id=... `` with
-the files of policies_config/. Each stage is its own run (DESIGN.md): the next one starts from this
+the files of policies_config/. Each stage is its own run (docs/design.md, Stages): the next one starts from this
 checkpoint with ``--policy.path=<ckpt> --policy.stage=N``.
 """
 

@@ -1,4 +1,4 @@
-"""SPEC 6: the MoE flow-matching action expert (tiny configs, CPU, seconds)."""
+"""docs/method.md §6: the MoE flow-matching action expert (tiny configs, CPU, seconds)."""
 
 import os
 import tempfile

@@ -1,4 +1,4 @@
-"""SPEC 1: the frozen encoders, offline (tiny configs saved to a tmp folder, the wheel's real weights)."""
+"""docs/method.md §1: the frozen encoders, offline (tiny configs saved to a tmp folder, the wheel's real weights)."""
 
 import os
 

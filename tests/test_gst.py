@@ -1,4 +1,4 @@
-"""Gaussian Spatial Tokenizer (SPEC 2): formulas, masking and every ablation switch."""
+"""Gaussian Spatial Tokenizer (docs/method.md §2): formulas, masking and every ablation switch."""
 
 import math
 from dataclasses import replace

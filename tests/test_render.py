@@ -1,4 +1,4 @@
-"""Differentiable depth rendering and SILog (SPEC 3) against hand calculations."""
+"""Differentiable depth rendering and SILog (docs/method.md §3) against hand calculations."""
 
 import math
 from dataclasses import replace

@@ -39,7 +39,7 @@ OBS_DACOT = "observation.dacot"
 OBS_DACOT_VALID = "observation.dacot_valid"
 OBS_DACOT_TOKENS = "observation.dacot.tokens"
 OBS_DACOT_MASK = "observation.dacot.attention_mask"
-# Inputs that are never mean/std-normalised (DESIGN data contract): only the state is.
+# Inputs that are never mean/std-normalised (docs/design.md, Data contract): only the state is.
 NORMALIZED_OBSERVATION_KEYS = (OBS_STATE,)
 # Dataset features that only training reads (DA-CoT targets): never input features of a saved policy,
 # so lerobot-eval does not look for them in a simulator.
@@ -57,7 +57,7 @@ NOT_ARCHITECTURE = ("loss", "render", "reasoning.max_cot_tokens", "reasoning.lor
 @PreTrainedConfig.register_subclass("gstvla")
 @dataclass
 class GSTVLAConfig(PreTrainedConfig):
-    # --- model (SPEC 1-7); paper numbers as defaults ---
+    # --- model (docs/method.md §1-7); paper numbers as defaults ---
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
     gst: GSTConfig = field(default_factory=GSTConfig)
     render: RenderConfig = field(default_factory=RenderConfig)
@@ -65,7 +65,7 @@ class GSTVLAConfig(PreTrainedConfig):
     expert: ActionExpertConfig = field(default_factory=ActionExpertConfig)
     loss: LossConfig = field(default_factory=LossConfig)
 
-    # --- training protocol (SPEC 7, DESIGN stage table) ---
+    # --- training protocol (docs/method.md §7, stage table in docs/design.md) ---
     # Stage 1: GST + action expert (LM frozen, no CoT); 2: + LoRA, DA-CoT cross-attention, CoT loss;
     # 3: everything that is not a frozen encoder. Each stage is its own lerobot-train run.
     stage: int = 1

@@ -28,7 +28,7 @@ from .model.ensembling import TemporalEnsembler
 from .model.encoders import FrozenFeatureCache
 from .model.gstvla import LOSS_KEYS, GSTVLAModel, ModelInputs
 
-# Which parameter roles train in each stage (DESIGN.md). Encoders never train.
+# Which parameter roles train in each stage (docs/design.md, Stages). Encoders never train.
 STAGE_ROLES = {
     1: {"gst", "projector_base", "expert", "embeddings"},
     2: {"gst", "projector_lora", "lm_lora", "cot_cross_attention", "expert", "embeddings"},
@@ -92,7 +92,7 @@ class GSTVLAPolicy(PreTrainedPolicy):
         return roles
 
     def apply_stage(self) -> None:
-        """requires_grad per DESIGN.md's stage table; names and shapes are the same in every stage."""
+        """requires_grad per the stage table of docs/design.md; names and shapes are the same in every stage."""
         trainable = set(STAGE_ROLES[self.config.stage])
         if self.config.stage == 2 and self.config.lm_base_trains_in_stage2:
             trainable.add("lm_base")  # a random LM (stage2_train_lm_base)

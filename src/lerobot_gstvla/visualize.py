@@ -1,6 +1,6 @@
-"""Pictures of what GST-VLA perceives and reasons: the Gaussian field (SPEC 2) projected into the image
-and shown in 3D, the pooling queries' attention over the patch grid, and the generated DA-CoT (SPEC 5)
-drawn into the image.
+"""Pictures of what GST-VLA perceives and reasons: the Gaussian field (docs/method.md §2) projected into
+the image and shown in 3D, the pooling queries' attention over the patch grid, and the generated DA-CoT
+(docs/method.md §5) drawn into the image.
 
 :func:`capture` runs a policy once on a preprocessed batch and returns a :class:`FieldView` of NumPy
 arrays; everything else draws a FieldView (matplotlib; :func:`log_rerun` when rerun is installed).

@@ -1,4 +1,4 @@
-"""Object localisation for DA-CoT annotation (SPEC 5, last paragraph): which pixels are the task object.
+"""Object localisation for DA-CoT annotation (docs/method.md §5): which pixels are the task object.
 
 A locator turns one frame and a phrase of the instruction ("red cube") into a boolean pixel mask, from
 which :mod:`lerobot_gstvla.dacot.annotate` back-projects the object's points with the depth map and K.

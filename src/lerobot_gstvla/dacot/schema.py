@@ -1,4 +1,4 @@
-"""The DA-CoT record (SPEC 5): four thoughts as numbers, as a fixed vector, and as text.
+"""The DA-CoT record (docs/method.md §5): four thoughts as numbers, as a fixed vector, and as text.
 
 Thoughts, all in the camera frame (OpenCV axes, metres, radians):
 - c1 ``centroid``: metric centroid of the task-relevant object (3).
@@ -190,7 +190,7 @@ def parse(text: str) -> ParseResult:
     return ParseResult(DaCoT(**values), failed, missing)
 
 
-# ---- accuracy metrics (SPEC 8: median c1 2.3 cm, c2 1.8 cm, c4 3.1 cm; Pearson 0.71) ----------------------
+# ---- accuracy metrics (docs/method.md §8: median c1 2.3 cm, c2 1.8 cm, c4 3.1 cm; Pearson 0.71) -------------
 
 
 def _dist_cm(a, b) -> float:
@@ -216,7 +216,7 @@ def thought_errors(pred: DaCoT, true: DaCoT) -> dict[str, float]:
 def composite_accuracy(errors: dict[str, float], scale_cm: float = 5.0) -> float:
     """Decision: mean over the available thoughts of exp(-error / scale_cm), in (0, 1]; 0 when none.
 
-    5 cm is the paper's failure threshold on c1 (SPEC 8); a missing thought counts as 0 accuracy.
+    5 cm is the paper's failure threshold on c1 (docs/method.md §8); a missing thought counts as 0 accuracy.
     """
     scores = [0.0 if math.isnan(e) else math.exp(-e / scale_cm) for e in errors.values()]
     return float(np.mean(scores)) if scores else 0.0

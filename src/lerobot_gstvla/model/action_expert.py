@@ -1,16 +1,16 @@
-"""SPEC 6: the mixture-of-experts flow-matching action expert.
+"""docs/method.md §6: the mixture-of-experts flow-matching action expert.
 
 Input sequence ``H^(0) = [e_s ; x_1 .. x_T]``: the proprio embedding ``e_s = W_s s`` and one token per
 step of the noisy action chunk, ``x_i = W_a a_t,i + p_i + MLP(sin(t))``. Each of ``num_layers`` layers
 (pre-norm residual blocks) computes
 
     H += SA(H)                                   self-attention over [e_s ; action tokens]
-    H += CA(H, H_vlm) + CA(H, L_action)          both cross-attentions on the same normed H (SPEC 6)
+    H += CA(H, H_vlm) + CA(H, L_action)          both cross-attentions on the same normed H (§6)
     H += MoE(H)                                  top-k of ``num_experts`` SiLU MLPs, softmax gate
 
 and the velocity is a linear read-out of the action tokens.
 
-Flow convention (SPEC 6, the paper's): ``t = 0`` is noise and ``t = 1`` is data,
+Flow convention (the paper's, docs/method.md §6): ``t = 0`` is noise and ``t = 1`` is data,
 ``a_t = (1 - t) a_0 + t a_1`` with ``a_0 ~ N(0, I)``, target velocity ``a_1 - a_0``. Training time:
 ``t = 1 - s``, ``s ~ Beta(1.5, 1)`` squeezed into ``[time_min, 1]``: the noise level ``s`` has LeRobot's
 distribution (pi0 / SmolVLA sample t ~ Beta(1.5, 1) with t = 1 noise), so most samples sit near noise;

@@ -1,4 +1,4 @@
-"""SPEC 1: the frozen encoders — semantic patch features F_sem and metric depth D_hat.
+"""docs/method.md §1: the frozen encoders — semantic patch features F_sem and metric depth D_hat.
 
 Every encoder takes RGB in [0, 1], (B, 3, H, W), and does its own input normalisation. Encoders are
 frozen (``requires_grad=False``), stay in eval mode whatever ``.train()`` is called with, and run under

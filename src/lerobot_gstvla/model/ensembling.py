@@ -1,4 +1,4 @@
-"""SPEC 6: temporal ensembling of overlapping action chunks (ACT's scheme).
+"""docs/method.md §6: temporal ensembling of overlapping action chunks (ACT's scheme).
 
 The policy is queried at every control step and predicts a chunk of T future actions. The action
 executed at step k is the weighted mean of every prediction made for step k so far: the chunk issued

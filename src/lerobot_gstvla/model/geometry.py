@@ -1,4 +1,4 @@
-"""Camera geometry (SPEC 0 and SPEC 2, step 1).
+"""Camera geometry (docs/method.md §0 and §2, step 1).
 
 Conventions, used everywhere in this project:
 - Camera frame with OpenCV axes: x right, y down, z forward, metres.

@@ -1,4 +1,4 @@
-"""Gaussian Spatial Tokenizer, GST (SPEC 2).
+"""Gaussian Spatial Tokenizer, GST (docs/method.md §2).
 
 From frozen patch features F_sem (B, N_p, C), metric depth D (B, 1, H, W) and intrinsics K:
 1. back-project D with K and average each patch's valid points into an anchor p_k;
@@ -124,7 +124,8 @@ def average_pooling(tokens: torch.Tensor, mask: torch.Tensor, num_queries: int) 
 
 
 class GaussianSpatialTokenizer(nn.Module):
-    """SPEC 2. ``feature_dim`` (C), ``grid`` (gh, gw) and ``patch_size`` come from the semantic encoder."""
+    """docs/method.md §2. ``feature_dim`` (C), ``grid`` (gh, gw) and ``patch_size`` come from the
+    semantic encoder."""
 
     def __init__(self, cfg: GSTConfig, feature_dim: int, grid: tuple[int, int], patch_size: int):
         super().__init__()

@@ -1,4 +1,4 @@
-"""GSTVLAModel: the whole of GST-VLA (SPEC 1-7) composed from its parts.
+"""GSTVLAModel: the whole of GST-VLA (docs/method.md §1-7) composed from its parts.
 
     RGB -> frozen semantic encoder -> F_sem;  depth from the input or the frozen depth expert -> D
     (F_sem, D, K) -> GST -> T_raw, Z_spatial, Gaussian field -> L_depth (rendered vs target depth)

@@ -1,7 +1,8 @@
 """The two model presets.
 
-- ``paper``: the SPEC's numbers (the config defaults) with backbones loaded by name from the Hub
-  (SigLIP So400m/14-224, Qwen2.5-0.5B; depth from the observation, or Depth Anything V2 metric).
+- ``paper``: the paper's numbers of docs/method.md (the config defaults) with backbones loaded by name
+  from the Hub (SigLIP So400m/14-224, Qwen2.5-0.5B; depth from the observation, or Depth Anything V2
+  metric).
   ``paper_model_config(random_init=True)`` builds the same architecture from configs with random
   weights, so shapes, parameter counts and latency can be checked offline.
 - ``tiny``: runs offline on a 2-core CPU in seconds: EfficientNet-Lite0 ImageNet features (weights

@@ -1,4 +1,4 @@
-"""SPEC 4-5: the VLM reasoning core with Depth-Aware Chain-of-Thought.
+"""docs/method.md §4-5: the VLM reasoning core with Depth-Aware Chain-of-Thought.
 
 - Projector Psi: Z_tilde = CA(Z_spatial, F_sem) W_proj, ``projector_layers`` pre-norm cross-attention
   layers with residuals (z <- z + CA(LN(z), F_sem)), then W_proj: d_g -> d_vlm.
@@ -200,7 +200,7 @@ class ReasoningCore(nn.Module):
             inject_adapter_in_model(lora, module)
 
     def parameter_groups(self) -> dict[str, dict[str, nn.Parameter]]:
-        """Every parameter exactly once, by role (stage table of DESIGN.md):
+        """Every parameter exactly once, by role (the stage table of docs/design.md):
         ``lora`` (LM and Psi adapters), ``cot_cross_attention`` (per-block sublayers, gates, W_raw),
         ``projector_base`` (Psi without adapters), ``lm_base`` (LM weights without adapters),
         ``embeddings`` (state projection e_s, action queries)."""

@@ -1,4 +1,4 @@
-"""Differentiable depth rendering from the Gaussian field, and the SILog depth loss (SPEC 3).
+"""Differentiable depth rendering from the Gaussian field, and the SILog depth loss (docs/method.md §3).
 
 For a camera ray with origin o = 0 (the camera centre) and unit direction d:
 

@@ -1,4 +1,4 @@
-"""Tokenizers and text encoding for the reasoning core (SPEC 4-5).
+"""Tokenizers and text encoding for the reasoning core (docs/method.md §4-5).
 
 Three tokenizers, chosen by ``ReasoningConfig.tokenizer``:
 - ``"lm"``: the language model's own tokenizer, ``AutoTokenizer.from_pretrained(tokenizer_name or lm_name)``.

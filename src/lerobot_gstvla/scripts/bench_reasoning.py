@@ -1,4 +1,4 @@
-"""DA-CoT generation speed with and without the LM's KV cache (SPEC 8 latency: ~80 tokens).
+"""DA-CoT generation speed with and without the LM's KV cache (docs/method.md §8 latency: ~80 tokens).
 
 For each preset the same prompt ([Z_tilde; instruction; e_s]) is decoded greedily for the same number of
 tokens, with the KV cache and without it (every step re-runs the whole sequence), followed by the

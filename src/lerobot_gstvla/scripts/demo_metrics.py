@@ -1,4 +1,4 @@
-"""DA-CoT accuracy and control-loop latency of a checkpoint on held-out annotated frames (SPEC 8).
+"""DA-CoT accuracy and control-loop latency of a checkpoint on held-out annotated frames (docs/method.md §8).
 
 For each frame: the policy generates its DA-CoT and an action chunk; the text is parsed back into a
 record and compared with the frame's annotation (``observation.dacot``): median c1 / c2 / c4 errors in
