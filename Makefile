@@ -11,7 +11,7 @@ export HF_HUB_OFFLINE ?= 1
 export MUJOCO_GL ?= egl
 export TOKENIZERS_PARALLELISM ?= false
 
-.PHONY: setup test bench demo demo-long baseline clean-venv
+.PHONY: setup test bench bench-gpu demo demo-long baseline clean-venv
 
 $(STAMP): pyproject.toml requirements/libero-nodeps.txt
 	@# ffmpeg lets torchcodec (LeRobot's video decoder) load; without it every process prints a traceback.
@@ -42,6 +42,10 @@ demo-long: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) -m lerobot_gstvla.scripts.bench --out outputs/bench.json
+
+# the paper preset in bf16 on one CUDA device (random weights, no downloads; a few minutes)
+bench-gpu: $(STAMP)
+	$(PY) -m lerobot_gstvla.scripts.bench_gpu --out outputs/bench_gpu.json
 
 clean-venv:
 	rm -rf $(VENV)

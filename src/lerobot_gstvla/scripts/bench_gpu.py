@@ -1,0 +1,206 @@
+"""GPU benchmark of the paper preset: one script, one table, a few minutes on one CUDA device.
+
+Builds the paper preset from configs with random weights (SigLIP So400m/14-224, Qwen2.5-0.5B
+architecture, the paper's GST and action expert; nothing is downloaded) in ``--dtype`` (bf16 by
+default) on ``--device`` and prints:
+
+- the latency of one inference at batch 1, split into encode / GST / DA-CoT / flow ODE, with the total
+  timed around the call (a separate measurement, not the sum of the parts); the DA-CoT is greedy
+  generation of up to ``--cot_tokens`` tokens (the paper's "about 80"), the row says how many;
+- DA-CoT decoding in tokens per second against the bound of reading the LM's weights once per token at
+  this device's measured memory bandwidth (a large device-to-device copy);
+- the render loss (L_depth, 224 x 224 rays x 256 Gaussians) forward + backward, and one full training
+  step (every trainable part of stage 3, AdamW) at the paper's per-GPU batch, each with its peak memory.
+
+    make bench-gpu            # = python -m lerobot_gstvla.scripts.bench_gpu
+    python -m lerobot_gstvla.scripts.bench_gpu --device=cpu --preset=tiny --repeats=2   # a smoke run
+
+Timings are medians over ``--repeats`` after one warm-up; CUDA work is synchronised before every clock
+read. Nothing here asserts a time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from pathlib import Path
+
+import torch
+
+from lerobot_gstvla.model.gstvla import GSTVLAModel, ModelInputs
+from lerobot_gstvla.model.presets import paper_model_config, tiny_model_config
+from lerobot_gstvla.model.render import depth_render_loss
+from lerobot_gstvla.scripts.bench import format_table
+from lerobot_gstvla.scripts.bench_latency import PHASES, _inputs
+
+PAPER_BATCH = 32  # stage 1 per-GPU batch of the paper's protocol (docs/method.md §7)
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def _timed(fn, device: torch.device, repeats: int) -> float:
+    """Median milliseconds of ``fn()`` after one warm-up call."""
+    fn()
+    times = []
+    for _ in range(repeats):
+        _sync(device)
+        t0 = time.perf_counter()
+        fn()
+        _sync(device)
+        times.append(1e3 * (time.perf_counter() - t0))
+    return statistics.median(times)
+
+
+def _peak_mb(device: torch.device, fn) -> float | None:
+    if device.type != "cuda":
+        fn()
+        return None
+    torch.cuda.reset_peak_memory_stats(device)
+    fn()
+    _sync(device)
+    return torch.cuda.max_memory_allocated(device) / 2**20
+
+
+def memory_bandwidth_gbs(device: torch.device, mb: int = 1024, repeats: int = 5) -> float:
+    """Achieved bytes per second of a large copy (read + write) on the device, in GB/s."""
+    n = mb * 2**20 // 4
+    a = torch.empty(n, dtype=torch.float32, device=device)
+    b = torch.empty_like(a)
+    ms = _timed(lambda: b.copy_(a), device, repeats)
+    return 2 * a.numel() * 4 / (ms / 1e3) / 1e9
+
+
+def _to(x: ModelInputs, device: torch.device, dtype: torch.dtype) -> ModelInputs:
+    for name, value in vars(x).items():
+        if isinstance(value, torch.Tensor):
+            value = value.to(device)
+            if value.is_floating_point() and name in ("images", "state", "actions"):
+                value = value.to(dtype)
+            setattr(x, name, value)
+    return x
+
+
+def _batch(model: GSTVLAModel, batch: int) -> ModelInputs:
+    one = _inputs(model)
+    x = ModelInputs(**{k: (v.expand(batch, *v.shape[1:]).clone() if isinstance(v, torch.Tensor) else v)
+                       for k, v in vars(one).items()})
+    g = torch.Generator().manual_seed(1)
+    x.actions = torch.randn(batch, model.cfg.expert.chunk_size, model.cfg.action_dim, generator=g)
+    x.action_is_pad = torch.zeros(batch, model.cfg.expert.chunk_size, dtype=torch.bool)
+    text = "target centroid: (0.10, -0.05, 0.62) m; contact offset: (0.00, 0.00, 0.02) m"
+    ids = model.tokenizer([text] * batch, return_tensors="pt", padding=True)
+    x.cot_ids, x.cot_mask = ids["input_ids"], ids["attention_mask"].bool()
+    return x
+
+
+def run(device: str, dtype: str, preset: str, cot_tokens: int, batch: int, repeats: int) -> list[dict]:
+    dev, dt = torch.device(device), getattr(torch, dtype)
+    torch.manual_seed(0)
+    cfg = tiny_model_config(8, 4) if preset == "tiny" else paper_model_config(random_init=True)
+    cfg.reasoning.max_cot_tokens = cot_tokens
+    model = GSTVLAModel(cfg).to(dev, dt).eval()
+    rows: list[dict] = []
+
+    # latency of one inference, batch 1
+    x = _to(_inputs(model), dev, dt)
+    model.sample_actions(x)  # warm-up
+    parts, totals, tokens = {p: [] for p in PHASES}, [], 0
+    for _ in range(repeats):
+        timings: dict[str, float] = {}
+        _sync(dev)
+        t0 = time.perf_counter()
+        out = model.sample_actions(x, timings=timings)
+        _sync(dev)
+        totals.append(1e3 * (time.perf_counter() - t0))
+        for p in PHASES:
+            parts[p].append(timings[p])
+        tokens = int(out.reasoning.cot_mask.sum())
+    med = {p: statistics.median(v) for p, v in parts.items()}
+    total = statistics.median(totals)
+    rows += [{"name": f"latency {p}", "ms": med[p]} for p in PHASES]
+    rows.append({"name": "latency total (timed around the call)", "ms": total, "hz": 1e3 / total,
+                 "cot_tokens": tokens})
+
+    # DA-CoT decoding against the weight-reading bound
+    lm = model.reasoning.lm
+    lm_bytes = sum(p.numel() * p.element_size() for p in lm.parameters())
+    bw = memory_bandwidth_gbs(dev, mb=256 if dev.type == "cpu" else 1024)
+    bound = bw * 1e9 / lm_bytes
+    # decode time per token: the DA-CoT phase minus a zero-token pass (prefix + action queries)
+    prefix_only = []
+    for _ in range(repeats):
+        t: dict[str, float] = {}
+        model.sample_actions(x, generate_cot=False, timings=t)
+        prefix_only.append(t["cot"])
+    per_token = max(med["cot"] - statistics.median(prefix_only), 1e-6) / max(tokens, 1)
+    rows.append({"name": "DA-CoT decoding", "ms": per_token, "tokens_per_s": 1e3 / per_token,
+                 "bound_tokens_per_s": bound, "of_bound": 1e3 / per_token / bound,
+                 "lm_weights_mb": lm_bytes / 2**20, "bandwidth_gbs": bw})
+
+    # render loss forward + backward at the paper's resolution and Gaussian count
+    model.train()
+    xb = _to(_batch(model, batch), dev, dt)
+    with torch.no_grad():
+        semantic, depth = model.encode(xb.images, xb.depth)
+    field = model.tokenize(semantic, depth, xb.intrinsics).gst.field
+
+    def render_step():
+        leaves = [t.detach().requires_grad_(True) for t in (field.means, field.log_scales, field.opacities)]
+        f = type(field)(*leaves, field.valid)
+        loss, _ = depth_render_loss(f, depth, xb.intrinsics, cfg.render)
+        loss.backward()
+
+    ms = _timed(render_step, dev, repeats)
+    n_gauss = int(field.valid.shape[1])
+    pairs = batch * depth.shape[-1] * depth.shape[-2] * n_gauss if cfg.render.num_rays is None else \
+        batch * cfg.render.num_rays * n_gauss
+    rows.append({"name": f"render loss fwd+bwd (batch {batch}, {n_gauss} Gaussians)", "ms": ms,
+                 "ray_gaussian_pairs_per_s": pairs / (ms / 1e3), "peak_mb": _peak_mb(dev, render_step)})
+
+    # one full training step (stage 3: every trainable part), AdamW
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=1e-5)
+
+    def train_step():
+        loss, _ = model(xb)
+        loss.backward()
+        opt.step()
+        opt.zero_grad(set_to_none=True)
+
+    ms = _timed(train_step, dev, repeats)
+    rows.append({"name": f"training step (batch {batch}, {sum(p.numel() for p in params) / 1e6:.0f} M trainable)",
+                 "ms": ms, "samples_per_s": batch / (ms / 1e3), "peak_mb": _peak_mb(dev, train_step)})
+    for r in rows:
+        r.update(section="gpu", preset=preset, dtype=dtype, device=device)
+    return rows
+
+
+def main(argv: list[str] | None = None) -> list[dict]:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--device", default="cuda")
+    parser.add_argument("--dtype", default="bfloat16", choices=["bfloat16", "float16", "float32"])
+    parser.add_argument("--preset", default="paper", choices=["paper", "tiny"])
+    parser.add_argument("--cot_tokens", type=int, default=80)
+    parser.add_argument("--batch", type=int, default=PAPER_BATCH)
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--out", default="outputs/bench_gpu.json")
+    args = parser.parse_args(argv)
+    if args.device.startswith("cuda") and not torch.cuda.is_available():
+        raise SystemExit("--device=cuda but no CUDA device is visible; run on a GPU machine or pass --device=cpu")
+    rows = run(args.device, args.dtype, args.preset, args.cot_tokens, args.batch, args.repeats)
+    name = torch.cuda.get_device_name(args.device) if args.device.startswith("cuda") else "cpu"
+    print(f"device: {name}; torch {torch.__version__}; preset {args.preset} in {args.dtype}")
+    print(format_table(rows, peak=0.0))
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"device": name, "rows": rows}, indent=2, default=str) + "\n")
+    return rows
+
+
+if __name__ == "__main__":
+    main()
