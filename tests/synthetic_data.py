@@ -70,3 +70,12 @@ def make_dataset(root: Path, episodes: int = 2, frames: int = 12, with_dacot: bo
         ds.save_episode()
     ds.finalize()
     return ds
+
+
+def synthetic_dataset(root: Path, episodes: int = 2, frames: int = 12, chunk: int = 10):
+    """make_dataset, read back as training reads it: metres, ``chunk``-step action targets."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    make_dataset(root, episodes=episodes, frames=frames)
+    return LeRobotDataset("local/synthetic_rgbd", root=root, depth_output_unit="m",
+                          delta_timestamps={"action": [i / FPS for i in range(chunk)]})

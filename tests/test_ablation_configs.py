@@ -16,12 +16,11 @@ import draccus
 import pytest
 import torch
 from lerobot.configs.policies import PreTrainedConfig
-from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.policies.factory import make_policy, make_pre_post_processors
 
 import lerobot_policy_gstvla  # noqa: F401
 from lerobot_gstvla.model.reasoning import QWEN25_05B_CONFIG
-from synthetic_data import make_dataset
+from synthetic_data import synthetic_dataset
 
 REPO = Path(__file__).resolve().parents[1]
 ABLATIONS = sorted(p.name for p in (REPO / "policies_config").glob("ablation_*.json"))
@@ -29,10 +28,7 @@ ABLATIONS = sorted(p.name for p in (REPO / "policies_config").glob("ablation_*.j
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
-    root = tmp_path_factory.mktemp("ds") / "synthetic"
-    make_dataset(root, episodes=1, frames=4)
-    return LeRobotDataset("local/synthetic_rgbd", root=root, depth_output_unit="m",
-                          delta_timestamps={"action": [i / 10 for i in range(10)]})
+    return synthetic_dataset(tmp_path_factory.mktemp("ds") / "synthetic", episodes=1, frames=4)
 
 
 def paper_shapes_random_weights(cfg):

@@ -18,17 +18,14 @@ from lerobot.utils.constants import ACTION, OBS_STATE
 
 import lerobot_policy_gstvla  # noqa: F401
 from lerobot_gstvla.configuration_gstvla import GSTVLAConfig
-from synthetic_data import K, SIZE, make_dataset
+from synthetic_data import K, SIZE, make_dataset, synthetic_dataset
 
 IMG, DEPTH, KEY_K = "observation.images.front", "observation.depth.front", "observation.intrinsics.front"
 
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
-    root = tmp_path_factory.mktemp("ds") / "synthetic"
-    make_dataset(root, episodes=2, frames=6)
-    return LeRobotDataset("local/synthetic_rgbd", root=root, depth_output_unit="m",
-                          delta_timestamps={"action": [i / 10 for i in range(10)]})
+    return synthetic_dataset(tmp_path_factory.mktemp("ds") / "synthetic", episodes=2, frames=6)
 
 
 @pytest.fixture(scope="module")

@@ -5,21 +5,17 @@ from __future__ import annotations
 
 import pytest
 import torch
-from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.policies.factory import make_policy, make_pre_post_processors
 
 import lerobot_policy_gstvla  # noqa: F401
 from lerobot_gstvla.configuration_gstvla import GSTVLAConfig
 from lerobot_gstvla.model.encoders import FrozenFeatureCache
-from synthetic_data import make_dataset
+from synthetic_data import synthetic_dataset
 
 
 @pytest.fixture(scope="module")
 def batches(tmp_path_factory):
-    root = tmp_path_factory.mktemp("ds") / "synthetic"
-    make_dataset(root, episodes=2, frames=8)
-    ds = LeRobotDataset("local/synthetic_rgbd", root=root, depth_output_unit="m",
-                        delta_timestamps={"action": [i / 10 for i in range(10)]})
+    ds = synthetic_dataset(tmp_path_factory.mktemp("ds") / "synthetic", episodes=2, frames=8)
     loader = torch.utils.data.DataLoader(ds, batch_size=4, shuffle=False)
     return ds, list(loader)[:2]
 

@@ -86,19 +86,30 @@ def _progress(root):
     return json.loads(path.read_text()) if path.exists() else None
 
 
-def test_interrupted_run_resumes_without_duplicates(tmp_path):
-    root = tmp_path / "reach"
+def _reach_command(root):
+    """gstvla-record of 6 reach episodes at 64 px into ``root``, and its environment."""
     cmd = [sys.executable, "-m", "lerobot_gstvla.scripts.record", "--env.type=gstvla_fetch", "--env.task=reach",
            "--env.observation_height=64", "--env.observation_width=64", "--episodes=6", "--segmentation=false",
            "--dataset.repo_id=local/reach", f"--dataset.root={root}", "--dataset.video=false"]
-    env = dict(os.environ, MUJOCO_GL="egl", HF_HUB_OFFLINE="1")
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    return cmd, dict(os.environ, MUJOCO_GL="egl", HF_HUB_OFFLINE="1")
+
+
+def _start_and_wait_for_episodes(cmd, env, root, n: int, stderr) -> subprocess.Popen:
+    """Start gstvla-record and return once its progress file lists ``n`` kept episodes (or 120 s pass)."""
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=stderr, text=True)
     deadline = time.time() + 120
     while time.time() < deadline and proc.poll() is None:
         p = _progress(root)
-        if p and len(p["kept_seeds"]) >= 2:
+        if p and len(p["kept_seeds"]) >= n:
             break
-        time.sleep(0.05)
+        time.sleep(0.02)
+    return proc
+
+
+def test_interrupted_run_resumes_without_duplicates(tmp_path):
+    root = tmp_path / "reach"
+    cmd, env = _reach_command(root)
+    proc = _start_and_wait_for_episodes(cmd, env, root, 2, stderr=subprocess.PIPE)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err[-2000:]  # interrupted: finalized, but not done
@@ -134,17 +145,21 @@ def test_several_tasks_cycle_in_one_dataset_with_padded_objects(tmp_path):
     assert first["sim.object_poses"].abs().sum() == 0 and last["sim.object_poses"].abs().sum() > 0
 
 
-def test_hold_steps_record_the_expert_holding_after_success():
+def _episodes(task: str, seed: int, n_objects: int, variants: list[dict]) -> list[tuple[list, bool]]:
+    """run_episode of one seed once per keyword variant (32 px, no masks)."""
     from lerobot_gstvla.scripts.interrupt import StopRequest
     from lerobot_gstvla.scripts.record import run_episode
 
-    env = GstvlaFetchEnv("reach", observation_height=32, observation_width=32)
+    env = GstvlaFetchEnv(task, observation_height=32, observation_width=32)
     try:
         with StopRequest() as stop:
-            plain, ok = run_episode(env, "reach", 3, False, stop, 0)
-            held, ok_held = run_episode(env, "reach", 3, False, stop, 0, hold_steps=4)
+            return [run_episode(env, task, seed, False, stop, n_objects, **kw) for kw in variants]
     finally:
         env.close()
+
+
+def test_hold_steps_record_the_expert_holding_after_success():
+    (plain, ok), (held, ok_held) = _episodes("reach", 3, 0, [{}, {"hold_steps": 4}])
     assert ok and ok_held and len(held) == len(plain) + 4
     for a, b in zip(plain, held):  # the same episode up to the success step
         np.testing.assert_array_equal(a["action"], b["action"])
@@ -156,18 +171,10 @@ def test_hold_steps_record_the_expert_holding_after_success():
 
 
 def test_action_noise_executes_a_perturbed_action_and_records_the_experts():
-    from lerobot_gstvla.envs.experts import STEP_M, make_expert
-    from lerobot_gstvla.scripts.interrupt import StopRequest
-    from lerobot_gstvla.scripts.record import run_episode
+    from lerobot_gstvla.envs.experts import STEP_M
 
-    env = GstvlaFetchEnv("pick_place", observation_height=32, observation_width=32)
-    try:
-        with StopRequest() as stop:
-            clean, _ = run_episode(env, "pick_place", 11, False, stop, 1)
-            noisy, _ = run_episode(env, "pick_place", 11, False, stop, 1, action_noise=0.3)
-            again, _ = run_episode(env, "pick_place", 11, False, stop, 1, action_noise=0.3)
-    finally:
-        env.close()
+    (clean, _), (noisy, _), (again, _) = _episodes("pick_place", 11, 1, [{}, {"action_noise": 0.3},
+                                                                         {"action_noise": 0.3}])
     assert [f["action"].tolist() for f in noisy] == [f["action"].tolist() for f in again]  # seeded by the episode
     # the second frame's state differs from the clean run's by the noise of the first step (5 cm per unit)
     shift = np.linalg.norm(noisy[1]["sim.ee_pose"][:3] - clean[1]["sim.ee_pose"][:3])
@@ -185,17 +192,8 @@ def test_action_noise_executes_a_perturbed_action_and_records_the_experts():
 
 def test_a_killed_run_keeps_every_saved_episode_loadable_and_resumes(tmp_path):
     root = tmp_path / "reach"
-    cmd = [sys.executable, "-m", "lerobot_gstvla.scripts.record", "--env.type=gstvla_fetch", "--env.task=reach",
-           "--env.observation_height=64", "--env.observation_width=64", "--episodes=6", "--segmentation=false",
-           "--dataset.repo_id=local/reach", f"--dataset.root={root}", "--dataset.video=false"]
-    env = dict(os.environ, MUJOCO_GL="egl", HF_HUB_OFFLINE="1")
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.time() + 120
-    while time.time() < deadline and proc.poll() is None:
-        p = _progress(root)
-        if p and len(p["kept_seeds"]) >= 2:
-            break
-        time.sleep(0.02)
+    cmd, env = _reach_command(root)
+    proc = _start_and_wait_for_episodes(cmd, env, root, 2, stderr=subprocess.DEVNULL)
     proc.kill()  # SIGKILL: no handler, no finalize
     proc.wait(timeout=60)
     kept = _progress(root)["kept_seeds"]

@@ -12,23 +12,19 @@ from dataclasses import replace
 
 import pytest
 import torch
-from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.policies.factory import make_policy, make_pre_post_processors
 
 import lerobot_policy_gstvla  # noqa: F401
 from lerobot_gstvla.configuration_gstvla import GSTVLAConfig
 from lerobot_gstvla.dacot.schema import DaCoT
-from synthetic_data import make_dataset
+from synthetic_data import synthetic_dataset
 
 FROZEN_HEAD_FLOOR = 4.4  # nats per token, measured for the tiny preset's frozen random head
 
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
-    root = tmp_path_factory.mktemp("ds") / "synthetic"
-    make_dataset(root, episodes=2, frames=12)
-    return LeRobotDataset("local/synthetic_rgbd", root=root, depth_output_unit="m",
-                          delta_timestamps={"action": [i / 10 for i in range(10)]})
+    return synthetic_dataset(tmp_path_factory.mktemp("ds") / "synthetic", episodes=2, frames=12)
 
 
 def roles_trainable(policy) -> dict[str, bool]:

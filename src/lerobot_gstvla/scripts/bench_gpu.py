@@ -33,7 +33,7 @@ from lerobot_gstvla.model.gstvla import GSTVLAModel, ModelInputs
 from lerobot_gstvla.model.presets import paper_model_config, tiny_model_config
 from lerobot_gstvla.model.render import depth_render_loss
 from lerobot_gstvla.scripts.bench import format_table
-from lerobot_gstvla.scripts.bench_latency import PHASES, _inputs
+from lerobot_gstvla.scripts.bench_latency import PHASES, _inputs, measure_latency
 
 PAPER_BATCH = 32  # stage 1 per-GPU batch of the paper's protocol (docs/method.md §7)
 
@@ -108,20 +108,7 @@ def run(device: str, dtype: str, preset: str, cot_tokens: int, batch: int, repea
 
     # latency of one inference, batch 1
     x = _to(_inputs(model), dev, dt)
-    model.sample_actions(x)  # warm-up
-    parts, totals, tokens = {p: [] for p in PHASES}, [], 0
-    for _ in range(repeats):
-        timings: dict[str, float] = {}
-        _sync(dev)
-        t0 = time.perf_counter()
-        out = model.sample_actions(x, timings=timings)
-        _sync(dev)
-        totals.append(1e3 * (time.perf_counter() - t0))
-        for p in PHASES:
-            parts[p].append(timings[p])
-        tokens = int(out.reasoning.cot_mask.sum())
-    med = {p: statistics.median(v) for p, v in parts.items()}
-    total = statistics.median(totals)
+    med, total, tokens = measure_latency(model, x, repeats, sync=lambda: _sync(dev))
     rows += [{"name": f"latency {p}", "ms": med[p]} for p in PHASES]
     rows.append({"name": "latency total (timed around the call)", "ms": total, "hz": 1e3 / total,
                  "cot_tokens": tokens})

@@ -38,25 +38,31 @@ def _inputs(model: GSTVLAModel) -> ModelInputs:
                        instruction_mask=mask, depth=0.6 + torch.rand(1, 1, s, s, generator=g))
 
 
-def latency_rows(preset: str, repeats: int) -> list[dict]:
-    torch.manual_seed(0)
-    cfg = tiny_model_config(8, 4) if preset == "tiny" else paper_model_config(random_init=True)
-    cfg.reasoning.max_cot_tokens = COT_TOKENS
-    model = GSTVLAModel(cfg).eval()
-    x = _inputs(model)
+def measure_latency(model: GSTVLAModel, x: ModelInputs, repeats: int, sync=lambda: None):
+    """Medians of the phases (ms), the median total timed around the call (ms) and the CoT tokens made;
+    ``sync`` waits for queued device work before each clock read (CUDA)."""
     model.sample_actions(x)  # warm-up
     parts = {p: [] for p in PHASES}
     totals, tokens = [], 0
     for _ in range(repeats):
         timings: dict[str, float] = {}
+        sync()
         t0 = time.perf_counter()
         out = model.sample_actions(x, timings=timings)
+        sync()
         totals.append(1e3 * (time.perf_counter() - t0))
         for p in PHASES:
             parts[p].append(timings[p])
         tokens = int(out.reasoning.cot_mask.sum())
-    med = {p: statistics.median(v) for p, v in parts.items()}
-    total = statistics.median(totals)
+    return {p: statistics.median(v) for p, v in parts.items()}, statistics.median(totals), tokens
+
+
+def latency_rows(preset: str, repeats: int) -> list[dict]:
+    torch.manual_seed(0)
+    cfg = tiny_model_config(8, 4) if preset == "tiny" else paper_model_config(random_init=True)
+    cfg.reasoning.max_cot_tokens = COT_TOKENS
+    model = GSTVLAModel(cfg).eval()
+    med, total, tokens = measure_latency(model, _inputs(model), repeats)
     rows = [{"name": f"latency {p}", "preset": preset, "ms": med[p]} for p in PHASES]
     rows[2]["cot_tokens"] = tokens
     rows[2]["ms_per_token"] = med["cot"] / max(tokens, 1)
