@@ -264,9 +264,9 @@ class FrozenFeatureCache:
     expert's depth) are the same at every epoch. On the tiny preset at batch 16 (demo data, stage 3,
     2-core CPU shared with other jobs, the two settings alternating in one process) the median update
     fell from 3.44 s to 2.22 s with the cache. An entry is reused only when the image it was computed
-    from still matches: the frame's image is fingerprinted by its sum and every 61st value, so an augmented image (LeRobot's
-    ``--dataset.image_transforms``) is recomputed, not served stale. Entries are kept in insertion order
-    up to ``max_bytes``; later frames are computed every step.
+    from still matches: the frame's image is fingerprinted by its sum and every 61st value, so an
+    augmented image (LeRobot's ``--dataset.image_transforms``) is recomputed, not served stale. Entries
+    are kept in insertion order up to ``max_bytes``; later frames are computed every step.
     """
 
     STRIDE = 61
