@@ -16,7 +16,8 @@ def test_bench_gpu_reports_latency_decoding_render_and_training_rows(tmp_path):
     decoding = rows[names.index("DA-CoT decoding")]
     # the bound is the measured bandwidth over the LM's weight bytes (2-block width-128 Qwen2: 2.2 MiB)
     assert abs(decoding["lm_weights_mb"] - 2.24) < 0.05
-    assert abs(decoding["bound_tokens_per_s"] - decoding["bandwidth_gbs"] * 1e9 / (decoding["lm_weights_mb"] * 2**20)) < 1e-3 * decoding["bound_tokens_per_s"]
+    bound = decoding["bandwidth_gbs"] * 1e9 / (decoding["lm_weights_mb"] * 2**20)
+    assert abs(decoding["bound_tokens_per_s"] - bound) < 1e-3 * bound
     assert any(n.startswith("render loss fwd+bwd (batch 2, 64 Gaussians)") for n in names)
     assert any(n.startswith("training step (batch 2") for n in names)
     assert all(r["ms"] > 0 for r in rows)

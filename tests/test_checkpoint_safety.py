@@ -52,7 +52,8 @@ def test_an_import_path_step_is_refused_before_it_runs(checkpoint, tmp_path, tru
     spec = json.loads((bad / "policy_preprocessor.json").read_text())
     spec["steps"].insert(0, {"class": "subprocess.Popen", "config": {"args": ["touch", str(marker)]}})
     (bad / "policy_preprocessor.json").write_text(json.dumps(spec))
-    with pytest.raises(ValueError, match=r"policy_preprocessor.json: step 0 names no registered step .*subprocess.Popen"):
+    refused = r"policy_preprocessor.json: step 0 names no registered step .*subprocess.Popen"
+    with pytest.raises(ValueError, match=refused):
         make_pre_post_processors(cfg, pretrained_path=str(bad), trust_remote_code=trust)
     assert not marker.exists()
 
@@ -131,7 +132,8 @@ def test_normaliser_statistics_of_another_shape_fail_at_load(checkpoint, tmp_pat
     key = "observation.state.mean"
     stats[key] = stats[key][:3]
     save_file(stats, stats_file)
-    with pytest.raises(ValueError, match=rf"{stats_file.name}: observation.state .* shape \(3,\), the policy's is \(8,\)"):
+    wrong = rf"{stats_file.name}: observation.state .* shape \(3,\), the policy's is \(8,\)"
+    with pytest.raises(ValueError, match=wrong):
         make_pre_post_processors(cfg, pretrained_path=str(bad))
 
 

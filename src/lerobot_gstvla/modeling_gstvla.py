@@ -22,7 +22,14 @@ from lerobot.utils.device_utils import resolve_safetensors_device
 from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS, OBS_STATE
 from torch import Tensor, nn
 
-from .configuration_gstvla import ARCHITECTURE_FILE, OBS_DACOT_MASK, OBS_DACOT_TOKENS, OBS_DEPTH, OBS_INTRINSICS, GSTVLAConfig
+from .configuration_gstvla import (
+    ARCHITECTURE_FILE,
+    OBS_DACOT_MASK,
+    OBS_DACOT_TOKENS,
+    OBS_DEPTH,
+    OBS_INTRINSICS,
+    GSTVLAConfig,
+)
 from .dacot.schema import parse
 from .model.ensembling import TemporalEnsembler
 from .model.encoders import FrozenFeatureCache

@@ -72,7 +72,8 @@ def check_intrinsics(K: torch.Tensor, key: str, height: int, width: int) -> None
     below the diagonal (a transposed K has cx, cy there), principal point inside the image."""
     fix = "give the pinhole K of the image as stored: [[fx, s, cx], [0, fy, cy], [0, 0, 1]] in pixels"
     if not torch.isfinite(K).all():
-        raise ValueError(f"{key}: K has non-finite entries in rows {_rows(~torch.isfinite(K).flatten(1).all(1))}; {fix}")
+        rows = _rows(~torch.isfinite(K).flatten(1).all(1))
+        raise ValueError(f"{key}: K has non-finite entries in rows {rows}; {fix}")
     if (K[:, 0, 0] <= 0).any() or (K[:, 1, 1] <= 0).any():
         raise ValueError(f"{key}: focal lengths fx, fy must be > 0, got fx={K[:, 0, 0].tolist()}, "
                          f"fy={K[:, 1, 1].tolist()}; {fix}")
@@ -138,7 +139,8 @@ class GSTVLAObservationCheckStep(ObservationProcessorStep):
                              f"{self.state_dim} (shape {tuple(state.shape)}); give the same proprioception")
         finite = torch.isfinite(state)
         if not finite.all():
-            raise ValueError(f"{OBS_STATE}: non-finite values in rows {_rows(~finite.reshape(state.shape[0], -1).all(1))}")
+            rows = _rows(~finite.reshape(state.shape[0], -1).all(1))
+            raise ValueError(f"{OBS_STATE}: non-finite values in rows {rows}")
 
     def get_config(self) -> dict[str, Any]:
         return {"camera": self.camera, "state_dim": self.state_dim}
