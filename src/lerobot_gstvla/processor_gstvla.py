@@ -207,7 +207,9 @@ class GSTVLACameraProcessorStep(ObservationProcessorStep):
 
     def to_metres(self, depth: torch.Tensor, key: str) -> torch.Tensor:
         """Depth in metres with invalid pixels 0; an error when an image's depth carries no geometry
-        (too few valid pixels), is in the wrong unit or scale, or looks normalised to [0, 1]."""
+        (too few valid pixels) or is in the wrong unit or scale. Depth normalised to [0, 1] is caught
+        only when its median differs from the training data's by more than DEPTH_SCALE_TOLERANCE: a
+        min-max normalised table scene at about 1 m is indistinguishable from metric depth."""
         valid = valid_depth_mask(depth)
         depth = torch.where(valid, depth, torch.zeros_like(depth))
         if self.depth_unit == "mm":
@@ -231,10 +233,6 @@ class GSTVLACameraProcessorStep(ObservationProcessorStep):
                 raise ValueError(f"{key}: median depth {median:.4g} m (image {i}) is {median / ref:.3g} x the "
                                  f"{ref:.4g} m of the data this policy was trained on: depth in another scale "
                                  f"or unit? {unit}")
-        vmax = torch.where(valid, depth, 0.0).flatten(1).amax(1)
-        if (vmax == 1.0).any():  # a metric map whose farthest point is exactly 1.000000 m is improbable
-            raise ValueError(f"{key}: depth peaks at exactly 1.0: it looks normalised to [0, 1], not metric; "
-                             f"give depth in metres (or mm with --policy.depth_unit=mm)")
         if self.reference_median_m is None:
             self.reference_median_m = float(medians.median())
         return depth
