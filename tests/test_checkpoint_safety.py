@@ -151,3 +151,34 @@ def test_a_broken_config_json_names_the_file(checkpoint, tmp_path):
     (bad / "config.json").write_text(json.dumps(spec))
     with pytest.raises(ValueError, match=r"cfg/config.json cannot be read as a GST-VLA config"):
         GSTVLAPolicy.from_pretrained(bad)
+
+
+def test_a_hub_id_that_cannot_be_downloaded_names_the_file(checkpoint, monkeypatch):
+    from lerobot_gstvla.processor_gstvla import make_gstvla_pre_post_processors_from_pretrained
+
+    cfg, _ = checkpoint
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    with pytest.raises(FileNotFoundError, match="policy_preprocessor.json of someone/not-cached: not a local file"):
+        make_gstvla_pre_post_processors_from_pretrained(cfg, "someone/not-cached")
+
+
+def test_a_hub_checkpoint_in_the_local_cache_is_checked_and_loads(checkpoint, tmp_path, monkeypatch):
+    """The Hub branch: files come from hf_hub_download (here served from a local folder standing in for
+    the Hub's cache), are checked, then loaded."""
+    import lerobot_gstvla.processor_gstvla as proc
+
+    cfg, path = checkpoint
+    asked = []
+
+    def fake_download(repo_id, filename, revision=None, **kw):
+        asked.append((repo_id, filename))
+        return str(path / filename)
+
+    import lerobot.processor.pipeline as pipeline
+
+    monkeypatch.setattr("huggingface_hub.hf_hub_download", fake_download)
+    monkeypatch.setattr(pipeline, "hf_hub_download", fake_download)
+    pre, post = proc.make_gstvla_pre_post_processors_from_pretrained(cfg, "someone/tiny-gstvla")
+    assert asked[:2] == [("someone/tiny-gstvla", "policy_preprocessor.json"),
+                         ("someone/tiny-gstvla", "policy_postprocessor.json")]  # checked before LeRobot loads
+    assert any(type(s).__name__ == "GSTVLACameraProcessorStep" for s in pre.steps) and post.steps
