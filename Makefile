@@ -11,7 +11,7 @@ export HF_HUB_OFFLINE ?= 1
 export MUJOCO_GL ?= egl
 export TOKENIZERS_PARALLELISM ?= false
 
-.PHONY: setup test bench bench-gpu demo demo-long baseline clean-venv
+.PHONY: setup lint format test bench bench-gpu demo demo-long baseline clean-venv
 
 $(STAMP): pyproject.toml requirements/libero-nodeps.txt
 	@# ffmpeg lets torchcodec (LeRobot's video decoder) load; without it every process prints a traceback.
@@ -26,6 +26,15 @@ $(STAMP): pyproject.toml requirements/libero-nodeps.txt
 	@touch $(STAMP)
 
 setup: $(STAMP)
+
+# LeRobot's ruff settings (pyproject.toml): lint and format check, as CI runs them
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+
+format: $(STAMP)
+	$(VENV)/bin/ruff check --fix .
+	$(VENV)/bin/ruff format .
 
 test: $(STAMP)
 	$(PY) -m pytest -q

@@ -36,8 +36,10 @@ config.input_features = {
 config.output_features = {"action": PolicyFeature(FeatureType.ACTION, (4,))}
 policy = GSTVLAPolicy(config)
 trainable = sum(p.numel() for p in policy.parameters() if p.requires_grad)
-print(f"tiny preset, stage {config.stage}: camera {config.camera_name!r}, chunk {config.chunk_size}, "
-      f"{trainable / 1e6:.2f} M trainable parameters")
+print(
+    f"tiny preset, stage {config.stage}: camera {config.camera_name!r}, chunk {config.chunk_size}, "
+    f"{trainable / 1e6:.2f} M trainable parameters"
+)
 per_component(policy.model)
 for group in policy.get_optim_params():
     print(f"  optimizer group {group['name']:8s} {len(group['params']):4d} tensors, lr {group['lr']:g}")

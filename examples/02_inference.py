@@ -10,10 +10,10 @@ config_filename="policy_preprocessor.json")`` (and "policy_postprocessor.json").
 import argparse
 
 import torch
+from example_data import make_dataset
 from lerobot.policies.factory import make_policy, make_pre_post_processors
 
 import lerobot_policy_gstvla  # noqa: F401  (registers the plugin)
-from example_data import make_dataset
 from lerobot_gstvla.configuration_gstvla import GSTVLAConfig
 from lerobot_gstvla.dacot.schema import render_text
 from lerobot_gstvla.visualize import single_frame_batch
@@ -35,6 +35,10 @@ print(f"task: {frame['task']!r}")
 print(f"action chunk {tuple(chunk.shape)}, first action {chunk[0, 0].numpy().round(3)}")
 print(f"generated DA-CoT: {policy.last_cot[0][:160]!r}")
 parsed = policy.last_cot_parsed[0]
-print(f"parsed: centroid {parsed.record.centroid}, waypoints pre-grasp {parsed.record.pre_grasp}; "
-      f"missing {parsed.missing}, unreadable {parsed.failed}")
-print(f"annotation: {render_text(frame['observation.dacot'].numpy(), frame['observation.dacot_valid'].numpy())}")
+print(
+    f"parsed: centroid {parsed.record.centroid}, waypoints pre-grasp {parsed.record.pre_grasp}; "
+    f"missing {parsed.missing}, unreadable {parsed.failed}"
+)
+print(
+    f"annotation: {render_text(frame['observation.dacot'].numpy(), frame['observation.dacot_valid'].numpy())}"
+)

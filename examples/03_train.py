@@ -12,12 +12,12 @@ import argparse
 import time
 
 import torch
+from example_data import REPO_ID, make_dataset
 from lerobot.datasets.factory import resolve_delta_timestamps
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.policies.factory import make_policy, make_pre_post_processors
 
 import lerobot_policy_gstvla  # noqa: F401  (registers the plugin)
-from example_data import REPO_ID, make_dataset
 from lerobot_gstvla.configuration_gstvla import GSTVLAConfig
 
 parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -32,8 +32,9 @@ torch.manual_seed(0)
 config = GSTVLAConfig.tiny(device="cpu", push_to_hub=False, stage=args.stage)
 meta = make_dataset(args.root).meta
 # Action chunks: LeRobot reads `chunk_size` future actions per frame from the config's delta indices.
-dataset = LeRobotDataset(REPO_ID, root=args.root, depth_output_unit="m",
-                         delta_timestamps=resolve_delta_timestamps(config, meta))
+dataset = LeRobotDataset(
+    REPO_ID, root=args.root, depth_output_unit="m", delta_timestamps=resolve_delta_timestamps(config, meta)
+)
 policy = make_policy(config, ds_meta=meta).train()  # the stage's parts trainable, the rest frozen
 preprocess, postprocess = make_pre_post_processors(config, dataset_stats=meta.stats)
 optimizer = torch.optim.AdamW(policy.get_optim_params(), weight_decay=config.weight_decay)

@@ -26,7 +26,9 @@ K = np.array([[FOCAL, 0, SIZE / 2], [0, FOCAL, SIZE / 2], [0, 0, 1]], np.float32
 TILT = np.radians(45.0)  # camera pitch below the horizon
 CAMERA = np.array([0.02, -0.28, 0.38])  # camera centre, world frame (x right, y forward, z up), metres
 # World-from-camera rotation, OpenCV camera axes as columns: x right, y down, z forward.
-R_WC = np.stack([[1.0, 0.0, 0.0], [0.0, -np.sin(TILT), -np.cos(TILT)], [0.0, np.cos(TILT), -np.sin(TILT)]], axis=1)
+R_WC = np.stack(
+    [[1.0, 0.0, 0.0], [0.0, -np.sin(TILT), -np.cos(TILT)], [0.0, np.cos(TILT), -np.sin(TILT)]], axis=1
+)
 CUBE_HALF, EE_RADIUS, TARGET_RADIUS = 0.025, 0.02, 0.04
 STATE_DIM, ACTION_DIM = 4, 4  # state: ee x, y, z (camera frame), gripper opening
 TASKS = ("pick up the red cube and place it on the green target", "put the red cube on the green target")
@@ -40,10 +42,18 @@ def features() -> dict:
     image = {"shape": (SIZE, SIZE, 3), "names": ["height", "width", "channels"]}
     return {
         "observation.images.front": {"dtype": "image", **image},
-        "observation.depth.front": {"dtype": "image", "shape": (SIZE, SIZE, 1), "names": image["names"],
-                                    "info": {"is_depth_map": True}},
+        "observation.depth.front": {
+            "dtype": "image",
+            "shape": (SIZE, SIZE, 1),
+            "names": image["names"],
+            "info": {"is_depth_map": True},
+        },
         "observation.intrinsics.front": {"dtype": "float32", "shape": (3, 3), "names": None},
-        "observation.state": {"dtype": "float32", "shape": (STATE_DIM,), "names": ["ee_x", "ee_y", "ee_z", "gripper"]},
+        "observation.state": {
+            "dtype": "float32",
+            "shape": (STATE_DIM,),
+            "names": ["ee_x", "ee_y", "ee_z", "gripper"],
+        },
         "action": {"dtype": "float32", "shape": (ACTION_DIM,), "names": ["vx", "vy", "vz", "gripper"]},
         "observation.dacot": {"dtype": "float32", "shape": (DACOT_DIM,), "names": None},
         "observation.dacot_valid": {"dtype": "bool", "shape": (DACOT_DIM,), "names": None},
@@ -73,7 +83,10 @@ def render(cube: np.ndarray, target: np.ndarray, ee: np.ndarray) -> tuple[np.nda
     t_near, face = near.max(-1), near.argmax(-1)
     hit = (t_near <= far.min(-1)) & (t_near > 0) & (t_near < t_hit)
     shade = np.array([0.75, 0.6, 1.0])[face]  # side faces darker than the top
-    t_hit, rgb = np.where(hit, t_near, t_hit), np.where(hit[..., None], shade[..., None] * [0.85, 0.1, 0.1], rgb)
+    t_hit, rgb = (
+        np.where(hit, t_near, t_hit),
+        np.where(hit[..., None], shade[..., None] * [0.85, 0.1, 0.1], rgb),
+    )
     # end effector: a sphere
     oc = CAMERA - ee
     a, b, c = (rays * rays).sum(-1), 2 * (rays * oc).sum(-1), (oc * oc).sum() - EE_RADIUS**2
@@ -99,8 +112,10 @@ def dacot_target(cube: np.ndarray, target: np.ndarray, ee: np.ndarray) -> DaCoT:
     """The DA-CoT of a frame, every vector in the camera frame."""
     R_cw = R_WC.T
     ee_c = to_camera(ee)
-    rel = {name: tuple(to_camera(cube + lift) - ee_c) + (0.0, 0.0, 0.0)
-           for name, lift in (("pre_grasp", [0, 0, 0.10]), ("grasp", [0, 0, 0]), ("retract", [0, 0, 0.15]))}
+    rel = {
+        name: tuple(to_camera(cube + lift) - ee_c) + (0.0, 0.0, 0.0)
+        for name, lift in (("pre_grasp", [0, 0, 0.10]), ("grasp", [0, 0, 0]), ("retract", [0, 0, 0.15]))
+    }
     return DaCoT(
         centroid=tuple(to_camera(cube)),
         contact_offset=tuple(R_cw @ [0, 0, CUBE_HALF]),
@@ -119,8 +134,9 @@ def make_dataset(root: str | Path, episodes: int = 2, frames: int = 8, seed: int
     root = Path(root)
     if root.exists():
         shutil.rmtree(root)
-    ds = LeRobotDataset.create(repo_id=REPO_ID, fps=FPS, features=features(), root=root, robot_type="example",
-                               use_videos=False)
+    ds = LeRobotDataset.create(
+        repo_id=REPO_ID, fps=FPS, features=features(), root=root, robot_type="example", use_videos=False
+    )
     rng = np.random.default_rng(seed)
     for e in range(episodes):
         cube = np.array([rng.uniform(-0.08, 0.0), rng.uniform(0.05, 0.12), CUBE_HALF])
@@ -131,16 +147,18 @@ def make_dataset(root: str | Path, episodes: int = 2, frames: int = 8, seed: int
             gripper = 1.0 if t < frames // 2 else 0.4
             velocity = (to_camera(path[t + 1]) - to_camera(path[t])) * FPS
             vec, valid = dacot_target(cube, target, path[t]).to_vector()
-            ds.add_frame({
-                "observation.images.front": rgb,
-                "observation.depth.front": depth,
-                "observation.intrinsics.front": K.copy(),
-                "observation.state": np.array([*to_camera(path[t]), gripper], np.float32),
-                "action": np.array([*velocity, gripper], np.float32),
-                "observation.dacot": vec,
-                "observation.dacot_valid": valid,
-                "task": TASKS[e % len(TASKS)],
-            })
+            ds.add_frame(
+                {
+                    "observation.images.front": rgb,
+                    "observation.depth.front": depth,
+                    "observation.intrinsics.front": K.copy(),
+                    "observation.state": np.array([*to_camera(path[t]), gripper], np.float32),
+                    "action": np.array([*velocity, gripper], np.float32),
+                    "observation.dacot": vec,
+                    "observation.dacot_valid": valid,
+                    "task": TASKS[e % len(TASKS)],
+                }
+            )
         ds.save_episode()
     ds.finalize()
     return LeRobotDataset(REPO_ID, root=root, depth_output_unit="m")

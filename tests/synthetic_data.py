@@ -19,9 +19,17 @@ TASKS = ("pick up the red cube", "push the blue block to the left")
 
 def features(with_dacot: bool = True) -> dict:
     f = {
-        "observation.images.front": {"dtype": "image", "shape": (SIZE, SIZE, 3), "names": ["height", "width", "channels"]},
-        "observation.depth.front": {"dtype": "image", "shape": (SIZE, SIZE, 1), "names": ["height", "width", "channels"],
-                                    "info": {"is_depth_map": True}},
+        "observation.images.front": {
+            "dtype": "image",
+            "shape": (SIZE, SIZE, 3),
+            "names": ["height", "width", "channels"],
+        },
+        "observation.depth.front": {
+            "dtype": "image",
+            "shape": (SIZE, SIZE, 1),
+            "names": ["height", "width", "channels"],
+            "info": {"is_depth_map": True},
+        },
         "observation.intrinsics.front": {"dtype": "float32", "shape": (3, 3), "names": None},
         "observation.state": {"dtype": "float32", "shape": (STATE_DIM,), "names": None},
         "action": {"dtype": "float32", "shape": (ACTION_DIM,), "names": None},
@@ -52,17 +60,33 @@ def frame(rng: np.random.Generator, episode: int, t: int, with_dacot: bool = Tru
         "task": TASKS[episode % 2],
     }
     if with_dacot:
-        rec = DaCoT(centroid=tuple(centre.tolist()), contact_offset=(0.0, -0.025, 0.0), approach_normal=(0.0, -1.0, 0.0))
+        rec = DaCoT(
+            centroid=tuple(centre.tolist()),
+            contact_offset=(0.0, -0.025, 0.0),
+            approach_normal=(0.0, -1.0, 0.0),
+        )
         vec, valid = rec.to_vector()
         out["observation.dacot"], out["observation.dacot_valid"] = vec.astype(np.float32), valid
     return out
 
 
-def make_dataset(root: Path, episodes: int = 2, frames: int = 12, with_dacot: bool = True, repo_id: str = "local/synthetic_rgbd"):
+def make_dataset(
+    root: Path,
+    episodes: int = 2,
+    frames: int = 12,
+    with_dacot: bool = True,
+    repo_id: str = "local/synthetic_rgbd",
+):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    ds = LeRobotDataset.create(repo_id=repo_id, fps=FPS, features=features(with_dacot), root=root,
-                               robot_type="synthetic", use_videos=False)
+    ds = LeRobotDataset.create(
+        repo_id=repo_id,
+        fps=FPS,
+        features=features(with_dacot),
+        root=root,
+        robot_type="synthetic",
+        use_videos=False,
+    )
     rng = np.random.default_rng(0)
     for e in range(episodes):
         for t in range(frames):
@@ -77,5 +101,9 @@ def synthetic_dataset(root: Path, episodes: int = 2, frames: int = 12, chunk: in
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     make_dataset(root, episodes=episodes, frames=frames)
-    return LeRobotDataset("local/synthetic_rgbd", root=root, depth_output_unit="m",
-                          delta_timestamps={"action": [i / FPS for i in range(chunk)]})
+    return LeRobotDataset(
+        "local/synthetic_rgbd",
+        root=root,
+        depth_output_unit="m",
+        delta_timestamps={"action": [i / FPS for i in range(chunk)]},
+    )

@@ -17,10 +17,10 @@ import pytest
 import torch
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.factory import make_policy, make_pre_post_processors
+from synthetic_data import synthetic_dataset
 
 import lerobot_policy_gstvla  # noqa: F401
 from lerobot_gstvla.model.reasoning import QWEN25_05B_CONFIG
-from synthetic_data import synthetic_dataset
 
 REPO = Path(__file__).resolve().parents[1]
 ABLATIONS = sorted(p.name for p in (REPO / "policies_config").glob("ablation_*.json"))
@@ -37,8 +37,7 @@ def paper_shapes_random_weights(cfg):
     cfg.encoder = replace(enc, semantic_random_init=True, semantic_config_overrides=siglip)
     # the DA-CoT BPE tokenizer of the random-weight paper preset has 1024 tokens: the LM vocabulary matches it
     lm = {**QWEN25_05B_CONFIG, "num_hidden_layers": 1, "vocab_size": 1024}
-    cfg.reasoning = replace(cfg.reasoning, lm_config=lm,
-                            tokenizer="dacot_bpe")
+    cfg.reasoning = replace(cfg.reasoning, lm_config=lm, tokenizer="dacot_bpe")
     return cfg
 
 
@@ -65,5 +64,5 @@ def test_ablation_file_trains_one_step_on_the_papers_shapes(name, dataset):
     assert torch.isfinite(loss) and loss.item() > 0, terms
     loss.backward()
     opt.step()
-    changed = sum(not torch.equal(a, p.detach()) for a, p in zip(before, params))
+    changed = sum(not torch.equal(a, p.detach()) for a, p in zip(before, params, strict=True))
     assert changed > 0.5 * len(params), f"{name}: only {changed} of {len(params)} trainable tensors moved"

@@ -15,7 +15,15 @@ A, S, C = 3, 5, 24  # action, state, context widths of the tiny tests
 
 
 def tiny_cfg(**kw) -> ActionExpertConfig:
-    base = dict(width=32, num_layers=2, num_heads=4, num_experts=4, top_k=2, expert_hidden=64, chunk_size=6)
+    base = {
+        "width": 32,
+        "num_layers": 2,
+        "num_heads": 4,
+        "num_experts": 4,
+        "top_k": 2,
+        "expert_hidden": 64,
+        "chunk_size": 6,
+    }
     return ActionExpertConfig(**{**base, **kw})
 
 
@@ -75,7 +83,9 @@ def test_padded_steps_do_not_change_the_loss():
     torch.testing.assert_close(loss_changed, loss)
     torch.testing.assert_close(loss_truncated, loss)
     # and the padded steps do count when not marked as padding
-    loss_unmasked, _ = expert.loss(changed_actions, torch.zeros_like(pad), *cond, noise=changed_noise, time=time)
+    loss_unmasked, _ = expert.loss(
+        changed_actions, torch.zeros_like(pad), *cond, noise=changed_noise, time=time
+    )
     assert loss_unmasked > 10 * loss
 
 
@@ -116,8 +126,10 @@ def test_load_balance_is_one_for_uniform_routing_and_higher_when_collapsed():
 
 def starve_expert(expert: FlowMatchingActionExpert, idle: int):
     """Forward hooks on every gate that push expert ``idle``'s logit to -1e4: it gets no token."""
+
     def hook(_module, _inputs, logits):
         return logits - 1e4 * nn.functional.one_hot(torch.tensor(idle), logits.shape[-1]).to(logits)
+
     return [layer.ffn.gate.register_forward_hook(hook) for layer in expert.layers]
 
 
@@ -144,7 +156,9 @@ def test_expert_with_no_token_still_gets_a_gradient(dispatch):
 def ddp_two_steps(module: nn.Module, make_loss) -> None:
     """Two optimisation steps under DDP(find_unused_parameters=False), world size 1 (gloo)."""
     with tempfile.TemporaryDirectory() as tmp:
-        dist.init_process_group("gloo", init_method=f"file://{os.path.join(tmp, 'store')}", rank=0, world_size=1)
+        dist.init_process_group(
+            "gloo", init_method=f"file://{os.path.join(tmp, 'store')}", rank=0, world_size=1
+        )
         try:
             ddp = nn.parallel.DistributedDataParallel(module, find_unused_parameters=False)
             for _ in range(2):
@@ -188,7 +202,10 @@ def test_paper_config_has_documented_widths_and_parameter_count():
     cfg = ActionExpertConfig()
     assert (cfg.width, cfg.num_layers, cfg.num_experts, cfg.top_k, cfg.expert_hidden) == (512, 6, 8, 2, 2048)
     d, h, e, t, a, s, c = 512, 2048, 8, 10, 7, 7, 896  # c: d_vlm of Qwen2.5-0.5B
-    attn = lambda kv: (d * d + d) * 2 + kv * 2 * d + 2 * d  # q, out, kv
+
+    def attn(kv):
+        return (d * d + d) * 2 + kv * 2 * d + 2 * d  # q, out, kv
+
     layer = 3 * 2 * d + attn(d) + 2 * attn(c) + d * e + e * (d * h + h + h * d + d)
     top = (s * d + d) + (a * d + d) + 2 * (d * d + d) + (t + 1) * d + 2 * d + (d * a + a)
     expert = FlowMatchingActionExpert(cfg, a, s, c)
@@ -211,10 +228,13 @@ def test_ablations_dense_ffn_and_no_action_stream():
     other = no_stream.sample(state, context, context_mask, action_tokens * 5 + 1, noise=noise)
     torch.testing.assert_close(out, other)  # L_action is ignored
     full = FlowMatchingActionExpert(tiny_cfg(), A, S, C)
-    assert not torch.allclose(full.sample(state, context, context_mask, action_tokens, noise=noise),
-                              full.sample(state, context, context_mask, action_tokens * 5 + 1, noise=noise))
-    loss, aux = dense.loss(torch.randn(2, 6, A), torch.zeros(2, 6, dtype=torch.bool), state, context,
-                           context_mask, action_tokens)
+    assert not torch.allclose(
+        full.sample(state, context, context_mask, action_tokens, noise=noise),
+        full.sample(state, context, context_mask, action_tokens * 5 + 1, noise=noise),
+    )
+    loss, aux = dense.loss(
+        torch.randn(2, 6, A), torch.zeros(2, 6, dtype=torch.bool), state, context, context_mask, action_tokens
+    )
     assert aux["load_balance_loss"] == 0 and torch.isfinite(loss)
 
 

@@ -31,17 +31,31 @@ from lerobot_gstvla.scripts.annotate import (  # noqa: E402
 from lerobot_gstvla.scripts.record import RecordConfig, RecordDatasetConfig, record  # noqa: E402
 
 SIZE = 128
-TINY_DEPTH = dict(
-    backbone_config=dict(model_type="dinov2", hidden_size=32, num_hidden_layers=4, num_attention_heads=2,
-                         intermediate_size=64, patch_size=14, image_size=56, out_indices=[1, 2, 3, 4],
-                         reshape_hidden_states=False),
-    reassemble_hidden_size=32, neck_hidden_sizes=[8, 16, 32, 32], fusion_hidden_size=16, head_hidden_size=8,
-    depth_estimation_type="metric", max_depth=20,
-)
+TINY_DEPTH = {
+    "backbone_config": {
+        "model_type": "dinov2",
+        "hidden_size": 32,
+        "num_hidden_layers": 4,
+        "num_attention_heads": 2,
+        "intermediate_size": 64,
+        "patch_size": 14,
+        "image_size": 56,
+        "out_indices": [1, 2, 3, 4],
+        "reshape_hidden_states": False,
+    },
+    "reassemble_hidden_size": 32,
+    "neck_hidden_sizes": [8, 16, 32, 32],
+    "fusion_hidden_size": 16,
+    "head_hidden_size": 8,
+    "depth_estimation_type": "metric",
+    "max_depth": 20,
+}
 
 
 def _cfg(root, out, **kw) -> AnnotateConfig:
-    return AnnotateConfig(dataset=InputDatasetConfig(repo_id="local/pp", root=str(root)), output_root=str(out), **kw)
+    return AnnotateConfig(
+        dataset=InputDatasetConfig(repo_id="local/pp", root=str(root)), output_root=str(out), **kw
+    )
 
 
 def _digest(root: Path) -> str:
@@ -55,8 +69,13 @@ def _digest(root: Path) -> str:
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
     root = tmp_path_factory.mktemp("ds") / "pick_place"
-    record(RecordConfig(env=GstvlaFetchEnvConfig(task="pick_place", observation_height=SIZE, observation_width=SIZE),
-                        dataset=RecordDatasetConfig(repo_id="local/pp", root=str(root), video=False), episodes=3))
+    record(
+        RecordConfig(
+            env=GstvlaFetchEnvConfig(task="pick_place", observation_height=SIZE, observation_width=SIZE),
+            dataset=RecordDatasetConfig(repo_id="local/pp", root=str(root), video=False),
+            episodes=3,
+        )
+    )
     return root
 
 
@@ -70,9 +89,17 @@ def annotated(recorded, tmp_path_factory):
 
 def _truth(hf):
     """Per episode: frame indices, camera-frame truth (cube centre, ee), and the expert's phases."""
-    col = {k: np.stack(hf[k]).astype(np.float64) for k in
-           ("sim.ee_pose", "sim.camera_extrinsics.front", "sim.object_poses", "sim.object_half_extents",
-            "observation.dacot", "sim.goal")}
+    col = {
+        k: np.stack(hf[k]).astype(np.float64)
+        for k in (
+            "sim.ee_pose",
+            "sim.camera_extrinsics.front",
+            "sim.object_poses",
+            "sim.object_half_extents",
+            "observation.dacot",
+            "sim.goal",
+        )
+    }
     col["valid"] = np.stack(hf["observation.dacot_valid"])
     col["phase"] = np.stack(hf["sim.expert_phase"]).reshape(-1)
     episodes = np.stack(hf["episode_index"]).reshape(-1)
@@ -94,9 +121,11 @@ def test_waypoints_fall_where_the_expert_changes_phase(annotated):
     _, hf = annotated
     for idx, T, col in _truth(hf):
         phase, ee = col["phase"][idx], camera_from_world(col["sim.ee_pose"][idx, :3], T)
-        want = {"pre_grasp": int(np.argmax(phase >= 1)),  # approach -> descend
-                "grasp": int(np.argmax(phase >= 3)),  # grasp (fingers closing) -> transport
-                "retract": int(np.argmax(phase >= 4)) if (phase >= 4).any() else len(idx) - 1}
+        want = {
+            "pre_grasp": int(np.argmax(phase >= 1)),  # approach -> descend
+            "grasp": int(np.argmax(phase >= 3)),  # grasp (fingers closing) -> transport
+            "retract": int(np.argmax(phase >= 4)) if (phase >= 4).any() else len(idx) - 1,
+        }
         vec, ok = col["observation.dacot"][idx], col["valid"][idx]
         for name in WAYPOINTS:
             assert ok[:, SLICES[name]].all()
@@ -125,11 +154,14 @@ def test_centroid_from_masks_within_1cm_of_the_simulator(annotated):
     ds = LeRobotDataset("local/pp", root=annotated[0], depth_output_unit="m")
     for i in (0, 20, 40):
         f = ds[i]
-        points, ok = backproject_depth(f["observation.depth.front"][0].double().numpy(),
-                                       f["observation.intrinsics.front"].double().numpy())
+        points, ok = backproject_depth(
+            f["observation.depth.front"][0].double().numpy(),
+            f["observation.intrinsics.front"].double().numpy(),
+        )
         mask = (f["sim.segmentation.front"].numpy() == 1) & ok
-        true = camera_from_world(f["sim.object_poses"][0, :3].double().numpy(),
-                                 f["sim.camera_extrinsics.front"].double().numpy())
+        true = camera_from_world(
+            f["sim.object_poses"][0, :3].double().numpy(), f["sim.camera_extrinsics.front"].double().numpy()
+        )
         surface_err.append(np.linalg.norm(points[mask].mean(0) - true))
     assert min(surface_err) > 0.012 > np.median(box_err)
 
@@ -166,26 +198,43 @@ def test_dataset_without_depth_k_or_masks_gets_depth_k_and_no_fabricated_thought
     from transformers import AutoModelForDepthEstimation, DepthAnythingConfig
 
     torch.manual_seed(0)
-    AutoModelForDepthEstimation.from_config(DepthAnythingConfig(**TINY_DEPTH)).save_pretrained(tmp_path / "depth")
+    AutoModelForDepthEstimation.from_config(DepthAnythingConfig(**TINY_DEPTH)).save_pretrained(
+        tmp_path / "depth"
+    )
     bare = tmp_path / "bare"
-    remove_feature(LeRobotDataset("local/pp", root=recorded),
-                   ["observation.depth.front", "observation.intrinsics.front", "sim.segmentation.front"],
-                   output_dir=bare, repo_id="local/pp")
+    remove_feature(
+        LeRobotDataset("local/pp", root=recorded),
+        ["observation.depth.front", "observation.intrinsics.front", "sim.segmentation.front"],
+        output_dir=bare,
+        repo_id="local/pp",
+    )
     with pytest.raises(ValueError, match="--depth.name"):
         script.annotate(_cfg(bare, tmp_path / "never"))
     with pytest.raises(ValueError, match="--intrinsics.fovy"):
         script.annotate(_cfg(bare, tmp_path / "never", depth=DepthConfig(name=str(tmp_path / "depth"))))
     out = tmp_path / "out"
-    script.annotate(_cfg(bare, out, depth=DepthConfig(name=str(tmp_path / "depth"), input_size=56),
-                         intrinsics=IntrinsicsConfig(fovy=43.3)))
+    script.annotate(
+        _cfg(
+            bare,
+            out,
+            depth=DepthConfig(name=str(tmp_path / "depth"), input_size=56),
+            intrinsics=IntrinsicsConfig(fovy=43.3),
+        )
+    )
     assert "c1, c2 and c3 are marked invalid on every frame" in caplog.text
     ds = LeRobotDataset("local/pp", root=out, depth_output_unit="m")
-    assert ds.meta.depth_keys == ["observation.depth.front"] and ds.meta.info["features"][
-        "observation.depth.front"]["info"]["depth_unit"] == "m"
+    assert (
+        ds.meta.depth_keys == ["observation.depth.front"]
+        and ds.meta.info["features"]["observation.depth.front"]["info"]["depth_unit"] == "m"
+    )
     f = ds[5]
     assert f["observation.depth.front"].shape == (1, SIZE, SIZE)
-    assert (f["observation.depth.front"] > 0).all() and (f["observation.depth.front"] <= 20).all()  # sigmoid * 20 m
-    np.testing.assert_allclose(f["observation.intrinsics.front"].numpy(), intrinsics_from_fovy(43.3, SIZE, SIZE))
+    assert (f["observation.depth.front"] > 0).all() and (
+        f["observation.depth.front"] <= 20
+    ).all()  # sigmoid * 20 m
+    np.testing.assert_allclose(
+        f["observation.intrinsics.front"].numpy(), intrinsics_from_fovy(43.3, SIZE, SIZE)
+    )
     valid = np.stack(ds.hf_dataset.with_format("numpy")["observation.dacot_valid"])
     assert not valid[:, :15].any()  # c1, c2, c3: nothing without masks or a detector
     assert valid[:, 15:].all()  # c4 from the end-effector trajectory
@@ -219,6 +268,7 @@ def test_interrupted_run_leaves_the_input_intact_and_resumes(recorded, annotated
     with pytest.raises(RuntimeError, match="crash"):
         script.annotate(_cfg(recorded, out))
     assert not out.exists() and _digest(recorded) == before
+
     def count(ep, cfg):
         calls.append(1)
         return real(ep, cfg)
@@ -241,8 +291,14 @@ def test_killed_run_leaves_the_input_intact_and_a_rerun_completes(recorded, anno
     import time
 
     before, out = _digest(recorded), tmp_path / "out"
-    cmd = [sys.executable, "-m", "lerobot_gstvla.scripts.annotate", "--dataset.repo_id=local/pp",
-           f"--dataset.root={recorded}", f"--output_root={out}"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "lerobot_gstvla.scripts.annotate",
+        "--dataset.repo_id=local/pp",
+        f"--dataset.root={recorded}",
+        f"--output_root={out}",
+    ]
     env = dict(os.environ, HF_HUB_OFFLINE="1", OMP_NUM_THREADS="1")
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     progress = tmp_path / ".out.partial" / script.PROGRESS_FILE
@@ -262,7 +318,9 @@ def test_killed_run_leaves_the_input_intact_and_a_rerun_completes(recorded, anno
     assert rerun.returncode == 0, rerun.stderr[-3000:]
     assert "starting over" not in rerun.stderr  # resumed after the saved episodes, as after SIGINT
     hf = LeRobotDataset("local/pp", root=out).hf_dataset.with_format("numpy")
-    np.testing.assert_array_equal(np.stack(hf["observation.dacot"]), np.stack(annotated[1]["observation.dacot"]))
+    np.testing.assert_array_equal(
+        np.stack(hf["observation.dacot"]), np.stack(annotated[1]["observation.dacot"])
+    )
     assert _digest(recorded) == before
 
 
@@ -270,20 +328,34 @@ def test_in_place_keeps_a_backup(recorded, tmp_path):
     root = tmp_path / "pp"
     shutil.copytree(recorded, root)
     before = _digest(root)
-    script.annotate(AnnotateConfig(dataset=InputDatasetConfig(repo_id="local/pp", root=str(root)), in_place=True))
+    script.annotate(
+        AnnotateConfig(dataset=InputDatasetConfig(repo_id="local/pp", root=str(root)), in_place=True)
+    )
     assert _digest(tmp_path / "pp.bak") == before
     assert "observation.dacot" in LeRobotDataset("local/pp", root=root).meta.features
 
 
 def test_lerobot_train_stage2_consumes_the_annotation(annotated, tmp_path):
     out, _ = annotated
-    cmd = [str(Path(sys.executable).with_name("lerobot-train")), "--config_path=policies_config/tiny_stage1.json",
-           "--policy.stage=2", "--dataset.repo_id=local/pp", f"--dataset.root={out}", "--dataset.depth_output_unit=m",
-           "--policy.push_to_hub=false", "--num_workers=0", f"--output_dir={tmp_path / 'train'}", "--steps=2",
-           "--batch_size=2", "--log_freq=1", "--save_checkpoint=false"]
+    cmd = [
+        str(Path(sys.executable).with_name("lerobot-train")),
+        "--config_path=policies_config/tiny_stage1.json",
+        "--policy.stage=2",
+        "--dataset.repo_id=local/pp",
+        f"--dataset.root={out}",
+        "--dataset.depth_output_unit=m",
+        "--policy.push_to_hub=false",
+        "--num_workers=0",
+        f"--output_dir={tmp_path / 'train'}",
+        "--steps=2",
+        "--batch_size=2",
+        "--log_freq=1",
+        "--save_checkpoint=false",
+    ]
     env = dict(os.environ, HF_HUB_OFFLINE="1", OMP_NUM_THREADS="1")
-    run = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300,
-                         cwd=Path(__file__).resolve().parents[1])
+    run = subprocess.run(
+        cmd, env=env, capture_output=True, text=True, timeout=300, cwd=Path(__file__).resolve().parents[1]
+    )
     assert run.returncode == 0, run.stderr[-3000:]
     logs = run.stdout + run.stderr
     assert "step:2" in logs and "cot_loss:" in logs
@@ -315,7 +387,9 @@ def test_stops_below_half_a_centimetre_per_second_are_phase_boundaries():
     assert phase_boundaries(speed, cfg) == [6, 13]  # the first frame of each stop
     # Without gripper events the grasp is the slowest boundary; the pre-grasp the one before it.
     assert find_waypoints(pos, None, 10, cfg) == {"pre_grasp": 6, "grasp": 13, "retract": 19}
-    assert phase_boundaries(speed, AnnotatorConfig(stop_speed=0.0015, dip_ratio=0.0)) == [13]  # 0.2 cm/s is motion
+    assert phase_boundaries(speed, AnnotatorConfig(stop_speed=0.0015, dip_ratio=0.0)) == [
+        13
+    ]  # 0.2 cm/s is motion
 
 
 def test_detector_boxes_on_the_depth_map_give_the_centroid_within_1cm(annotated):
@@ -336,8 +410,13 @@ def test_detector_boxes_on_the_depth_map_give_the_centroid_within_1cm(annotated)
         masks.append(box_to_mask(box, points, ok, ring_width=6, min_height_m=0.01))
     result = annotate_episode(Episode(depth, K, masks, fps=25.0), AnnotatorConfig())
     T = frames[0]["sim.camera_extrinsics.front"].double().numpy()
-    err = [np.linalg.norm(result.vector[t, :3] - camera_from_world(f["sim.object_poses"][0, :3].double().numpy(), T))
-           for t, f in enumerate(frames) if result.valid[t, 0]]
+    err = [
+        np.linalg.norm(
+            result.vector[t, :3] - camera_from_world(f["sim.object_poses"][0, :3].double().numpy(), T)
+        )
+        for t, f in enumerate(frames)
+        if result.valid[t, 0]
+    ]
     assert len(err) >= 5 and np.median(err) < 0.01
 
 
@@ -358,7 +437,9 @@ def _cube(centre, half=0.025):
     from lerobot_gstvla.dacot.annotate import ObjectBox
 
     c = np.asarray(centre, float)
-    axes = np.array([[0.0, 0, 1], [1, 0, 0], [0, 1, 0]])  # rows: the support normal, then two axes on the plane
+    axes = np.array(
+        [[0.0, 0, 1], [1, 0, 0], [0, 1, 0]]
+    )  # rows: the support normal, then two axes on the plane
     return ObjectBox(c.copy(), axes, axes @ c - half, axes @ c + half)
 
 
@@ -366,8 +447,15 @@ def _hidden_episode(ee, gripper=None, rot=None):
     from lerobot_gstvla.dacot.annotate import Episode
 
     T = len(ee)
-    return Episode(np.zeros((T, 2, 2)), np.tile(np.eye(3), (T, 1, 1)), [None] * T, 10.0, np.asarray(ee, float),
-                   rot, None if gripper is None else np.asarray(gripper, float))
+    return Episode(
+        np.zeros((T, 2, 2)),
+        np.tile(np.eye(3), (T, 1, 1)),
+        [None] * T,
+        10.0,
+        np.asarray(ee, float),
+        rot,
+        None if gripper is None else np.asarray(gripper, float),
+    )
 
 
 def test_a_hidden_held_object_moves_rigidly_with_the_gripper():
@@ -394,18 +482,23 @@ def test_a_hidden_object_slides_with_a_closed_pushing_gripper_and_rests_otherwis
     plane, cfg = Plane(np.array([0.0, 0, 1]), 0.0), AnnotatorConfig()  # touching within 2.5 + 2 cm
     boxes = [_cube([0, 0, 0.025])] + [None] * 3
     # closed gripper at cube height, 4 cm behind it, pushing +x by 1 cm a frame: the cube slides 1 cm a frame
-    push = _hidden_episode([[-0.05, 0, 0.025], [-0.04, 0, 0.025], [-0.03, 0, 0.025], [-0.02, 0, 0.025]], gripper=[0] * 4)
+    push = _hidden_episode(
+        [[-0.05, 0, 0.025], [-0.04, 0, 0.025], [-0.03, 0, 0.025], [-0.02, 0, 0.025]], gripper=[0] * 4
+    )
     centres, _ = carry_hidden(boxes, push, None, plane, cfg)
     np.testing.assert_allclose(centres[:, 0], [0.0, 0.01, 0.02, 0.03], atol=1e-12)
     # the same motion 8 cm above the cube (no height overlap), or with an open gripper straddling it: it rests
     above = _hidden_episode([[x, 0, 0.105] for x in (-0.05, -0.04, -0.03, -0.02)], gripper=[0] * 4)
-    straddle = _hidden_episode([[-0.05, 0, 0.025], [-0.04, 0, 0.025], [-0.03, 0, 0.025], [-0.02, 0, 0.025]],
-                               gripper=[0.1] * 4)
+    straddle = _hidden_episode(
+        [[-0.05, 0, 0.025], [-0.04, 0, 0.025], [-0.03, 0, 0.025], [-0.02, 0, 0.025]], gripper=[0.1] * 4
+    )
     for ep in (above, straddle):
         centres, _ = carry_hidden(boxes, ep, None, plane, cfg)
         np.testing.assert_allclose(centres, np.tile([0, 0, 0.025], (4, 1)), atol=1e-12)
     # moving away from it does not pull it along
-    away = _hidden_episode([[-0.03, 0, 0.025], [-0.04, 0, 0.025], [-0.05, 0, 0.025], [-0.06, 0, 0.025]], gripper=[0] * 4)
+    away = _hidden_episode(
+        [[-0.03, 0, 0.025], [-0.04, 0, 0.025], [-0.05, 0, 0.025], [-0.06, 0, 0.025]], gripper=[0] * 4
+    )
     np.testing.assert_allclose(carry_hidden(boxes, away, None, plane, cfg)[0][:, 0], 0.0, atol=1e-12)
 
 
@@ -426,12 +519,16 @@ def test_centroid_through_the_grasp_covers_most_frames_within_1cm_of_the_simulat
 
 def test_bad_inputs_are_refused_before_anything_is_created(recorded, tmp_path):
     out = tmp_path / "out"
-    with pytest.raises(FileNotFoundError, match=r"--dataset.root=.*missing does not exist.*does not download"):
+    with pytest.raises(
+        FileNotFoundError, match=r"--dataset.root=.*missing does not exist.*does not download"
+    ):
         script.annotate(_cfg(tmp_path / "missing", out))
     (tmp_path / "empty").mkdir()
     with pytest.raises(FileNotFoundError, match="is not a LeRobot dataset"):
         script.annotate(_cfg(tmp_path / "empty", out))
-    wrong = AnnotateConfig(dataset=InputDatasetConfig(repo_id="local/other", root=str(recorded)), output_root=str(out))
+    wrong = AnnotateConfig(
+        dataset=InputDatasetConfig(repo_id="local/other", root=str(recorded)), output_root=str(out)
+    )
     with pytest.raises(ValueError, match="--dataset.repo_id=local/other but .* was recorded as local/pp"):
         script.annotate(wrong)
     assert not out.exists() and not (tmp_path / ".out.partial").exists()

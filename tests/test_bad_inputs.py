@@ -15,10 +15,10 @@ import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.policies.factory import make_policy, make_pre_post_processors
 from lerobot.utils.constants import ACTION, OBS_STATE
+from synthetic_data import SIZE, K, make_dataset, synthetic_dataset
 
 import lerobot_policy_gstvla  # noqa: F401
 from lerobot_gstvla.configuration_gstvla import GSTVLAConfig
-from synthetic_data import K, SIZE, make_dataset, synthetic_dataset
 
 IMG, DEPTH, KEY_K = "observation.images.front", "observation.depth.front", "observation.intrinsics.front"
 
@@ -34,7 +34,9 @@ def built(dataset):
     cfg = GSTVLAConfig.tiny(device="cpu", push_to_hub=False, stage=2)
     policy = make_policy(cfg, ds_meta=dataset.meta)
     pre, post = make_pre_post_processors(cfg, dataset_stats=dataset.meta.stats)
-    pre(next(iter(torch.utils.data.DataLoader(dataset, batch_size=2))))  # as training does: the reference depth
+    pre(
+        next(iter(torch.utils.data.DataLoader(dataset, batch_size=2)))
+    )  # as training does: the reference depth
     return cfg, policy, pre
 
 
@@ -47,6 +49,7 @@ def set_(key, fn):
     def edit(b):
         b[key] = fn(b[key].clone())
         return b
+
     return edit
 
 
@@ -70,39 +73,82 @@ def _K(fn):
     def edit(k):
         fn(k)
         return k
+
     return edit
 
 
 # (case, edit of the raw batch, exception, text the message must contain)
 ERRORS = [
     ("depth all zero", set_(DEPTH, torch.zeros_like), ValueError, "valid depth pixels"),
-    ("depth all NaN", set_(DEPTH, lambda d: torch.full_like(d, float("nan"))), ValueError, "valid depth pixels"),
-    ("depth all inf", set_(DEPTH, lambda d: torch.full_like(d, float("inf"))), ValueError, "valid depth pixels"),
+    (
+        "depth all NaN",
+        set_(DEPTH, lambda d: torch.full_like(d, float("nan"))),
+        ValueError,
+        "valid depth pixels",
+    ),
+    (
+        "depth all inf",
+        set_(DEPTH, lambda d: torch.full_like(d, float("inf"))),
+        ValueError,
+        "valid depth pixels",
+    ),
     ("depth one valid pixel", set_(DEPTH, _one_valid), ValueError, "carries no geometry"),
     ("depth x10", set_(DEPTH, lambda d: d * 10), ValueError, "of the data this policy was trained on"),
     ("depth x0.1", set_(DEPTH, lambda d: d * 0.1), ValueError, "of the data this policy was trained on"),
     ("depth in mm read as m", set_(DEPTH, lambda d: d * 1000), ValueError, "depth_output_unit=m"),
-    ("depth normalised to 0-1 (16-bit PNG / 65535)", set_(DEPTH, lambda d: d * 1000 / 65535), ValueError,
-     "is implausible"),
+    (
+        "depth normalised to 0-1 (16-bit PNG / 65535)",
+        set_(DEPTH, lambda d: d * 1000 / 65535),
+        ValueError,
+        "is implausible",
+    ),
     ("K NaN", set_(KEY_K, _K(lambda k: k[:, 0, 0].fill_(float("nan")))), ValueError, "non-finite"),
     ("K singular (fx = 0)", set_(KEY_K, _K(lambda k: k[:, 0, 0].fill_(0.0))), ValueError, "focal lengths"),
     ("K negative focal", set_(KEY_K, _K(lambda k: k[:, 1, 1].mul_(-1))), ValueError, "focal lengths"),
     ("K transposed", set_(KEY_K, lambda k: k.transpose(1, 2).contiguous()), ValueError, "transposed"),
-    ("K principal point outside", set_(KEY_K, _K(lambda k: k[:, 0, 2].fill_(10 * SIZE))), ValueError, "outside"),
+    (
+        "K principal point outside",
+        set_(KEY_K, _K(lambda k: k[:, 0, 2].fill_(10 * SIZE))),
+        ValueError,
+        "outside",
+    ),
     ("K wrong shape", set_(KEY_K, lambda k: k[:, :2]), ValueError, KEY_K),
     ("RGB 0-255 floats", set_(IMG, lambda x: x * 255), ValueError, "divide 0-255"),
-    ("RGB channels last", set_(IMG, lambda x: x.permute(0, 2, 3, 1).contiguous()), ValueError, "channels-last"),
+    (
+        "RGB channels last",
+        set_(IMG, lambda x: x.permute(0, 2, 3, 1).contiguous()),
+        ValueError,
+        "channels-last",
+    ),
     ("RGB one NaN pixel", set_(IMG, _nan_pixel), ValueError, "non-finite pixel"),
     ("RGB int32", set_(IMG, lambda x: (x * 255).to(torch.int32)), TypeError, IMG),
     ("state NaN", set_(OBS_STATE, _nan_state), ValueError, "non-finite values in rows [1]"),
-    ("state wrong width", set_(OBS_STATE, lambda s: s[:, :5]), ValueError, "width 5 but the policy was trained with 8"),
-    ("batch of size 0", lambda b: {k: (v[:0] if isinstance(v, torch.Tensor) else v[:0]) for k, v in b.items()},
-     ValueError, "batch size 0"),
-    ("task list longer than the batch", lambda b: {**b, "task": [*b["task"], "x"]}, ValueError,
-     "3 instructions for a batch of 2"),
+    (
+        "state wrong width",
+        set_(OBS_STATE, lambda s: s[:, :5]),
+        ValueError,
+        "width 5 but the policy was trained with 8",
+    ),
+    (
+        "batch of size 0",
+        lambda b: {k: (v[:0] if isinstance(v, torch.Tensor) else v[:0]) for k, v in b.items()},
+        ValueError,
+        "batch size 0",
+    ),
+    (
+        "task list longer than the batch",
+        lambda b: {**b, "task": [*b["task"], "x"]},
+        ValueError,
+        "3 instructions for a batch of 2",
+    ),
     ("task list empty", lambda b: {**b, "task": []}, ValueError, "0 instructions for a batch of 2"),
     ("empty task", lambda b: {**b, "task": ["", b["task"][1]]}, ValueError, "'task' is empty"),
-    ("DA-CoT value 1e30", set_("observation.dacot", lambda v: v.fill_(1e30)), ValueError, "corrupt annotation"),
+    (
+        "DA-CoT value 1e30",
+        set_("observation.dacot", lambda v: v.fill_(1e30)),
+        ValueError,
+        "corrupt annotation",
+    ),
 ]
 
 
@@ -160,7 +206,9 @@ def test_wrong_intrinsics_in_the_config_and_stage_two_without_annotations_fail_a
     with pytest.raises(ValueError, match=r"--policy.intrinsics\['front'\]"):
         GSTVLAConfig.tiny(device="cpu", intrinsics={"front": [[100.0, 0, 32], [0, 100.0, 32]]})
     with pytest.raises(ValueError, match=r"--policy.intrinsics\['front'\]"):
-        GSTVLAConfig.tiny(device="cpu", intrinsics={"front": [[float("nan"), 0, 32], [0, 100.0, 32], [0, 0, 1]]})
+        GSTVLAConfig.tiny(
+            device="cpu", intrinsics={"front": [[float("nan"), 0, 32], [0, 100.0, 32], [0, 0, 1]]}
+        )
     root = tmp_path / "plain"
     make_dataset(root, episodes=1, frames=4, with_dacot=False)
     plain = LeRobotDataset("local/synthetic_rgbd", root=root, depth_output_unit="m")

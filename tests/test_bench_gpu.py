@@ -8,11 +8,25 @@ from lerobot_gstvla.scripts.bench_gpu import main
 
 def test_bench_gpu_reports_latency_decoding_render_and_training_rows(tmp_path):
     out = tmp_path / "bench.json"
-    rows = main(["--device=cpu", "--preset=tiny", "--dtype=float32", "--batch=2", "--repeats=1",
-                 "--cot_tokens=8", f"--out={out}"])
+    rows = main(
+        [
+            "--device=cpu",
+            "--preset=tiny",
+            "--dtype=float32",
+            "--batch=2",
+            "--repeats=1",
+            "--cot_tokens=8",
+            f"--out={out}",
+        ]
+    )
     names = [r["name"] for r in rows]
-    assert names[:5] == ["latency encode", "latency gst", "latency cot", "latency ode",
-                         "latency total (timed around the call)"]
+    assert names[:5] == [
+        "latency encode",
+        "latency gst",
+        "latency cot",
+        "latency ode",
+        "latency total (timed around the call)",
+    ]
     decoding = rows[names.index("DA-CoT decoding")]
     # the bound is the measured bandwidth over the LM's weight bytes (2-block width-128 Qwen2: 2.2 MiB)
     assert abs(decoding["lm_weights_mb"] - 2.24) < 0.05

@@ -10,10 +10,10 @@ import pytest
 import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.policies.factory import make_policy, make_pre_post_processors
+from synthetic_data import make_dataset
 
 import lerobot_policy_gstvla  # noqa: F401
 from lerobot_gstvla.configuration_gstvla import GSTVLAConfig
-from synthetic_data import make_dataset
 
 
 @pytest.fixture(scope="module")
@@ -25,7 +25,9 @@ def checkpoint(tmp_path_factory):
     torch.manual_seed(0)
     policy = make_policy(cfg, ds_meta=ds.meta)
     pre, post = make_pre_post_processors(cfg, dataset_stats=ds.meta.stats)
-    pre(next(iter(torch.utils.data.DataLoader(ds, batch_size=2))))  # a training batch sets the reference depth
+    pre(
+        next(iter(torch.utils.data.DataLoader(ds, batch_size=2)))
+    )  # a training batch sets the reference depth
     out = tmp_path_factory.mktemp("ckpt")
     policy.save_pretrained(out)
     pre.save_pretrained(out)
@@ -38,7 +40,9 @@ def test_a_clean_checkpoint_loads_its_processors(checkpoint):
     pre, post = make_pre_post_processors(cfg, pretrained_path=str(path))
     names = [type(s).__name__ for s in pre.steps]
     assert "GSTVLACameraProcessorStep" in names and "GSTVLAObservationCheckStep" in names
-    assert pre.steps[names.index("GSTVLACameraProcessorStep")].reference_median_m == pytest.approx(0.8, abs=0.1)
+    assert pre.steps[names.index("GSTVLACameraProcessorStep")].reference_median_m == pytest.approx(
+        0.8, abs=0.1
+    )
 
 
 @pytest.mark.parametrize("trust", [False, True])
@@ -67,7 +71,9 @@ def test_an_unknown_step_name_and_a_broken_file_name_the_file(checkpoint, tmp_pa
     spec = json.loads((bad / "policy_postprocessor.json").read_text())
     spec["steps"][0]["registry_name"] = "not_a_step"
     (bad / "policy_postprocessor.json").write_text(json.dumps(spec))
-    with pytest.raises(ValueError, match="policy_postprocessor.json: step 0 'not_a_step' is not a registered"):
+    with pytest.raises(
+        ValueError, match="policy_postprocessor.json: step 0 'not_a_step' is not a registered"
+    ):
         make_pre_post_processors(cfg, pretrained_path=str(bad))
     (bad / "policy_preprocessor.json").write_text('{"steps": [')
     with pytest.raises(ValueError, match="policy_preprocessor.json: not a readable processor pipeline file"):
@@ -144,7 +150,9 @@ def test_a_broken_config_json_names_the_file(checkpoint, tmp_path):
     bad = _copy(path, tmp_path / "cfg")
     text = (bad / "config.json").read_text()
     (bad / "config.json").write_text(text[: len(text) // 3])
-    with pytest.raises(ValueError, match=r"cfg/config.json cannot be read as a GST-VLA config \(JSONDecodeError"):
+    with pytest.raises(
+        ValueError, match=r"cfg/config.json cannot be read as a GST-VLA config \(JSONDecodeError"
+    ):
         GSTVLAPolicy.from_pretrained(bad)
     spec = json.loads(text)
     spec["expert"]["num_heads"] = "four"
@@ -158,7 +166,9 @@ def test_a_hub_id_that_cannot_be_downloaded_names_the_file(checkpoint, monkeypat
 
     cfg, _ = checkpoint
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
-    with pytest.raises(FileNotFoundError, match="policy_preprocessor.json of someone/not-cached: not a local file"):
+    with pytest.raises(
+        FileNotFoundError, match="policy_preprocessor.json of someone/not-cached: not a local file"
+    ):
         make_gstvla_pre_post_processors_from_pretrained(cfg, "someone/not-cached")
 
 
@@ -179,6 +189,8 @@ def test_a_hub_checkpoint_in_the_local_cache_is_checked_and_loads(checkpoint, tm
     monkeypatch.setattr("huggingface_hub.hf_hub_download", fake_download)
     monkeypatch.setattr(pipeline, "hf_hub_download", fake_download)
     pre, post = proc.make_gstvla_pre_post_processors_from_pretrained(cfg, "someone/tiny-gstvla")
-    assert asked[:2] == [("someone/tiny-gstvla", "policy_preprocessor.json"),
-                         ("someone/tiny-gstvla", "policy_postprocessor.json")]  # checked before LeRobot loads
+    assert asked[:2] == [
+        ("someone/tiny-gstvla", "policy_preprocessor.json"),
+        ("someone/tiny-gstvla", "policy_postprocessor.json"),
+    ]  # checked before LeRobot loads
     assert any(type(s).__name__ == "GSTVLACameraProcessorStep" for s in pre.steps) and post.steps

@@ -52,7 +52,10 @@ def test_vector_round_trip_keeps_values_and_validity():
 def test_render_matches_paper_style_exactly():
     text = render(_record())
     assert text.startswith("target centroid: (0.15, -0.08, 0.42) m; contact offset: (0.00, 0.01, -0.03) m, ")
-    assert "object to table: (0.00, 0.02, 0.00) m; waypoints: pre-grasp: [0.01, -0.02, 0.10, 0.00, 0.05, -0.10]," in text
+    assert (
+        "object to table: (0.00, 0.02, 0.00) m; waypoints: pre-grasp: [0.01, -0.02, 0.10, 0.00, 0.05, -0.10],"
+        in text
+    )
     assert text.endswith("retract: [0.00, -0.10, 0.00, 0.00, 0.00, 1.57].")
     assert "-0.00" not in render(DaCoT(centroid=(-0.001, 0.0, 0.5)))
 
@@ -119,8 +122,11 @@ def test_thought_errors_in_centimetres():
 
 
 def test_median_errors_ignore_missing_thoughts():
-    rows = [{"c1_cm": 1.0, "c2_cm": math.nan, "c4_cm": 2.0}, {"c1_cm": 3.0, "c2_cm": 4.0, "c4_cm": 6.0},
-            {"c1_cm": 8.0, "c2_cm": math.nan, "c4_cm": 4.0}]
+    rows = [
+        {"c1_cm": 1.0, "c2_cm": math.nan, "c4_cm": 2.0},
+        {"c1_cm": 3.0, "c2_cm": 4.0, "c4_cm": 6.0},
+        {"c1_cm": 8.0, "c2_cm": math.nan, "c4_cm": 4.0},
+    ]
     med = median_errors(rows)
     assert med["median_c1_cm"] == 3.0 and med["median_c2_cm"] == 4.0 and med["n_c2_cm"] == 1
     assert med["median_c4_cm"] == 4.0

@@ -14,9 +14,19 @@ BIN = Path(sys.executable).parent
 
 def test_miniature_demo_runs_every_step_and_writes_the_results(tmp_path):
     out = tmp_path / "demo"
-    cmd = [str(BIN / "gstvla-demo"), f"--output_dir={out}", "--tasks=reach,pick_place", "--episodes=2",
-           "--heldout_episodes=1", "--steps=[2,2,2]", "--batch_size=2", "--eval_episodes=1", "--episode_length=3",
-           "--cot_frames=2", "--image_size=64"]
+    cmd = [
+        str(BIN / "gstvla-demo"),
+        f"--output_dir={out}",
+        "--tasks=reach,pick_place",
+        "--episodes=2",
+        "--heldout_episodes=1",
+        "--steps=[2,2,2]",
+        "--batch_size=2",
+        "--eval_episodes=1",
+        "--episode_length=3",
+        "--cot_frames=2",
+        "--image_size=64",
+    ]
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=1200)
     assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
@@ -31,7 +41,10 @@ def test_miniature_demo_runs_every_step_and_writes_the_results(tmp_path):
     for stage in (1, 2, 3):
         assert (out / f"train/gstvla_s{stage}/checkpoints/last/pretrained_model/model.safetensors").exists()
     assert (out / "eval/gst_vla/eval_info.json").exists() and Path(results["picture"]).stat().st_size > 10_000
-    assert "| GST-VLA |" in (out / "results.md").read_text() and (out / "loss_curves.png").stat().st_size > 10_000
+    assert (
+        "| GST-VLA |" in (out / "results.md").read_text()
+        and (out / "loss_curves.png").stat().st_size > 10_000
+    )
     assert set(results["training"]) == {"1", "2", "3"} and results["training"]["2"]["final"]["cot_loss"] > 0
 
 
@@ -45,10 +58,13 @@ def test_train_log_parsing_reads_loss_terms_and_the_time_split(tmp_path):
         "flow_loss:1.755 cot_loss:0.000 depth_loss:0.017 load_balance:1.195\n"
         "some other line\n"
         "INFO 2026-12-16 14:03:43 ot_train.py:887 step:1K smpl:2 ep:0 epch:0.17 loss:6.202 grdn:35.988 lr:1.0e-04 "
-        "data_s:0.007 prep_s:0.004 updt_s:0.139 step_s:0.150 smp/s:13 flow_loss:6.188 cot_loss:0.000 depth_loss:0.014\n")
+        "data_s:0.007 prep_s:0.004 updt_s:0.139 step_s:0.150 smp/s:13 flow_loss:6.188 cot_loss:0.000 depth_loss:0.014\n"
+    )
     c = parse_train_log(log)
     assert c["step"] == [1, 2] and c["cot_loss"] == [0.0, 0.0] and c["updt_s"] == [0.171, 0.139]
-    assert math.isclose(c["final"]["loss"], (1.768 + 6.202) / 2) and math.isclose(c["final"]["depth_loss"], 0.0155)
+    assert math.isclose(c["final"]["loss"], (1.768 + 6.202) / 2) and math.isclose(
+        c["final"]["depth_loss"], 0.0155
+    )
     assert c["median_s"] == {"data_s": 0.056, "updt_s": 0.171, "step_s": 0.233}  # the upper median of two
     # LeRobot prints 1100 and 1200 as "1K": the logging interval then gives the steps
     line = "INFO step:{} smpl:2 loss:1.0 data_s:0.01 updt_s:0.1 step_s:0.11 flow_loss:1.0 cot_loss:0.5 depth_loss:0.01"

@@ -17,15 +17,33 @@ from lerobot_gstvla.model.encoders import (
     efficientnet_lite0_weights,
 )
 
-TINY_SIGLIP = dict(hidden_size=32, intermediate_size=64, num_hidden_layers=2, num_attention_heads=2,
-                   patch_size=14, image_size=56)
-TINY_DEPTH = dict(
-    backbone_config=dict(model_type="dinov2", hidden_size=32, num_hidden_layers=4, num_attention_heads=2,
-                         intermediate_size=64, patch_size=14, image_size=56, out_indices=[1, 2, 3, 4],
-                         reshape_hidden_states=False),
-    reassemble_hidden_size=32, neck_hidden_sizes=[8, 16, 32, 32], fusion_hidden_size=16, head_hidden_size=8,
-    depth_estimation_type="metric", max_depth=20,
-)
+TINY_SIGLIP = {
+    "hidden_size": 32,
+    "intermediate_size": 64,
+    "num_hidden_layers": 2,
+    "num_attention_heads": 2,
+    "patch_size": 14,
+    "image_size": 56,
+}
+TINY_DEPTH = {
+    "backbone_config": {
+        "model_type": "dinov2",
+        "hidden_size": 32,
+        "num_hidden_layers": 4,
+        "num_attention_heads": 2,
+        "intermediate_size": 64,
+        "patch_size": 14,
+        "image_size": 56,
+        "out_indices": [1, 2, 3, 4],
+        "reshape_hidden_states": False,
+    },
+    "reassemble_hidden_size": 32,
+    "neck_hidden_sizes": [8, 16, 32, 32],
+    "fusion_hidden_size": 16,
+    "head_hidden_size": 8,
+    "depth_estimation_type": "metric",
+    "max_depth": 20,
+}
 
 
 def assert_frozen(encoder):
@@ -44,8 +62,9 @@ def test_efficientnet_loads_the_wheel_weights_exactly(efficientnet):
     model = efficientnet.model.state_dict()
     torch.testing.assert_close(model["conv_stem.weight"], source["_conv_stem.weight"], rtol=0, atol=0)
     torch.testing.assert_close(model["classifier.weight"], source["_fc.weight"], rtol=0, atol=0)
-    torch.testing.assert_close(model["blocks.4.2.conv_pwl.weight"], source["_blocks.10._project_conv.weight"],
-                               rtol=0, atol=0)
+    torch.testing.assert_close(
+        model["blocks.4.2.conv_pwl.weight"], source["_blocks.10._project_conv.weight"], rtol=0, atol=0
+    )
 
 
 def test_efficientnet_recognises_an_imagenet_image(efficientnet):
@@ -76,7 +95,13 @@ def test_efficientnet_patch_grid_and_features(efficientnet):
 
 
 def test_siglip_loads_a_full_siglip_checkpoint_by_path(tmp_path):
-    text = dict(hidden_size=16, intermediate_size=32, num_hidden_layers=1, num_attention_heads=2, vocab_size=64)
+    text = {
+        "hidden_size": 16,
+        "intermediate_size": 32,
+        "num_hidden_layers": 1,
+        "num_attention_heads": 2,
+        "vocab_size": 64,
+    }
     reference = SiglipModel(SiglipConfig(text_config=text, vision_config=TINY_SIGLIP)).eval()
     reference.save_pretrained(tmp_path)
     encoder = build_semantic_encoder(EncoderConfig(semantic_name=str(tmp_path)))
@@ -102,7 +127,9 @@ def test_paper_siglip_so400m_builds_from_config_with_a_16x16_grid():
 def test_unloadable_or_incomplete_siglip_checkpoint_is_an_error(tmp_path):
     with pytest.raises(RuntimeError, match="could not load the SigLIP vision encoder"):
         build_semantic_encoder(EncoderConfig(semantic_name=str(tmp_path / "absent")))
-    AutoModelForDepthEstimation.from_config(DepthAnythingConfig(**TINY_DEPTH)).save_pretrained(tmp_path / "depth")
+    AutoModelForDepthEstimation.from_config(DepthAnythingConfig(**TINY_DEPTH)).save_pretrained(
+        tmp_path / "depth"
+    )
     with pytest.raises(RuntimeError, match="does not hold all weights"):
         build_semantic_encoder(EncoderConfig(semantic_name=str(tmp_path / "depth")))  # not a SigLIP
 
@@ -133,8 +160,9 @@ def test_relative_depth_model_is_refused(tmp_path):
     with pytest.raises(ValueError, match="must predict metric depth"):
         build_depth_expert(EncoderConfig(depth_source="expert", depth_name=str(tmp_path)))
     with pytest.raises(ValueError, match="must predict metric depth"):
-        build_depth_expert(EncoderConfig(depth_source="expert", depth_random_init=True,
-                                         depth_config_overrides=relative))
+        build_depth_expert(
+            EncoderConfig(depth_source="expert", depth_random_init=True, depth_config_overrides=relative)
+        )
 
 
 def test_depth_from_observation_builds_no_expert():

@@ -15,7 +15,7 @@ def act_reference(chunks: list[torch.Tensor], coeff: float) -> list[torch.Tensor
     for k in range(len(chunks)):
         preds = [chunks[k - j][:, j] for j in reversed(range(min(k + 1, t)))]  # oldest first
         w = [math.exp(-coeff * i) for i in range(len(preds))]
-        actions.append(sum(wi * p for wi, p in zip(w, preds)) / sum(w))
+        actions.append(sum(wi * p for wi, p in zip(w, preds, strict=True)) / sum(w))
     return actions
 
 
@@ -24,7 +24,7 @@ def test_matches_act_weights_step_by_step(coeff):
     torch.manual_seed(0)
     chunks = [torch.randn(2, 5, 3) for _ in range(12)]
     ens = TemporalEnsembler(coeff, chunk_size=5)
-    for got, want in zip((ens.update(c) for c in chunks), act_reference(chunks, coeff)):
+    for got, want in zip((ens.update(c) for c in chunks), act_reference(chunks, coeff), strict=True):
         torch.testing.assert_close(got, want)
 
 

@@ -116,7 +116,9 @@ def test_far_plane_is_invalid_not_huge(color_env):
 def test_state_is_the_gripper_in_the_camera_frame(color_env):
     obs, _ = color_env.reset(seed=1)
     s = color_env.sim_state()
-    np.testing.assert_allclose(obs["agent_pos"][:3], camera_from_world(s["ee_pos"], s["world_from_camera"]), atol=1e-6)
+    np.testing.assert_allclose(
+        obs["agent_pos"][:3], camera_from_world(s["ee_pos"], s["world_from_camera"]), atol=1e-6
+    )
     assert obs["agent_pos"].shape == (8,) and obs["agent_pos"].dtype == np.float32
 
 

@@ -6,10 +6,9 @@ import subprocess
 import sys
 from pathlib import Path
 
+import libero.libero  # noqa: E402,F401  (installed by `make setup`: requirements/libero-nodeps.txt)
 import numpy as np
 import pytest
-
-import libero.libero  # noqa: E402,F401  (installed by `make setup`: requirements/libero-nodeps.txt)
 
 from lerobot_gstvla.envs.camera import camera_from_world, project  # noqa: E402
 from lerobot_gstvla.envs.libero import libero_intrinsics  # noqa: E402

@@ -14,15 +14,25 @@ TIMEOUT_S = 240  # each runs in well under a minute alone; the margin is for a l
 
 def run(script: str, *args: str) -> str:
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1", "MUJOCO_GL": "egl"}
-    done = subprocess.run([sys.executable, str(EXAMPLES / script), *args], cwd=EXAMPLES.parent, env=env,
-                          capture_output=True, text=True, timeout=TIMEOUT_S)
+    done = subprocess.run(
+        [sys.executable, str(EXAMPLES / script), *args],
+        cwd=EXAMPLES.parent,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=TIMEOUT_S,
+    )
     assert done.returncode == 0, f"{script} failed:\n{done.stdout[-3000:]}\n{done.stderr[-3000:]}"
     return done.stdout
 
 
 def test_every_example_is_tested():
     assert sorted(p.name for p in EXAMPLES.glob("[0-9]*.py")) == [
-        "01_build_policy.py", "02_inference.py", "03_train.py", "04_draw_field.py"]
+        "01_build_policy.py",
+        "02_inference.py",
+        "03_train.py",
+        "04_draw_field.py",
+    ]
 
 
 def test_build_policy_prints_parameter_counts_of_both_presets():
@@ -57,7 +67,14 @@ def test_training_reports_every_loss_and_saves_a_checkpoint(trained):
 def test_draw_field_writes_the_png_from_the_trained_checkpoint(trained, tmp_path):
     root, _ = trained
     png = tmp_path / "field.png"
-    out = run("04_draw_field.py", "--root", str(tmp_path / "data"), "--policy_path", str(root / "ckpt"),
-              "--out", str(png))
+    out = run(
+        "04_draw_field.py",
+        "--root",
+        str(tmp_path / "data"),
+        "--policy_path",
+        str(root / "ckpt"),
+        "--out",
+        str(png),
+    )
     assert "64 valid Gaussians on a 8x8 patch grid" in out
     assert Image.open(png).size == (1600, 1000)

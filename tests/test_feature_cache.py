@@ -6,11 +6,11 @@ from __future__ import annotations
 import pytest
 import torch
 from lerobot.policies.factory import make_policy, make_pre_post_processors
+from synthetic_data import synthetic_dataset
 
 import lerobot_policy_gstvla  # noqa: F401
 from lerobot_gstvla.configuration_gstvla import GSTVLAConfig
 from lerobot_gstvla.model.encoders import FrozenFeatureCache
-from synthetic_data import synthetic_dataset
 
 
 @pytest.fixture(scope="module")
@@ -29,7 +29,9 @@ def test_cached_training_steps_equal_uncached_ones(batches):
         policy = make_policy(cfg, ds_meta=ds.meta)
         pre, _ = make_pre_post_processors(cfg, dataset_stats=ds.meta.stats)
         calls = []
-        policy.model.semantic_encoder.register_forward_hook(lambda m, i, o: calls.append(i[0].shape[0]))
+        policy.model.semantic_encoder.register_forward_hook(
+            lambda m, i, o, calls=calls: calls.append(i[0].shape[0])
+        )
         out = []
         for epoch in range(2):
             for b in raw:

@@ -48,8 +48,12 @@ def test_crop_and_pad_shift_the_principal_point():
     K = K_of()
     p = torch.tensor([0.1, 0.05, 2.0])
     uv = project(K, p)
-    assert torch.allclose(project(crop_intrinsics(K, top=4, left=10), p), uv - torch.tensor([10.0, 4.0]), atol=1e-5)
-    assert torch.allclose(project(pad_intrinsics(K, top=3, left=7), p), uv + torch.tensor([7.0, 3.0]), atol=1e-5)
+    assert torch.allclose(
+        project(crop_intrinsics(K, top=4, left=10), p), uv - torch.tensor([10.0, 4.0]), atol=1e-5
+    )
+    assert torch.allclose(
+        project(pad_intrinsics(K, top=3, left=7), p), uv + torch.tensor([7.0, 3.0]), atol=1e-5
+    )
 
 
 def test_opengl_to_opencv_flips_y_and_z():

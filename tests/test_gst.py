@@ -30,11 +30,11 @@ def test_fourier_code_has_36_dims_and_matches_the_formula():
     c = torch.tensor([[0.15, -0.08, 0.42]])
     code = fourier_encode(c, octaves=6)
     assert code.shape == (1, 36)
-    for l in range(6):
+    for octave in range(6):
         for i in range(3):
-            angle = 2**l * math.pi * c[0, i].item()
-            assert math.isclose(code[0, 3 * l + i].item(), math.sin(angle), abs_tol=1e-5)
-            assert math.isclose(code[0, 18 + 3 * l + i].item(), math.cos(angle), abs_tol=1e-5)
+            angle = 2**octave * math.pi * c[0, i].item()
+            assert math.isclose(code[0, 3 * octave + i].item(), math.sin(angle), abs_tol=1e-5)
+            assert math.isclose(code[0, 18 + 3 * octave + i].item(), math.cos(angle), abs_tol=1e-5)
 
 
 def test_pyramid_concatenates_block_means():
@@ -81,7 +81,9 @@ def test_offsets_are_softly_bounded_by_max_offset():
 
     anchors, _, _ = patch_anchors(*backproject(depth, K), PATCH)
     offset = gst(feats, depth, K).field.means - anchors
-    assert offset.abs().max() <= 0.05 + 1e-6 and torch.allclose(offset[..., 0], torch.full_like(offset[..., 0], 0.05), atol=1e-3)
+    assert offset.abs().max() <= 0.05 + 1e-6 and torch.allclose(
+        offset[..., 0], torch.full_like(offset[..., 0], 0.05), atol=1e-3
+    )
     unbounded = make(replace(SMALL, max_offset=None))
     with torch.no_grad():
         unbounded.param_head[-1].bias[:3] = torch.tensor([100.0, -100.0, 0.0])
@@ -172,7 +174,9 @@ def test_an_image_without_any_valid_depth_stays_finite():
 
 def test_dense_depth_tokens_at_the_papers_patch_size_14():
     torch.manual_seed(0)
-    gst = GaussianSpatialTokenizer(replace(SMALL, token_type="dense_depth"), feature_dim=C, grid=(2, 3), patch_size=14)
+    gst = GaussianSpatialTokenizer(
+        replace(SMALL, token_type="dense_depth"), feature_dim=C, grid=(2, 3), patch_size=14
+    )
     depth = 0.5 + torch.rand(1, 1, 28, 42)
     bins = gst.depth_bins(depth, torch.ones_like(depth[:, 0], dtype=torch.bool))
     assert bins.shape == (1, 6, 16)

@@ -29,9 +29,16 @@ def batch(model, seed=0):
     ci, cm = encode_cot(model.tokenizer, texts, model.cfg.reasoning.max_cot_tokens)
     K = torch.tensor([[160.0, 0, size / 2], [0, 160.0, size / 2], [0, 0, 1]]).expand(B, 3, 3)
     return ModelInputs(
-        images=torch.rand(B, 3, size, size, generator=g), intrinsics=K, state=torch.randn(B, S, generator=g),
-        instruction_ids=ii, instruction_mask=im, depth=0.5 + torch.rand(B, 1, size, size, generator=g),
-        cot_ids=ci, cot_mask=cm, actions=torch.randn(B, T, A, generator=g), action_is_pad=torch.zeros(B, T, dtype=torch.bool),
+        images=torch.rand(B, 3, size, size, generator=g),
+        intrinsics=K,
+        state=torch.randn(B, S, generator=g),
+        instruction_ids=ii,
+        instruction_mask=im,
+        depth=0.5 + torch.rand(B, 1, size, size, generator=g),
+        cot_ids=ci,
+        cot_mask=cm,
+        actions=torch.randn(B, T, A, generator=g),
+        action_is_pad=torch.zeros(B, T, dtype=torch.bool),
     )
 
 
@@ -41,7 +48,12 @@ def test_loss_is_the_weighted_sum_of_its_terms(model):
     assert set(terms) == set(LOSS_KEYS)
     w = model.cfg.loss
     lb = model.cfg.expert.load_balance_weight * terms["load_balance"]
-    expected = w.flow_weight * terms["flow_loss"] + w.cot_weight * terms["cot_loss"] + w.depth_weight * terms["depth_loss"] + lb
+    expected = (
+        w.flow_weight * terms["flow_loss"]
+        + w.cot_weight * terms["cot_loss"]
+        + w.depth_weight * terms["depth_loss"]
+        + lb
+    )
     assert torch.allclose(loss, expected, atol=1e-5)
     assert all(terms[k] > 0 for k in ("flow_loss", "cot_loss", "depth_loss"))
 
@@ -62,8 +74,13 @@ def test_each_loss_term_can_be_switched_off(model, term, weight_field):
     if term == "depth_loss":  # the rest of the graph is unchanged: total drops by exactly the weighted term
         assert torch.allclose(off, full - old.depth_weight * terms["depth_loss"], atol=1e-5)
     else:  # without CoT tokens the sequence (and so the flow loss) changes; the CoT term is gone
-        assert torch.allclose(off, terms_off["flow_loss"] + old.depth_weight * terms_off["depth_loss"]
-                              + model.cfg.expert.load_balance_weight * terms_off["load_balance"], atol=1e-5)
+        assert torch.allclose(
+            off,
+            terms_off["flow_loss"]
+            + old.depth_weight * terms_off["depth_loss"]
+            + model.cfg.expert.load_balance_weight * terms_off["load_balance"],
+            atol=1e-5,
+        )
 
 
 def test_frozen_encoders_get_no_gradient_and_stay_in_eval(model):
@@ -101,12 +118,17 @@ def test_paper_preset_builds_from_configs_with_the_documented_widths():
         m = GSTVLAModel(paper_model_config(random_init=True))
     enc = m.semantic_encoder
     assert (enc.feature_dim, enc.patch_size, enc.grid_size(224, 224)) == (1152, 14, (16, 16))
-    assert m.gst.param_head[0].in_features == 1152 and [l.out_features for l in m.gst.param_head if hasattr(l, "out_features")] == [768, 512, 7]
+    assert m.gst.param_head[0].in_features == 1152 and [
+        layer.out_features for layer in m.gst.param_head if hasattr(layer, "out_features")
+    ] == [768, 512, 7]
     assert m.gst.opacity_head[0].in_features == 3 * 1152
     assert m.gst.token_proj.in_features == 1152 + 36 + 3 + 1 and m.gst.token_proj.out_features == 768
     assert m.gst.pool.queries.shape == (128, 768)
     assert m.reasoning.hidden_size == 896 and len(m.reasoning.decoder.layers) == 24
     assert m.expert.cfg.width == 512 and len(m.expert.layers) == 6
-    count = lambda mod: sum(p.numel() for p in mod.parameters())
+
+    def count(mod):
+        return sum(p.numel() for p in mod.parameters())
+
     assert 400e6 < count(m.semantic_encoder) < 430e6  # SigLIP So400m vision tower
     assert 5e6 < count(m.gst) < 7e6

@@ -5,15 +5,14 @@ from __future__ import annotations
 
 import pytest
 import torch
-from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.envs import validate_checkpoint
 from lerobot.policies.factory import make_policy, make_pre_post_processors
 from lerobot.policies.rtc.configuration_rtc import RTCConfig
+from synthetic_data import ACTION_DIM, make_dataset
 
 import lerobot_policy_gstvla  # noqa: F401  (registers the plugin as LeRobot would)
 from lerobot_gstvla.configuration_gstvla import OBS_DACOT, OBS_DACOT_VALID, GSTVLAConfig
-from synthetic_data import ACTION_DIM, make_dataset
 
 CHUNK = 10
 
@@ -22,8 +21,12 @@ CHUNK = 10
 def dataset(tmp_path_factory):
     root = tmp_path_factory.mktemp("ds") / "synthetic"
     make_dataset(root, episodes=2, frames=12)
-    return LeRobotDataset("local/synthetic_rgbd", root=root, depth_output_unit="m",
-                          delta_timestamps={"action": [i / 10 for i in range(CHUNK)]})
+    return LeRobotDataset(
+        "local/synthetic_rgbd",
+        root=root,
+        depth_output_unit="m",
+        delta_timestamps={"action": [i / 10 for i in range(CHUNK)]},
+    )
 
 
 def build(dataset, **kw):
@@ -41,7 +44,9 @@ def batch(dataset, pre, n=2):
 def test_training_only_dacot_targets_are_not_input_features(dataset):
     policy, _, _ = build(dataset, stage=2)
     assert OBS_DACOT in dataset.meta.features and OBS_DACOT_VALID in dataset.meta.features
-    assert OBS_DACOT not in policy.config.input_features and OBS_DACOT_VALID not in policy.config.input_features
+    assert (
+        OBS_DACOT not in policy.config.input_features and OBS_DACOT_VALID not in policy.config.input_features
+    )
     assert "observation.depth.front" in policy.config.input_features  # real inputs stay
 
 
@@ -59,7 +64,9 @@ def test_checkpoint_passes_lerobot_evals_check_on_an_env_of_another_resolution(d
         descriptor = envs["reach"][0].descriptor
         pre, post = env_cfg.get_env_processors()
         validate_checkpoint(descriptor, policy.config, {}, env_preprocessor=pre, env_postprocessor=post)
-        with pytest.raises(ValueError, match="observation.depth.front"):  # without it, depth must match exactly
+        with pytest.raises(
+            ValueError, match="observation.depth.front"
+        ):  # without it, depth must match exactly
             validate_checkpoint(descriptor, policy.config, {})
     finally:
         envs["reach"][0].close()
@@ -83,7 +90,9 @@ def test_rtc_prefix_follows_the_previous_chunk_and_plain_sampling_does_not(datas
     policy.init_rtc_processor()
     b = batch(dataset, pre, n=1)
     noise = torch.randn(1, CHUNK, ACTION_DIM, generator=torch.Generator().manual_seed(1))
-    leftover = torch.linspace(-1.5, 1.5, CHUNK * ACTION_DIM).reshape(CHUNK, ACTION_DIM)  # far from the policy's
+    leftover = torch.linspace(-1.5, 1.5, CHUNK * ACTION_DIM).reshape(
+        CHUNK, ACTION_DIM
+    )  # far from the policy's
     plain = policy.predict_action_chunk(b, noise=noise)
     guided = policy.predict_action_chunk(b, noise=noise, inference_delay=4, prev_chunk_left_over=leftover)
     no_prev = policy.predict_action_chunk(b, noise=noise, inference_delay=4, prev_chunk_left_over=None)
@@ -101,7 +110,9 @@ def test_rtc_is_declared_as_lerobot_rollout_checks_it(dataset):
 
     policy, _, _ = build(dataset)
     assert policy.supports_rtc()
-    inspect.signature(policy.predict_action_chunk).bind(object(), inference_delay=0, prev_chunk_left_over=None)
+    inspect.signature(policy.predict_action_chunk).bind(
+        object(), inference_delay=0, prev_chunk_left_over=None
+    )
     spec = policy.chunk_inference_spec()
     assert spec is not None
 
@@ -109,7 +120,9 @@ def test_rtc_is_declared_as_lerobot_rollout_checks_it(dataset):
 def test_bfloat16_trains_and_acts_close_to_float32(dataset):
     p32, pre, _ = build(dataset, stage=2)
     p16, _, _ = build(dataset, stage=2, dtype=torch.bfloat16)
-    p16.load_state_dict({k: v.to(torch.bfloat16) if v.is_floating_point() else v for k, v in p32.state_dict().items()})
+    p16.load_state_dict(
+        {k: v.to(torch.bfloat16) if v.is_floating_point() else v for k, v in p32.state_dict().items()}
+    )
     assert {p.dtype for p in p16.parameters()} == {torch.bfloat16}
     b = batch(dataset, pre)
     torch.manual_seed(0)

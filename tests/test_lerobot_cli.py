@@ -17,10 +17,10 @@ from unittest.mock import patch
 import pytest
 import torch
 from safetensors.torch import load_file
+from synthetic_data import ACTION_DIM, make_dataset
 
 import lerobot_policy_gstvla  # noqa: F401
 from lerobot_gstvla.modeling_gstvla import GSTVLAPolicy
-from synthetic_data import ACTION_DIM, make_dataset
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -30,7 +30,9 @@ COMMON = ["--steps=2", "--batch_size=2", "--num_workers=0", "--save_freq=2", "--
 
 def run(cmd: list[str], timeout: int = 600) -> str:
     proc = subprocess.run(cmd, env=ENV, cwd=REPO, capture_output=True, text=True, timeout=timeout)
-    assert proc.returncode == 0, f"{' '.join(cmd)}\n--- stdout\n{proc.stdout[-3000:]}\n--- stderr\n{proc.stderr[-6000:]}"
+    assert proc.returncode == 0, (
+        f"{' '.join(cmd)}\n--- stdout\n{proc.stdout[-3000:]}\n--- stderr\n{proc.stderr[-6000:]}"
+    )
     return proc.stdout + proc.stderr
 
 
@@ -44,14 +46,17 @@ def dataset(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def checkpoints(dataset, tmp_path_factory) -> dict[int, Path]:
     out = tmp_path_factory.mktemp("runs")
-    data = [f"--dataset.repo_id=local/synthetic_rgbd", f"--dataset.root={dataset}"]
+    data = ["--dataset.repo_id=local/synthetic_rgbd", f"--dataset.root={dataset}"]
     ckpts = {}
     for stage in (1, 2, 3):
         if stage == 1:
             policy = [f"--config_path={REPO / 'policies_config/tiny_stage1.json'}"]
         else:
-            policy = [f"--config_path={REPO / f'policies_config/tiny_stage{stage}.json'}",
-                      f"--policy.path={ckpts[stage - 1]}", f"--policy.stage={stage}"]
+            policy = [
+                f"--config_path={REPO / f'policies_config/tiny_stage{stage}.json'}",
+                f"--policy.path={ckpts[stage - 1]}",
+                f"--policy.stage={stage}",
+            ]
         log = run([str(BIN / "lerobot-train"), *policy, *data, *COMMON, f"--output_dir={out / f's{stage}'}"])
         assert "cot_loss:0.000" in log if stage == 1 else "cot_loss:0.000" not in log
         ckpts[stage] = out / f"s{stage}" / "checkpoints" / "last" / "pretrained_model"
@@ -72,14 +77,23 @@ def test_each_stage_checkpoint_reloads_bit_identically(checkpoints):
 
 def test_stages_train_what_the_stage_table_says(checkpoints):
     s1, s2, s3 = (load_file(checkpoints[s] / "model.safetensors") for s in (1, 2, 3))
-    lm_base = [k for k in s1 if k.startswith("model.reasoning.lm.") and "lora_" not in k and ".cross_attn." not in k
-               and not k.endswith(".gate")]
+    lm_base = [
+        k
+        for k in s1
+        if k.startswith("model.reasoning.lm.")
+        and "lora_" not in k
+        and ".cross_attn." not in k
+        and not k.endswith(".gate")
+    ]
     lora = [k for k in s1 if "lora_B" in k and ".projector." not in k]
     gst = [k for k in s1 if k.startswith("model.gst.")]
     assert lm_base and lora and gst
     # the frozen encoder's wheel weights are rebuilt at load time, never copied into a checkpoint
     assert not any(k.startswith("model.semantic_encoder.") for s in (s1, s2, s3) for k in s)
-    same = lambda a, b, keys: all(torch.equal(a[k], b[k]) for k in keys)
+
+    def same(a, b, keys):
+        return all(torch.equal(a[k], b[k]) for k in keys)
+
     # stage 2: LoRA trains; the tiny preset's LM has random weights, so its base trains too (stage2_train_lm_base)
     assert not same(s1, s2, lora) and not same(s1, s2, lm_base)
     assert not same(s2, s3, lm_base)  # stage 3: everything but the encoders
@@ -106,14 +120,27 @@ def test_lerobot_eval_runs_several_tasks_at_another_image_size(checkpoints, tmp_
     """Trained on 64 px frames, evaluated on two tasks rendered at 96 px in one call: the checkpoint's
     DA-CoT targets are not input features, and the preprocessor resizes RGB and depth and rescales K."""
     out = tmp_path / "eval"
-    run([str(BIN / "lerobot-eval"), f"--policy.path={checkpoints[3]}", "--env.type=gstvla_fetch",
-         "--env.task=reach,push", "--env.observation_height=96", "--env.observation_width=96",
-         "--env.episode_length=3", "--eval.n_episodes=1", "--eval.batch_size=1", "--eval.use_async_envs=false",
-         f"--output_dir={out}"])
+    run(
+        [
+            str(BIN / "lerobot-eval"),
+            f"--policy.path={checkpoints[3]}",
+            "--env.type=gstvla_fetch",
+            "--env.task=reach,push",
+            "--env.observation_height=96",
+            "--env.observation_width=96",
+            "--env.episode_length=3",
+            "--eval.n_episodes=1",
+            "--eval.batch_size=1",
+            "--eval.use_async_envs=false",
+            f"--output_dir={out}",
+        ]
+    )
     info = json.loads((out / "eval_info.json").read_text())
     assert set(info["per_group"]) == {"reach", "push"} and info["overall"]["n_episodes"] == 2
     assert 0.0 <= info["overall"]["pc_success"] <= 100.0
-    assert "observation.dacot" not in json.loads((checkpoints[3] / "config.json").read_text())["input_features"]
+    assert (
+        "observation.dacot" not in json.loads((checkpoints[3] / "config.json").read_text())["input_features"]
+    )
 
 
 def test_push_to_hub_uploads_everything_needed_to_reload(checkpoints, tmp_path):
@@ -141,25 +168,53 @@ def test_push_to_hub_uploads_everything_needed_to_reload(checkpoints, tmp_path):
         uploaded.setdefault(repo_id, []).extend(files)
         return SimpleNamespace(repo_url=SimpleNamespace(url=f"https://huggingface.co/{repo_id}"))
 
-    fake_create = lambda self, repo_id, **kw: SimpleNamespace(repo_id=repo_id, url=f"https://huggingface.co/{repo_id}")
-    with patch.object(HfApi, "create_repo", fake_create), patch.object(HfApi, "upload_folder", fake_upload), \
-            patch.object(ModelCard, "validate"):
-        from lerobot.common.train_utils import publish_trained_model  # what lerobot-train calls with push_to_hub
+    def fake_create(self, repo_id, **kw):
+        return SimpleNamespace(repo_id=repo_id, url=f"https://huggingface.co/{repo_id}")
 
-        pre, post = (PolicyProcessorPipeline.from_pretrained(path, config_filename=f"policy_{p}.json")
-                     for p in ("preprocessor", "postprocessor"))
+    with (
+        patch.object(HfApi, "create_repo", fake_create),
+        patch.object(HfApi, "upload_folder", fake_upload),
+        patch.object(ModelCard, "validate"),
+    ):
+        from lerobot.common.train_utils import (
+            publish_trained_model,  # what lerobot-train calls with push_to_hub
+        )
+
+        pre, post = (
+            PolicyProcessorPipeline.from_pretrained(path, config_filename=f"policy_{p}.json")
+            for p in ("preprocessor", "postprocessor")
+        )
         publish_trained_model(cfg, policy, pre, post, dataset_meta=None)
     files = set(uploaded["user/gstvla-tiny"])
-    assert {"config.json", "model.safetensors", "policy_preprocessor.json", "policy_postprocessor.json", "README.md"} <= files
-    assert "tokenizer_json" in (mirror / "policy_preprocessor.json").read_text()  # the tokenizer travels in json
+    assert {
+        "config.json",
+        "model.safetensors",
+        "policy_preprocessor.json",
+        "policy_postprocessor.json",
+        "README.md",
+    } <= files
+    assert (
+        "tokenizer_json" in (mirror / "policy_preprocessor.json").read_text()
+    )  # the tokenizer travels in json
     reloaded = GSTVLAPolicy.from_pretrained(mirror)  # everything needed to reload came through
-    assert all(torch.equal(a, b) for a, b in zip(reloaded.state_dict().values(), policy.state_dict().values()))
+    assert all(
+        torch.equal(a, b)
+        for a, b in zip(reloaded.state_dict().values(), policy.state_dict().values(), strict=True)
+    )
     PolicyProcessorPipeline.from_pretrained(mirror, config_filename="policy_preprocessor.json")
 
 
 def test_two_process_ddp_trains_every_stage_with_identical_ranks(dataset, tmp_path):
     out = tmp_path / "ddp.json"
-    run([str(BIN / "torchrun"), "--nproc_per_node=2", str(REPO / "tests/workers/ddp_stages.py"), str(dataset), str(out)])
+    run(
+        [
+            str(BIN / "torchrun"),
+            "--nproc_per_node=2",
+            str(REPO / "tests/workers/ddp_stages.py"),
+            str(dataset),
+            str(out),
+        ]
+    )
     report = json.loads(out.read_text())
     assert report["world"] == 2
     for stage, r in report["stages"].items():
@@ -169,10 +224,20 @@ def test_two_process_ddp_trains_every_stage_with_identical_ranks(dataset, tmp_pa
 
 
 def test_lerobot_train_under_torchrun_runs_stage_two(dataset, checkpoints, tmp_path):
-    log = run([str(BIN / "torchrun"), "--nproc_per_node=2", str(BIN / "lerobot-train"),
-               f"--config_path={REPO / 'policies_config/tiny_stage2.json'}", f"--policy.path={checkpoints[1]}",
-               "--policy.stage=2", "--dataset.repo_id=local/synthetic_rgbd", f"--dataset.root={dataset}", *COMMON,
-               f"--output_dir={tmp_path / 'ddp_s2'}"])
+    log = run(
+        [
+            str(BIN / "torchrun"),
+            "--nproc_per_node=2",
+            str(BIN / "lerobot-train"),
+            f"--config_path={REPO / 'policies_config/tiny_stage2.json'}",
+            f"--policy.path={checkpoints[1]}",
+            "--policy.stage=2",
+            "--dataset.repo_id=local/synthetic_rgbd",
+            f"--dataset.root={dataset}",
+            *COMMON,
+            f"--output_dir={tmp_path / 'ddp_s2'}",
+        ]
+    )
     assert "Effective batch size: 2 x 2 dp workers" in log
     assert (tmp_path / "ddp_s2/checkpoints/last/pretrained_model/model.safetensors").exists()
 
@@ -180,9 +245,22 @@ def test_lerobot_train_under_torchrun_runs_stage_two(dataset, checkpoints, tmp_p
 def test_lerobot_train_under_accelerate_launch(dataset, tmp_path):
     """The README's launcher (``accelerate launch $(which lerobot-train) ...``); this CPU machine runs it as one
     process (``--cpu``): the multi-GPU form needs GPUs, and two-process DDP is covered under torchrun above."""
-    log = run([str(BIN / "accelerate"), "launch", "--cpu", "--num_processes=1", "--num_machines=1",
-               "--mixed_precision=no", "--dynamo_backend=no", str(BIN / "lerobot-train"),
-               f"--config_path={REPO / 'policies_config/tiny_stage1.json'}", "--dataset.repo_id=local/synthetic_rgbd",
-               f"--dataset.root={dataset}", *COMMON, f"--output_dir={tmp_path / 'acc_s1'}"])
+    log = run(
+        [
+            str(BIN / "accelerate"),
+            "launch",
+            "--cpu",
+            "--num_processes=1",
+            "--num_machines=1",
+            "--mixed_precision=no",
+            "--dynamo_backend=no",
+            str(BIN / "lerobot-train"),
+            f"--config_path={REPO / 'policies_config/tiny_stage1.json'}",
+            "--dataset.repo_id=local/synthetic_rgbd",
+            f"--dataset.root={dataset}",
+            *COMMON,
+            f"--output_dir={tmp_path / 'acc_s1'}",
+        ]
+    )
     assert "Effective batch size: 2 x 1 dp workers" in log
     assert (tmp_path / "acc_s1/checkpoints/last/pretrained_model/model.safetensors").exists()

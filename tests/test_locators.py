@@ -27,15 +27,18 @@ def scene():
     return depth
 
 
-@pytest.mark.parametrize(("text", "want"), [
-    ("pick up the red cube and move it to the purple target", ("red cube", "purple target")),
-    ("pick up the green cube and place it on the purple target", ("green cube", "purple target")),
-    ("push the red cube to the purple target", ("red cube", "purple target")),
-    ("put the black bowl on the plate", ("black bowl", "plate")),
-    ("pick up the alphabet soup and place it in the basket", ("alphabet soup", "basket")),
-    ("open the top drawer of the cabinet", ("top drawer", None)),
-    ("turn on the stove", ("stove", None)),
-])
+@pytest.mark.parametrize(
+    ("text", "want"),
+    [
+        ("pick up the red cube and move it to the purple target", ("red cube", "purple target")),
+        ("pick up the green cube and place it on the purple target", ("green cube", "purple target")),
+        ("push the red cube to the purple target", ("red cube", "purple target")),
+        ("put the black bowl on the plate", ("black bowl", "plate")),
+        ("pick up the alphabet soup and place it in the basket", ("alphabet soup", "basket")),
+        ("open the top drawer of the cabinet", ("top drawer", None)),
+        ("turn on the stove", ("stove", None)),
+    ],
+)
 def test_instruction_names_target_and_place(text, want):
     assert parse_instruction(text) == want
 
@@ -99,26 +102,61 @@ def test_segmentation_labels_follow_the_instruction():
 @pytest.fixture(scope="module")
 def tiny_owlv2(tmp_path_factory):
     from tokenizers import Tokenizer, models, pre_tokenizers
-    from transformers import (Owlv2Config, Owlv2ForObjectDetection, Owlv2ImageProcessor, Owlv2Processor,
-                              PreTrainedTokenizerFast)
+    from transformers import (
+        Owlv2Config,
+        Owlv2ForObjectDetection,
+        Owlv2ImageProcessor,
+        Owlv2Processor,
+        PreTrainedTokenizerFast,
+    )
 
-    words = ["<unk>", "<pad>", "<s>", "</s>", "red", "green", "yellow", "cube", "purple", "target", "black", "bowl"]
+    words = [
+        "<unk>",
+        "<pad>",
+        "<s>",
+        "</s>",
+        "red",
+        "green",
+        "yellow",
+        "cube",
+        "purple",
+        "target",
+        "black",
+        "bowl",
+    ]
     tok = Tokenizer(models.WordLevel({w: i for i, w in enumerate(words)}, unk_token="<unk>"))
     tok.pre_tokenizer = pre_tokenizers.Whitespace()
-    tokenizer = PreTrainedTokenizerFast(tokenizer_object=tok, unk_token="<unk>", pad_token="<pad>",
-                                        bos_token="<s>", eos_token="</s>")
+    tokenizer = PreTrainedTokenizerFast(
+        tokenizer_object=tok, unk_token="<unk>", pad_token="<pad>", bos_token="<s>", eos_token="</s>"
+    )
     cfg = Owlv2Config(
-        text_config=dict(vocab_size=len(words), hidden_size=32, intermediate_size=64, num_hidden_layers=1,
-                         num_attention_heads=2, max_position_embeddings=16, pad_token_id=1, bos_token_id=2,
-                         eos_token_id=3),
-        vision_config=dict(hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2,
-                           image_size=64, patch_size=16),
-        projection_dim=32)
+        text_config={
+            "vocab_size": len(words),
+            "hidden_size": 32,
+            "intermediate_size": 64,
+            "num_hidden_layers": 1,
+            "num_attention_heads": 2,
+            "max_position_embeddings": 16,
+            "pad_token_id": 1,
+            "bos_token_id": 2,
+            "eos_token_id": 3,
+        },
+        vision_config={
+            "hidden_size": 32,
+            "intermediate_size": 64,
+            "num_hidden_layers": 1,
+            "num_attention_heads": 2,
+            "image_size": 64,
+            "patch_size": 16,
+        },
+        projection_dim=32,
+    )
     torch.manual_seed(0)
     folder = tmp_path_factory.mktemp("owlv2")
     Owlv2ForObjectDetection(cfg).save_pretrained(folder)
-    Owlv2Processor(image_processor=Owlv2ImageProcessor(size={"height": 64, "width": 64}),
-                   tokenizer=tokenizer).save_pretrained(folder)
+    Owlv2Processor(
+        image_processor=Owlv2ImageProcessor(size={"height": 64, "width": 64}), tokenizer=tokenizer
+    ).save_pretrained(folder)
     return str(folder)
 
 

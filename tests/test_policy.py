@@ -9,15 +9,20 @@ import numpy as np
 import pytest
 import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
-from lerobot.policies.factory import get_policy_class, make_policy, make_policy_config, make_pre_post_processors
+from lerobot.policies.factory import (
+    get_policy_class,
+    make_policy,
+    make_policy_config,
+    make_pre_post_processors,
+)
 from lerobot.processor import PolicyProcessorPipeline
 from lerobot.utils.constants import OBS_LANGUAGE_TOKENS, OBS_STATE
+from synthetic_data import ACTION_DIM, SIZE, STATE_DIM, K, make_dataset
 
 import lerobot_policy_gstvla  # noqa: F401  (registers the plugin as LeRobot would)
 from lerobot_gstvla.configuration_gstvla import OBS_DACOT_TOKENS, GSTVLAConfig
 from lerobot_gstvla.modeling_gstvla import STAGE_ROLES, GSTVLAPolicy
 from lerobot_gstvla.processor_gstvla import GSTVLACameraProcessorStep
-from synthetic_data import ACTION_DIM, K, SIZE, STATE_DIM, make_dataset
 
 CHUNK = 10
 
@@ -26,8 +31,12 @@ CHUNK = 10
 def dataset(tmp_path_factory):
     root = tmp_path_factory.mktemp("ds") / "synthetic"
     make_dataset(root)
-    return LeRobotDataset("local/synthetic_rgbd", root=root, depth_output_unit="m",
-                          delta_timestamps={"action": [i / 10 for i in range(CHUNK)]})
+    return LeRobotDataset(
+        "local/synthetic_rgbd",
+        root=root,
+        depth_output_unit="m",
+        delta_timestamps={"action": [i / 10 for i in range(CHUNK)]},
+    )
 
 
 def tiny(**kw) -> GSTVLAConfig:
@@ -51,13 +60,17 @@ def test_classes_resolve_by_lerobot_convention():
     assert get_policy_class("gstvla") is GSTVLAPolicy
     cfg = make_policy_config("gstvla")
     assert isinstance(cfg, GSTVLAConfig) and cfg.type == "gstvla" and GSTVLAPolicy.name == "gstvla"
-    assert cfg.gst.num_queries == 128 and cfg.reasoning.lora_r == 16 and cfg.loss.cot_weight == 0.5  # paper numbers
+    assert (
+        cfg.gst.num_queries == 128 and cfg.reasoning.lora_r == 16 and cfg.loss.cot_weight == 0.5
+    )  # paper numbers
 
 
 def test_plugin_is_discovered_by_its_distribution_name():
     import importlib.metadata
 
-    assert importlib.metadata.distribution("lerobot_policy_gstvla").metadata["Name"] == "lerobot_policy_gstvla"
+    assert (
+        importlib.metadata.distribution("lerobot_policy_gstvla").metadata["Name"] == "lerobot_policy_gstvla"
+    )
 
 
 def test_forward_gives_the_same_float_keys_every_step_and_does_not_mutate_the_batch(built, dataset):
@@ -109,8 +122,11 @@ def test_stage_freezing_follows_the_design_table(built):
         in_groups = [p for g in groups for p in g["params"]]
         assert all(p.requires_grad for p in in_groups)
         assert len(in_groups) == sum(p.requires_grad for p in policy.parameters())
-        assert {g["name"] for g in groups} == {1: {"heads", "expert"}, 2: {"lora", "heads", "expert", "lm_base"},
-                                                3: {"lora", "heads", "expert", "lm_base"}}[stage]
+        assert {g["name"] for g in groups} == {
+            1: {"heads", "expert"},
+            2: {"lora", "heads", "expert", "lm_base"},
+            3: {"lora", "heads", "expert", "lm_base"},
+        }[stage]
         assert all(g["lr"] == policy.config.stage_lr for g in groups)
     assert not any(p.requires_grad for role, p in roles.values() if role == "encoder")
     policy.config.stage = 2
@@ -176,7 +192,12 @@ def test_a_different_instruction_gives_different_actions(built, dataset):
     raw = raw_batch(dataset, n=1)
     noise = torch.zeros(1, CHUNK, ACTION_DIM)
     a = policy.predict_action_chunk(pre(raw), noise=noise)
-    raw2 = dict(raw, task=["push the blue block to the left"] if raw["task"][0] != "push the blue block to the left" else ["pick up the red cube"])
+    raw2 = dict(
+        raw,
+        task=["push the blue block to the left"]
+        if raw["task"][0] != "push the blue block to the left"
+        else ["pick up the red cube"],
+    )
     b = policy.predict_action_chunk(pre(raw2), noise=noise)
     assert not torch.allclose(a, b)
 
@@ -189,7 +210,9 @@ def test_save_and_load_round_trip_is_bit_identical(built, dataset, tmp_path):
     from safetensors.torch import load_file
 
     stored = load_file(tmp_path / "model.safetensors")
-    assert stored and not any(k.startswith("model.semantic_encoder.") for k in stored)  # rebuilt from the wheel
+    assert stored and not any(
+        k.startswith("model.semantic_encoder.") for k in stored
+    )  # rebuilt from the wheel
     loaded = GSTVLAPolicy.from_pretrained(tmp_path)
     sd, sd2 = policy.state_dict(), loaded.state_dict()
     assert sd.keys() == sd2.keys() and all(torch.equal(sd[k], sd2[k]) for k in sd)
@@ -200,12 +223,17 @@ def test_save_and_load_round_trip_is_bit_identical(built, dataset, tmp_path):
     assert torch.equal(b[OBS_STATE], b2[OBS_STATE])
     noise = torch.randn(2, CHUNK, ACTION_DIM, generator=torch.Generator().manual_seed(0))
     policy.eval()
-    assert torch.equal(policy.predict_action_chunk(b, noise=noise), loaded.predict_action_chunk(b2, noise=noise))
+    assert torch.equal(
+        policy.predict_action_chunk(b, noise=noise), loaded.predict_action_chunk(b2, noise=noise)
+    )
 
 
 def test_constant_intrinsics_from_the_config_and_a_clear_error_without_any(dataset):
     step = GSTVLACameraProcessorStep(camera="front", image_size=SIZE, intrinsics=K.tolist())
-    obs = {"observation.images.front": torch.rand(1, 3, SIZE, SIZE), "observation.depth.front": torch.ones(1, 1, SIZE, SIZE)}
+    obs = {
+        "observation.images.front": torch.rand(1, 3, SIZE, SIZE),
+        "observation.depth.front": torch.ones(1, 1, SIZE, SIZE),
+    }
     out = step.observation(dict(obs))
     assert torch.equal(out["observation.intrinsics.front"][0], torch.as_tensor(K))
     with pytest.raises(KeyError, match="observation.intrinsics.front"):
@@ -226,13 +254,22 @@ def test_boundary_errors_name_the_key():
     step = GSTVLACameraProcessorStep(camera="front", image_size=SIZE, intrinsics=K.tolist())
     img = torch.rand(1, 3, SIZE, SIZE)
     with pytest.raises(ValueError, match="observation.depth.front is"):
-        step.observation({"observation.images.front": img, "observation.depth.front": torch.ones(1, 1, 32, 32)})
+        step.observation(
+            {"observation.images.front": img, "observation.depth.front": torch.ones(1, 1, 32, 32)}
+        )
     with pytest.raises(KeyError, match="observation.depth.front missing"):
         step.observation({"observation.images.front": img})
     with pytest.raises(ValueError, match="depth_output_unit=m"):  # millimetres read as metres
-        step.observation({"observation.images.front": img, "observation.depth.front": torch.full((1, 1, SIZE, SIZE), 800.0)})
+        step.observation(
+            {
+                "observation.images.front": img,
+                "observation.depth.front": torch.full((1, 1, SIZE, SIZE), 800.0),
+            }
+        )
     mm = GSTVLACameraProcessorStep(camera="front", image_size=SIZE, intrinsics=K.tolist(), depth_unit="mm")
-    out = mm.observation({"observation.images.front": img, "observation.depth.front": torch.full((1, 1, SIZE, SIZE), 800.0)})
+    out = mm.observation(
+        {"observation.images.front": img, "observation.depth.front": torch.full((1, 1, SIZE, SIZE), 800.0)}
+    )
     assert torch.allclose(out["observation.depth.front"], torch.full((1, 1, SIZE, SIZE), 0.8))
 
 
@@ -240,7 +277,9 @@ def test_non_finite_depth_is_masked_not_propagated():
     step = GSTVLACameraProcessorStep(camera="front", image_size=SIZE, intrinsics=K.tolist())
     depth = torch.ones(1, 1, SIZE, SIZE)
     depth[0, 0, 0, :3] = torch.tensor([float("nan"), float("inf"), -1.0])
-    out = step.observation({"observation.images.front": torch.rand(1, 3, SIZE, SIZE), "observation.depth.front": depth})
+    out = step.observation(
+        {"observation.images.front": torch.rand(1, 3, SIZE, SIZE), "observation.depth.front": depth}
+    )
     d = out["observation.depth.front"]
     assert torch.isfinite(d).all() and d[0, 0, 0, :3].tolist() == [0.0, 0.0, 0.0] and d[0, 0, 1, 0] == 1.0
 
@@ -253,7 +292,7 @@ def test_missing_instruction_and_missing_dacot_are_clear_errors(built, dataset):
     b = pre({k: v for k, v in raw.items() if not k.startswith("observation.dacot")})
     with pytest.raises(KeyError, match="gstvla-annotate"):
         policy.forward(b)
-    assert STATE_DIM == b[OBS_STATE].shape[-1]
+    assert b[OBS_STATE].shape[-1] == STATE_DIM
 
 
 def test_a_checkpoint_that_does_not_match_the_config_is_an_error(built, tmp_path):
@@ -281,11 +320,13 @@ def test_depth_resize_is_centred_on_pixels_like_the_rescaled_K():
         return d / (rays @ n)  # z of the hit point
 
     step = GSTVLACameraProcessorStep(camera="front", image_size=224)
-    obs = step.observation({
-        "observation.images.front": torch.zeros(1, 3, H, W),
-        "observation.depth.front": plane_depth(K, H, W)[None, None],
-        "observation.intrinsics.front": K[None],
-    })
+    obs = step.observation(
+        {
+            "observation.images.front": torch.zeros(1, 3, H, W),
+            "observation.depth.front": plane_depth(K, H, W)[None, None],
+            "observation.intrinsics.front": K[None],
+        }
+    )
     expected = plane_depth(obs["observation.intrinsics.front"][0], 224, 224)
     got = obs["observation.depth.front"][0, 0]
     # half a source pixel of the plane's depth gradient bounds the error of the centred rule
@@ -293,5 +334,7 @@ def test_depth_resize_is_centred_on_pixels_like_the_rescaled_K():
     dv = (plane_depth(K, H, W)[1:] - plane_depth(K, H, W)[:-1]).abs().max()
     assert (got - expected).abs().max() <= 0.5 * (du + dv) + 1e-5
     # the floor rule (plain nearest) is off by more than that: shifted towards the top-left
-    floor = torch.nn.functional.interpolate(plane_depth(K, H, W)[None, None], size=(224, 224), mode="nearest")[0, 0]
+    floor = torch.nn.functional.interpolate(
+        plane_depth(K, H, W)[None, None], size=(224, 224), mode="nearest"
+    )[0, 0]
     assert (floor - expected).abs().max() > 0.5 * (du + dv) + 1e-5

@@ -15,8 +15,11 @@ CONFIGS = Path(__file__).resolve().parents[1] / "policies_config"
 
 
 def test_files_match_the_generator():
-    proc = subprocess.run([sys.executable, "-m", "lerobot_gstvla.scripts.policy_configs", "--check"],
-                          capture_output=True, text=True)
+    proc = subprocess.run(
+        [sys.executable, "-m", "lerobot_gstvla.scripts.policy_configs", "--check"],
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode == 0, proc.stderr[-2000:]
 
 
@@ -31,8 +34,13 @@ def test_each_file_parses_as_a_train_config(path):
 
 
 def test_ablation_files_switch_exactly_what_their_name_says():
-    parse = lambda name: draccus.parse(TrainPipelineConfig, config_path=CONFIGS / f"ablation_{name}.json",
-                                       args=["--dataset.repo_id=local/x"]).policy
+    def parse(name):
+        return draccus.parse(
+            TrainPipelineConfig,
+            config_path=CONFIGS / f"ablation_{name}.json",
+            args=["--dataset.repo_id=local/x"],
+        ).policy
+
     assert parse("ng_64").gst.num_queries == 64 and parse("ng_256").gst.num_queries == 256
     assert parse("no_dacot").reasoning.use_cot is False
     assert parse("no_c2").reasoning.thoughts == ("c1", "c3", "c4")
@@ -40,4 +48,8 @@ def test_ablation_files_switch_exactly_what_their_name_says():
     assert parse("tokens_dense_depth").gst.token_type == "dense_depth"
     assert parse("dense_ffn").expert.use_moe is False and parse("no_stage1").stage == 2
     paper = parse("isotropic")
-    assert paper.gst.isotropic and paper.gst.num_queries == 128 and paper.encoder.semantic_name == "google/siglip-so400m-patch14-224"
+    assert (
+        paper.gst.isotropic
+        and paper.gst.num_queries == 128
+        and paper.encoder.semantic_name == "google/siglip-so400m-patch14-224"
+    )

@@ -27,8 +27,17 @@ def _cfg(family: str = "qwen2", **kw) -> ReasoningConfig:
         "vocab_size": 300,
         "max_position_embeddings": 256,
     }
-    base = dict(lm_name=None, lm_config=lm, tokenizer="byte", projector_heads=4, cot_cross_attn_heads=4,
-                lora_r=4, lora_alpha=8, num_action_queries=3, max_cot_tokens=24)
+    base = {
+        "lm_name": None,
+        "lm_config": lm,
+        "tokenizer": "byte",
+        "projector_heads": 4,
+        "cot_cross_attn_heads": 4,
+        "lora_r": 4,
+        "lora_alpha": 8,
+        "num_action_queries": 3,
+        "max_cot_tokens": 24,
+    }
     return ReasoningConfig(**{**base, **kw})
 
 
@@ -52,22 +61,29 @@ def _inputs(core, instructions=("pick up the cube", "open it"), cots=("c1: (0.10
     raw_mask[-1, -3:] = False  # some invalid patches
     ii, im = encode_instructions(core.tokenizer, list(instructions), 48)
     ci, cm = encode_cot(core.tokenizer, list(cots), 64)
-    return dict(
-        pooled=torch.randn(b, N_G, D_G, generator=g),
-        semantic=torch.randn(b, N_P, C, generator=g),
-        raw_tokens=torch.randn(b, N_P, D_G, generator=g),
-        raw_mask=raw_mask,
-        instruction_ids=ii,
-        instruction_mask=im,
-        state=torch.randn(b, S, generator=g),
-    ), ci, cm
+    return (
+        {
+            "pooled": torch.randn(b, N_G, D_G, generator=g),
+            "semantic": torch.randn(b, N_P, C, generator=g),
+            "raw_tokens": torch.randn(b, N_P, D_G, generator=g),
+            "raw_mask": raw_mask,
+            "instruction_ids": ii,
+            "instruction_mask": im,
+            "state": torch.randn(b, S, generator=g),
+        },
+        ci,
+        cm,
+    )
 
 
 def _row(inputs: dict, i: int) -> dict:
     """Sample i alone, its padding stripped."""
     out = {k: v[i : i + 1] for k, v in inputs.items()}
     n = int(out["instruction_mask"].sum())
-    out["instruction_ids"], out["instruction_mask"] = out["instruction_ids"][:, :n], out["instruction_mask"][:, :n]
+    out["instruction_ids"], out["instruction_mask"] = (
+        out["instruction_ids"][:, :n],
+        out["instruction_mask"][:, :n],
+    )
     return out
 
 
@@ -152,7 +168,9 @@ def test_cot_loss_ignores_prompt_padding_and_action_query_positions():
     terms = [-logp[b, p - 1 + t, ci[b, t]] for b in range(2) for t in range(ci.shape[1]) if cm[b, t]]
     torch.testing.assert_close(out.cot_loss, torch.stack(terms).mean(), rtol=1e-5, atol=1e-6)
     # Garbage at padded instruction / CoT positions and other action queries leave L_CoT unchanged.
-    noisy = dict(inputs, instruction_ids=inputs["instruction_ids"].masked_fill(~inputs["instruction_mask"], 77))
+    noisy = dict(
+        inputs, instruction_ids=inputs["instruction_ids"].masked_fill(~inputs["instruction_mask"], 77)
+    )
     with torch.no_grad():
         core.action_queries.normal_()
     again = core(**noisy, cot_ids=ci.masked_fill(~cm, 55), cot_mask=cm)
@@ -183,7 +201,9 @@ def test_lora_sits_only_on_self_attention_and_psi():
     cfg = core.cfg
     lora_modules = {n.rsplit(".lora_", 1)[0] for n in core.parameter_groups()["lora"]}
     projections = ("q_proj", "k_proj", "v_proj", "o_proj")
-    lm_attn = {f"lm.{n}" for n, _ in core.lm.named_modules() if n.endswith(projections) and ".self_attn." in n}
+    lm_attn = {
+        f"lm.{n}" for n, _ in core.lm.named_modules() if n.endswith(projections) and ".self_attn." in n
+    }
     psi = {f"projector.{n}" for n, m in core.projector.named_modules() if hasattr(m, "base_layer")}
     assert len(lm_attn) == 4 * 2 and len(psi) == 4 * cfg.projector_layers + 1
     assert lora_modules == lm_attn | psi
@@ -291,8 +311,9 @@ def test_tiny_preset_overfits_one_chain_and_generates_it_back():
     torch.manual_seed(0)
     cfg = tiny_reasoning_config()
     core = ReasoningCore(cfg, token_dim=D_G, semantic_dim=C, state_dim=S)
-    record = DaCoT(centroid=(0.15, -0.08, 0.42), contact_offset=(0.0, 0.01, -0.03),
-                   grasp=(0.0, 0.0, 0.05, 0.0, 0.0, 0.1))
+    record = DaCoT(
+        centroid=(0.15, -0.08, 0.42), contact_offset=(0.0, 0.01, -0.03), grasp=(0.0, 0.0, 0.05, 0.0, 0.0, 0.1)
+    )
     inputs, _, _ = _inputs(core, instructions=("pick up the red cube",), cots=("x",))
     ci, cm = encode_cot(core.tokenizer, [render(record)], cfg.max_cot_tokens)
     opt = torch.optim.Adam(core.parameters(), lr=3e-3)

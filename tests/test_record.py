@@ -57,8 +57,17 @@ def test_ground_truth_keys_are_not_policy_inputs(recorded):
     _, ds = recorded
     sim = {k for k in ds.meta.features if k.startswith("sim.")}
     assert sim == {
-        "sim.ee_pose", "sim.camera_extrinsics.front", "sim.object_poses", "sim.object_half_extents",
-        "sim.object_valid", "sim.target_object", "sim.goal", "sim.gripper_open", "sim.expert_phase", "sim.seed", "sim.segmentation.front",
+        "sim.ee_pose",
+        "sim.camera_extrinsics.front",
+        "sim.object_poses",
+        "sim.object_half_extents",
+        "sim.object_valid",
+        "sim.target_object",
+        "sim.goal",
+        "sim.gripper_open",
+        "sim.expert_phase",
+        "sim.seed",
+        "sim.segmentation.front",
     }
     assert ds.meta.camera_keys == ["observation.images.front", "observation.depth.front"]
 
@@ -88,9 +97,20 @@ def _progress(root):
 
 def _reach_command(root):
     """gstvla-record of 6 reach episodes at 64 px into ``root``, and its environment."""
-    cmd = [sys.executable, "-m", "lerobot_gstvla.scripts.record", "--env.type=gstvla_fetch", "--env.task=reach",
-           "--env.observation_height=64", "--env.observation_width=64", "--episodes=6", "--segmentation=false",
-           "--dataset.repo_id=local/reach", f"--dataset.root={root}", "--dataset.video=false"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "lerobot_gstvla.scripts.record",
+        "--env.type=gstvla_fetch",
+        "--env.task=reach",
+        "--env.observation_height=64",
+        "--env.observation_width=64",
+        "--episodes=6",
+        "--segmentation=false",
+        "--dataset.repo_id=local/reach",
+        f"--dataset.root={root}",
+        "--dataset.video=false",
+    ]
     return cmd, dict(os.environ, MUJOCO_GL="egl", HF_HUB_OFFLINE="1")
 
 
@@ -139,7 +159,9 @@ def test_several_tasks_cycle_in_one_dataset_with_padded_objects(tmp_path):
     first = ds[0]
     last = ds[len(ds) - 1]
     assert first["task"] == "move the gripper to the purple target"  # episode 0: reach, no cube
-    assert last["task"].startswith("pick up the ") and last["task"].endswith("cube and place it on the purple target")
+    assert last["task"].startswith("pick up the ") and last["task"].endswith(
+        "cube and place it on the purple target"
+    )
     assert first["sim.object_valid"].tolist() == [False, False, False]
     assert last["sim.object_valid"].tolist() == [True, True, True]
     assert first["sim.object_poses"].abs().sum() == 0 and last["sim.object_poses"].abs().sum() > 0
@@ -161,21 +183,24 @@ def _episodes(task: str, seed: int, n_objects: int, variants: list[dict]) -> lis
 def test_hold_steps_record_the_expert_holding_after_success():
     (plain, ok), (held, ok_held) = _episodes("reach", 3, 0, [{}, {"hold_steps": 4}])
     assert ok and ok_held and len(held) == len(plain) + 4
-    for a, b in zip(plain, held):  # the same episode up to the success step
+    for a, b in zip(plain, held, strict=True):  # the same episode up to the success step
         np.testing.assert_array_equal(a["action"], b["action"])
     goal = held[-1]["sim.goal"]
-    for frame in held[len(plain):]:  # at the goal (within the 5 cm success radius), moving less and less
+    for frame in held[len(plain) :]:  # at the goal (within the 5 cm success radius), moving less and less
         assert np.linalg.norm(frame["sim.ee_pose"][:3] - goal) < 0.05
-    moves = [np.abs(f["action"][:3]).max() for f in held[len(plain):]]
+    moves = [np.abs(f["action"][:3]).max() for f in held[len(plain) :]]
     assert moves[-1] < moves[0] and moves[-1] < 0.2
 
 
 def test_action_noise_executes_a_perturbed_action_and_records_the_experts():
     from lerobot_gstvla.envs.experts import STEP_M
 
-    (clean, _), (noisy, _), (again, _) = _episodes("pick_place", 11, 1, [{}, {"action_noise": 0.3},
-                                                                         {"action_noise": 0.3}])
-    assert [f["action"].tolist() for f in noisy] == [f["action"].tolist() for f in again]  # seeded by the episode
+    (clean, _), (noisy, _), (again, _) = _episodes(
+        "pick_place", 11, 1, [{}, {"action_noise": 0.3}, {"action_noise": 0.3}]
+    )
+    assert [f["action"].tolist() for f in noisy] == [
+        f["action"].tolist() for f in again
+    ]  # seeded by the episode
     # the second frame's state differs from the clean run's by the noise of the first step (5 cm per unit)
     shift = np.linalg.norm(noisy[1]["sim.ee_pose"][:3] - clean[1]["sim.ee_pose"][:3])
     assert 0.002 < shift < 0.05
@@ -200,7 +225,10 @@ def test_a_killed_run_keeps_every_saved_episode_loadable_and_resumes(tmp_path):
     assert 2 <= len(kept) < 6, "the run was not killed early enough"
     ds = LeRobotDataset("local/reach", root=root, depth_output_unit="m")  # loadable as it is
     assert ds.meta.total_episodes in (len(kept), len(kept) + 1)  # + the episode saved as the kill came
-    assert len(ds) == ds.meta.total_frames and int(ds[len(ds) - 1]["episode_index"]) == ds.meta.total_episodes - 1
+    assert (
+        len(ds) == ds.meta.total_frames
+        and int(ds[len(ds) - 1]["episode_index"]) == ds.meta.total_episodes - 1
+    )
     rerun = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=180)
     assert rerun.returncode == 0, rerun.stderr[-2000:]
     ds = LeRobotDataset("local/reach", root=root, depth_output_unit="m")

@@ -17,10 +17,10 @@ import pytest
 import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.policies.factory import make_policy, make_pre_post_processors
+from synthetic_data import ACTION_DIM, SIZE, STATE_DIM, TASKS, K, make_dataset
 
 import lerobot_policy_gstvla  # noqa: F401
 from lerobot_gstvla.configuration_gstvla import GSTVLAConfig
-from synthetic_data import ACTION_DIM, K, SIZE, STATE_DIM, TASKS, make_dataset
 
 BIN = Path(sys.executable).parent
 DEPLOYMENT, SEMANTICS = "gstvla-tiny", "gstvla-test-v1"
@@ -45,11 +45,15 @@ def free_port() -> int:
 def features():
     from lerobot.utils.feature_spec import FeatureSpec
 
-    spec = lambda name, shape, dtype, kind="tensor": FeatureSpec(name, shape, dtype, kind, semantics=SEMANTICS)
-    return (spec("observation.images.front", (SIZE, SIZE, 3), "uint8", "rgb"),
-            spec("observation.depth.front", (1, SIZE, SIZE), "float32"),
-            spec("observation.intrinsics.front", (3, 3), "float32"),
-            spec("observation.state", (STATE_DIM,), "float32")), spec("action", (ACTION_DIM,), "float32")
+    def spec(name, shape, dtype, kind="tensor"):
+        return FeatureSpec(name, shape, dtype, kind, semantics=SEMANTICS)
+
+    return (
+        spec("observation.images.front", (SIZE, SIZE, 3), "uint8", "rgb"),
+        spec("observation.depth.front", (1, SIZE, SIZE), "float32"),
+        spec("observation.intrinsics.front", (3, 3), "float32"),
+        spec("observation.state", (STATE_DIM,), "float32"),
+    ), spec("action", (ACTION_DIM,), "float32")
 
 
 @pytest.fixture(scope="module")
@@ -66,18 +70,30 @@ def server(tmp_path_factory):
         part.save_pretrained(ckpt)
     port = free_port()
     feats, action = features()
-    yaml = [f"deployment: {DEPLOYMENT}", f"model: {{repo_or_path: {ckpt}, device: cpu}}", f"semantics: {SEMANTICS}",
-            "features:"]
-    yaml += [f"  - {{name: {f.name}, shape: {list(f.shape)}, dtype: {f.dtype}, kind: {f.kind}, semantics: {SEMANTICS}}}"
-             for f in feats]
-    yaml += [f"action_feature: {{name: action, shape: [{ACTION_DIM}], dtype: float32, semantics: {SEMANTICS}}}",
-             "execution: {supported_modes: [chunk], action_fps: 10, warmup_calls: 1}",
-             f'zenoh: {{listen_endpoints: ["tcp/127.0.0.1:{port}"]}}']
+    yaml = [
+        f"deployment: {DEPLOYMENT}",
+        f"model: {{repo_or_path: {ckpt}, device: cpu}}",
+        f"semantics: {SEMANTICS}",
+        "features:",
+    ]
+    yaml += [
+        f"  - {{name: {f.name}, shape: {list(f.shape)}, dtype: {f.dtype}, kind: {f.kind}, semantics: {SEMANTICS}}}"
+        for f in feats
+    ]
+    yaml += [
+        f"action_feature: {{name: action, shape: [{ACTION_DIM}], dtype: float32, semantics: {SEMANTICS}}}",
+        "execution: {supported_modes: [chunk], action_fps: 10, warmup_calls: 1}",
+        f'zenoh: {{listen_endpoints: ["tcp/127.0.0.1:{port}"]}}',
+    ]
     (tmp / "server.yaml").write_text("\n".join(yaml) + "\n")
-    log = open(tmp / "server.log", "w")
+    log = open(tmp / "server.log", "w")  # noqa: SIM115  (held by the server process, closed in finally)
     env = {**os.environ, "HF_HUB_OFFLINE": "1"}
-    proc = subprocess.Popen([str(BIN / "gstvla-serve"), f"--config_path={tmp / 'server.yaml'}"], env=env,
-                            stdout=log, stderr=subprocess.STDOUT)
+    proc = subprocess.Popen(
+        [str(BIN / "gstvla-serve"), f"--config_path={tmp / 'server.yaml'}"],
+        env=env,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
     try:
         yield port, feats, action, tmp / "server.log", proc
     finally:
@@ -91,18 +107,23 @@ def connect(port, feats, action, log: Path, proc, timeout_s: float = 240.0):
     from lerobot.inference import RemoteInferenceConfig
     from lerobot.remote_inference import RemoteClient
 
-    cfg = RemoteInferenceConfig(endpoint=f"tcp/127.0.0.1:{port}", deployment=DEPLOYMENT, semantics=SEMANTICS,
-                                chunk_merge="append")
+    cfg = RemoteInferenceConfig(
+        endpoint=f"tcp/127.0.0.1:{port}", deployment=DEPLOYMENT, semantics=SEMANTICS, chunk_merge="append"
+    )
     deadline, last = time.monotonic() + timeout_s, None
     while time.monotonic() < deadline and proc.poll() is None:
         try:
             client = RemoteClient.connect(cfg)
-            client.admit(features=feats, action_feature=action, semantics=SEMANTICS, action_interval=0.1, mode="chunk")
+            client.admit(
+                features=feats, action_feature=action, semantics=SEMANTICS, action_interval=0.1, mode="chunk"
+            )
             return client
         except Exception as e:  # the server is still loading: no queryable yet
             last = e
             time.sleep(2.0)
-    raise AssertionError(f"no server answered (exit code {proc.poll()}) ({last}); server log:\n{log.read_text()[-3000:]}")
+    raise AssertionError(
+        f"no server answered (exit code {proc.poll()}) ({last}); server log:\n{log.read_text()[-3000:]}"
+    )
 
 
 def request(client, values: dict):
@@ -110,16 +131,26 @@ def request(client, values: dict):
     from lerobot.policies import QueueSnapshot
 
     obs = ObservationSnapshot(values, time.monotonic(), TASKS[0], observation_id=uuid.uuid4().hex)
-    return ChunkRequest(obs, QueueSnapshot(client.generation, 0, 0, None, None, ()), uuid.uuid4().hex,
-                        client.generation, ExecutionMode.CHUNK, 0, time.monotonic())
+    return ChunkRequest(
+        obs,
+        QueueSnapshot(client.generation, 0, 0, None, None, ()),
+        uuid.uuid4().hex,
+        client.generation,
+        ExecutionMode.CHUNK,
+        0,
+        time.monotonic(),
+    )
 
 
 def observation(rng) -> dict:
     depth = np.full((1, SIZE, SIZE), 0.8, np.float32)
     depth[:, 20:30, 20:30] = 0.7
-    return {"observation.images.front": rng.integers(0, 255, (SIZE, SIZE, 3), dtype=np.uint8),
-            "observation.depth.front": depth, "observation.intrinsics.front": K.copy(),
-            "observation.state": rng.standard_normal(STATE_DIM).astype(np.float32)}
+    return {
+        "observation.images.front": rng.integers(0, 255, (SIZE, SIZE, 3), dtype=np.uint8),
+        "observation.depth.front": depth,
+        "observation.intrinsics.front": K.copy(),
+        "observation.state": rng.standard_normal(STATE_DIM).astype(np.float32),
+    }
 
 
 def test_client_gets_chunks_and_a_malformed_observation_is_rejected_while_serving_goes_on(server):
@@ -129,7 +160,9 @@ def test_client_gets_chunks_and_a_malformed_observation_is_rejected_while_servin
     try:
         chunk = client.infer(request(client, observation(rng)))
         actions = torch.as_tensor(chunk.canonical_actions)
-        assert actions.shape == (5, ACTION_DIM) and torch.isfinite(actions).all()  # n_action_steps = 5 per chunk
+        assert (
+            actions.shape == (5, ACTION_DIM) and torch.isfinite(actions).all()
+        )  # n_action_steps = 5 per chunk
 
         bad = observation(rng)
         bad["observation.depth.front"] = np.zeros((1, SIZE, SIZE // 2), np.float32)  # wrong shape

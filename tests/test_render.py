@@ -66,7 +66,9 @@ def test_per_ray_order_composites_along_the_ray_where_the_z_order_differs():
     by_z = aA * pA + (1 - aA) * aB * pB  # A first by camera z
     got_ray, acc = render_rays(f, d, replace(cfg, order="ray"))
     got_z, _ = render_rays(f, d, replace(cfg, order="z"))
-    assert math.isclose(got_ray.item(), by_ray, rel_tol=1e-9) and math.isclose(got_z.item(), by_z, rel_tol=1e-9)
+    assert math.isclose(got_ray.item(), by_ray, rel_tol=1e-9) and math.isclose(
+        got_z.item(), by_z, rel_tol=1e-9
+    )
     assert math.isclose(acc.item(), aB + (1 - aB) * aA, rel_tol=1e-9) and abs(by_ray - by_z) > 0.05
 
 
@@ -93,7 +95,9 @@ def test_off_axis_distance_is_converted_to_z_depth():
     cfg = replace(CFG, normalize_weights=True)
     z, _ = render_rays(f, d, cfg)
     dist, _ = render_rays(f, d, replace(cfg, compare_z_depth=False))
-    assert math.isclose(z.item(), 1.5, rel_tol=1e-6) and math.isclose(dist.item(), c.norm().item(), rel_tol=1e-6)
+    assert math.isclose(z.item(), 1.5, rel_tol=1e-6) and math.isclose(
+        dist.item(), c.norm().item(), rel_tol=1e-6
+    )
 
 
 def test_gaussians_behind_the_camera_or_invalid_are_ignored():
@@ -137,30 +141,41 @@ def test_chunked_rendering_equals_the_reference_forward_and_backward(distance, o
     cfg = replace(CFG, ray_chunk=7, distance=distance, order=order)
     f = random_field(dtype=torch.float64)
     leaves = [t.clone().requires_grad_(True) for t in f[:3]]
-    dirs = F.normalize(torch.randn(2, 30, 3, dtype=torch.float64) * 0.2 + torch.tensor([0, 0, 1.0], dtype=torch.float64), dim=-1)
+    dirs = F.normalize(
+        torch.randn(2, 30, 3, dtype=torch.float64) * 0.2 + torch.tensor([0, 0, 1.0], dtype=torch.float64),
+        dim=-1,
+    )
     outs = []
     for fn in (render_rays, render_rays_reference):
         d, _ = fn(GaussianField(*leaves, f.valid), dirs, cfg)
         grads = torch.autograd.grad(d.square().sum(), leaves)
         outs.append((d, grads))
     assert torch.allclose(outs[0][0], outs[1][0], atol=1e-12)
-    for a, b in zip(outs[0][1], outs[1][1]):
+    for a, b in zip(outs[0][1], outs[1][1], strict=True):
         assert torch.allclose(a, b, atol=1e-10)
 
 
 @pytest.mark.parametrize("distance,order", [("paper", "z"), ("perpendicular", "z"), ("perpendicular", "ray")])
 def test_render_gradcheck_through_mu_sigma_alpha(distance, order):
     f = random_field(B=1, N=3, dtype=torch.float64, seed=1)
-    dirs = F.normalize(torch.randn(1, 4, 3, dtype=torch.float64) * 0.2 + torch.tensor([0, 0, 1.0], dtype=torch.float64), dim=-1)
+    dirs = F.normalize(
+        torch.randn(1, 4, 3, dtype=torch.float64) * 0.2 + torch.tensor([0, 0, 1.0], dtype=torch.float64),
+        dim=-1,
+    )
     cfg = replace(CFG, ray_chunk=2, distance=distance, alpha_max=0.999, order=order)
     leaves = [t.clone().requires_grad_(True) for t in f[:3]]
-    fn = lambda m, s, a: render_rays(GaussianField(m, s, a, f.valid), dirs, cfg)[0]
+
+    def fn(m, s, a):
+        return render_rays(GaussianField(m, s, a, f.valid), dirs, cfg)[0]
+
     assert torch.autograd.gradcheck(fn, leaves)
 
 
 def test_render_loss_gradient_reaches_the_tokenizer_heads():
     torch.manual_seed(0)
-    gst = GaussianSpatialTokenizer(GSTConfig(mlp_hidden=(16,), opacity_hidden=8, token_dim=16, num_queries=4), 8, (2, 2), 4)
+    gst = GaussianSpatialTokenizer(
+        GSTConfig(mlp_hidden=(16,), opacity_hidden=8, token_dim=16, num_queries=4), 8, (2, 2), 4
+    )
     feats = torch.randn(1, 4, 8)
     depth = torch.full((1, 1, 8, 8), 1.0)
     K = torch.tensor([[[8.0, 0, 4], [0, 8.0, 4], [0, 0, 1]]])

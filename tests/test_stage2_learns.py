@@ -13,11 +13,11 @@ from dataclasses import replace
 import pytest
 import torch
 from lerobot.policies.factory import make_policy, make_pre_post_processors
+from synthetic_data import synthetic_dataset
 
 import lerobot_policy_gstvla  # noqa: F401
 from lerobot_gstvla.configuration_gstvla import GSTVLAConfig
 from lerobot_gstvla.dacot.schema import DaCoT
-from synthetic_data import synthetic_dataset
 
 FROZEN_HEAD_FLOOR = 4.4  # nats per token, measured for the tiny preset's frozen random head
 
@@ -44,8 +44,12 @@ def test_random_lm_trains_its_base_in_stage_two_and_a_pretrained_one_does_not(da
     from lerobot_gstvla.model.reasoning import build_language_model
 
     build_language_model(tiny.reasoning).save_pretrained(tmp_path / "lm")
-    pretrained = GSTVLAConfig.tiny(device="cpu", push_to_hub=False, stage=2,
-                                   reasoning=replace(tiny.reasoning, lm_name=str(tmp_path / "lm"), lm_config=None))
+    pretrained = GSTVLAConfig.tiny(
+        device="cpu",
+        push_to_hub=False,
+        stage=2,
+        reasoning=replace(tiny.reasoning, lm_name=str(tmp_path / "lm"), lm_config=None),
+    )
     assert not pretrained.lm_base_trains_in_stage2
     roles = roles_trainable(make_policy(pretrained, ds_meta=dataset.meta))
     assert not roles["lm_base"] and roles["lm_lora"] and roles["cot_cross_attention"]
@@ -59,8 +63,10 @@ def test_stage_two_trainable_set_learns_the_dacot_below_the_frozen_head_floor(da
     policy = make_policy(cfg, ds_meta=dataset.meta)
     pre, _ = make_pre_post_processors(cfg, dataset_stats=dataset.meta.stats)
     optim = torch.optim.AdamW([{**g, "lr": 2e-3} for g in policy.get_optim_params()], weight_decay=0.0)
-    loader = torch.utils.data.DataLoader(dataset, batch_size=8, shuffle=True, generator=torch.Generator().manual_seed(0))
-    batches = [pre(b) for _, b in zip(range(3), loader)]
+    loader = torch.utils.data.DataLoader(
+        dataset, batch_size=8, shuffle=True, generator=torch.Generator().manual_seed(0)
+    )
+    batches = [pre(b) for _, b in zip(range(3), loader, strict=False)]
     policy.train()
     losses = []
     for step in range(150):
@@ -75,7 +81,9 @@ def test_stage_two_trainable_set_learns_the_dacot_below_the_frozen_head_floor(da
     b = batches[0]
     policy.predict_action_chunk(b)
     complete = []
-    for vec, valid, result in zip(b["observation.dacot"], b["observation.dacot_valid"], policy.last_cot_parsed):
+    for vec, valid, result in zip(
+        b["observation.dacot"], b["observation.dacot_valid"], policy.last_cot_parsed, strict=True
+    ):
         truth = DaCoT.from_vector(vec.numpy(), valid.numpy())
         expected = [f for f, v in vars(truth).items() if v is not None]
         if expected:  # every annotated field is read back from the greedy text

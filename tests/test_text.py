@@ -5,7 +5,13 @@ from transformers import AutoTokenizer
 
 from lerobot_gstvla.dacot.schema import DaCoT, render
 from lerobot_gstvla.model.config import ReasoningConfig
-from lerobot_gstvla.model.text import build_tokenizer, decode_cot, encode_cot, encode_dacot, encode_instructions
+from lerobot_gstvla.model.text import (
+    build_tokenizer,
+    decode_cot,
+    encode_cot,
+    encode_dacot,
+    encode_instructions,
+)
 
 TEXTS = [
     "pick up the red cube and put it in the bowl",

@@ -35,10 +35,16 @@ K = np.array([[100.0, 0.0, 32.0], [0.0, 120.0, 24.0], [0.0, 0.0, 1.0]])  # a 64 
 
 def view_of(means, log_scales, opacities=None, size=(48, 64)) -> FieldView:
     n = len(means)
-    return FieldView(image=np.zeros((*size, 3), np.float32), K=K, means=np.asarray(means, float),
-                     log_scales=np.asarray(log_scales, float), valid=np.ones(n, bool),
-                     opacities=np.full(n, 0.5) if opacities is None else np.asarray(opacities, float),
-                     grid=(1, n), attention=np.full((2, n), 1.0 / n))
+    return FieldView(
+        image=np.zeros((*size, 3), np.float32),
+        K=K,
+        means=np.asarray(means, float),
+        log_scales=np.asarray(log_scales, float),
+        valid=np.ones(n, bool),
+        opacities=np.full(n, 0.5) if opacities is None else np.asarray(opacities, float),
+        grid=(1, n),
+        attention=np.full((2, n), 1.0 / n),
+    )
 
 
 def test_gaussian_on_the_optical_axis_projects_to_the_image_centre():
@@ -49,7 +55,9 @@ def test_gaussian_on_the_optical_axis_projects_to_the_image_centre():
 def test_fronto_parallel_gaussian_ellipse_axes_are_focal_times_sigma_over_depth():
     z, sx, sy = 0.8, 0.02, 0.01
     cov = image_covariances(np.array([[0.0, 0.0, z]]), np.log([[sx, sy, 0.05]]), K)
-    assert np.allclose(cov[0], np.diag([(100 * sx / z) ** 2, (120 * sy / z) ** 2]))  # sigma_z has no effect on axis
+    assert np.allclose(
+        cov[0], np.diag([(100 * sx / z) ** 2, (120 * sy / z) ** 2])
+    )  # sigma_z has no effect on axis
     major, minor, angle = ellipse_axes(cov)
     assert math.isclose(major[0], 100 * sx / z) and math.isclose(minor[0], 120 * sy / z)
     assert math.isclose(abs(angle[0]) % 180, 0.0, abs_tol=1e-9)  # major axis along u
@@ -59,8 +67,14 @@ def test_projection_jacobian_matches_finite_differences_off_axis():
     p = np.array([0.12, -0.07, 0.9])
     J = projection_jacobian(p[None], K)[0]
     eps = 1e-6
-    numeric = np.stack([(project_points((p + eps * e)[None], K)[0][0] - project_points((p - eps * e)[None], K)[0][0])
-                        / (2 * eps) for e in np.eye(3)], axis=1)
+    numeric = np.stack(
+        [
+            (project_points((p + eps * e)[None], K)[0][0] - project_points((p - eps * e)[None], K)[0][0])
+            / (2 * eps)
+            for e in np.eye(3)
+        ],
+        axis=1,
+    )
     assert np.allclose(J, numeric, atol=1e-4)
 
 
@@ -79,7 +93,9 @@ def test_drawn_ellipse_sits_at_the_projection_with_axes_two_f_sigma_over_z():
     plt.close(fig)
     assert len(patches) == 2
     assert np.allclose(patches[0].center, (32.0, 24.0))
-    assert sorted([patches[0].width, patches[0].height]) == pytest.approx([2 * 100 * 0.01 / 0.5, 2 * 120 * 0.01 / 0.5])
+    assert sorted([patches[0].width, patches[0].height]) == pytest.approx(
+        [2 * 100 * 0.01 / 0.5, 2 * 120 * 0.01 / 0.5]
+    )
     assert np.allclose(patches[1].center, (32.0 + 100 * 0.1, 24.0))
 
 
@@ -99,7 +115,9 @@ def test_waypoints_are_deltas_from_the_end_effector():
     record = DaCoT(pre_grasp=(0.0, -0.1, 0.0, 0, 0, 0), grasp=(0.01, 0.02, 0.03, 0.1, 0, 0))
     points = waypoint_positions(record, np.array([0.1, 0.2, 0.6]))
     assert list(points) == ["pre_grasp", "grasp"]  # retract absent: not drawn
-    assert np.allclose(points["pre_grasp"], [0.1, 0.1, 0.6]) and np.allclose(points["grasp"], [0.11, 0.22, 0.63])
+    assert np.allclose(points["pre_grasp"], [0.1, 0.1, 0.6]) and np.allclose(
+        points["grasp"], [0.11, 0.22, 0.63]
+    )
 
 
 def test_png_has_figure_size_times_dpi(tmp_path):
@@ -137,8 +155,11 @@ def test_capture_keeps_the_field_of_the_model_and_the_image_intrinsics(checkpoin
     image = frame["observation.images.front"].permute(1, 2, 0).numpy()
     view = capture(policy, batch, image, ee_position=frame["observation.state"][:3].numpy())
     with torch.no_grad():
-        f = policy.model.perceive(batch["observation.images.front"], batch["observation.intrinsics.front"],
-                                  batch["observation.depth.front"]).gst.field
+        f = policy.model.perceive(
+            batch["observation.images.front"],
+            batch["observation.intrinsics.front"],
+            batch["observation.depth.front"],
+        ).gst.field
     assert np.allclose(view.means, f.means[0].numpy()) and np.array_equal(view.valid, f.valid[0].numpy())
     assert view.grid == (8, 8) and view.attention.shape == (32, 64)
     assert np.allclose(view.attention.sum(axis=1), 1.0, atol=1e-5)  # every query's weights over the patches
@@ -157,8 +178,15 @@ def run_cli(monkeypatch, *args):
 def test_cli_draws_a_dataset_frame(checkpoint, monkeypatch, tmp_path):
     root = checkpoint[0]
     out = tmp_path / "field.png"
-    run_cli(monkeypatch, f"--policy.path={root / 'ckpt'}", f"--dataset.repo_id={REPO_ID}",
-            f"--dataset.root={root / 'data'}", "--frame=2", f"--out={out}", "--dpi=40")
+    run_cli(
+        monkeypatch,
+        f"--policy.path={root / 'ckpt'}",
+        f"--dataset.repo_id={REPO_ID}",
+        f"--dataset.root={root / 'data'}",
+        "--frame=2",
+        f"--out={out}",
+        "--dpi=40",
+    )
     assert Image.open(out).size == (640, 400)
 
 
@@ -167,8 +195,14 @@ def test_cli_errors_name_the_fix(checkpoint, monkeypatch, tmp_path):
     with pytest.raises(ValueError, match="exactly one source"):
         run_cli(monkeypatch, ckpt)
     with pytest.raises(IndexError, match="--frame=99"):
-        run_cli(monkeypatch, ckpt, f"--dataset.repo_id={REPO_ID}", f"--dataset.root={checkpoint[0] / 'data'}",
-                "--frame=99", f"--out={tmp_path / 'x.png'}")
+        run_cli(
+            monkeypatch,
+            ckpt,
+            f"--dataset.repo_id={REPO_ID}",
+            f"--dataset.root={checkpoint[0] / 'data'}",
+            "--frame=99",
+            f"--out={tmp_path / 'x.png'}",
+        )
 
 
 def test_cli_rerun_without_the_sdk_says_how_to_install_it(checkpoint, monkeypatch, tmp_path):
@@ -179,8 +213,14 @@ def test_cli_rerun_without_the_sdk_says_how_to_install_it(checkpoint, monkeypatc
     except ImportError:
         pass
     with pytest.raises(SystemExit, match="rerun-sdk"):
-        run_cli(monkeypatch, f"--policy.path={checkpoint[0] / 'ckpt'}", f"--dataset.repo_id={REPO_ID}",
-                f"--dataset.root={checkpoint[0] / 'data'}", "--rerun=true", f"--out={tmp_path / 'x.png'}")
+        run_cli(
+            monkeypatch,
+            f"--policy.path={checkpoint[0] / 'ckpt'}",
+            f"--dataset.repo_id={REPO_ID}",
+            f"--dataset.root={checkpoint[0] / 'data'}",
+            "--rerun=true",
+            f"--out={tmp_path / 'x.png'}",
+        )
 
 
 def test_cli_draws_a_live_fetch_step(monkeypatch, tmp_path):
@@ -199,13 +239,24 @@ def test_cli_draws_a_live_fetch_step(monkeypatch, tmp_path):
         "observation.state": PolicyFeature(FeatureType.STATE, (8,)),
     }
     cfg.output_features = {"action": PolicyFeature(FeatureType.ACTION, (4,))}
-    stats = {"observation.state": {"mean": np.zeros(8), "std": np.ones(8)},
-             "action": {"mean": np.zeros(4), "std": np.ones(4)}}
+    stats = {
+        "observation.state": {"mean": np.zeros(8), "std": np.ones(8)},
+        "action": {"mean": np.zeros(4), "std": np.ones(4)},
+    }
     pre, post = make_pre_post_processors(cfg, dataset_stats=stats)
     for part in (GSTVLAPolicy(cfg), pre, post):
         part.save_pretrained(tmp_path / "ckpt")
     out = tmp_path / "live.png"
     monkeypatch.setenv("MUJOCO_GL", "egl")
-    run_cli(monkeypatch, f"--policy.path={tmp_path / 'ckpt'}", "--env.type=gstvla_fetch", "--env.task=pick_place",
-            "--env.observation_height=96", "--env.observation_width=96", "--seed=0", f"--out={out}", "--dpi=30")
+    run_cli(
+        monkeypatch,
+        f"--policy.path={tmp_path / 'ckpt'}",
+        "--env.type=gstvla_fetch",
+        "--env.task=pick_place",
+        "--env.observation_height=96",
+        "--env.observation_width=96",
+        "--seed=0",
+        f"--out={out}",
+        "--dpi=30",
+    )
     assert Image.open(out).size == (480, 300)

@@ -48,10 +48,20 @@ TRAINING_ONLY_KEYS = (OBS_DACOT, OBS_DACOT_VALID)
 ARCHITECTURE_FILE = "gstvla_architecture.json"
 # Settings of the model config that do not change what trained weights compute: training-only terms
 # and run-time knobs. Everything else is architecture.
-NOT_ARCHITECTURE = ("loss", "render", "reasoning.max_cot_tokens", "reasoning.lora_dropout",
-                    "expert.num_inference_steps", "expert.temporal_ensemble_coeff", "expert.load_balance_weight",
-                    "expert.time_sampling", "expert.time_beta_alpha", "expert.time_beta_beta", "expert.time_min",
-                    "reasoning.lm_name")  # the LM's weights are in the checkpoint; the encoders' are not
+NOT_ARCHITECTURE = (
+    "loss",
+    "render",
+    "reasoning.max_cot_tokens",
+    "reasoning.lora_dropout",
+    "expert.num_inference_steps",
+    "expert.temporal_ensemble_coeff",
+    "expert.load_balance_weight",
+    "expert.time_sampling",
+    "expert.time_beta_alpha",
+    "expert.time_beta_beta",
+    "expert.time_min",
+    "reasoning.lm_name",
+)  # the LM's weights are in the checkpoint; the encoders' are not
 
 
 @PreTrainedConfig.register_subclass("gstvla")
@@ -117,7 +127,9 @@ class GSTVLAConfig(PreTrainedConfig):
         if self.stage not in (1, 2, 3):
             raise ValueError(f"stage={self.stage}; GST-VLA trains in stages 1, 2 and 3")
         if not 1 <= self.n_action_steps <= self.chunk_size:
-            raise ValueError(f"n_action_steps={self.n_action_steps} must be in [1, chunk_size={self.chunk_size}]")
+            raise ValueError(
+                f"n_action_steps={self.n_action_steps} must be in [1, chunk_size={self.chunk_size}]"
+            )
         if self.expert.temporal_ensemble_coeff is not None and self.n_action_steps != 1:
             raise ValueError(
                 "temporal ensembling (expert.temporal_ensemble_coeff) queries the policy every step: set "
@@ -126,36 +138,55 @@ class GSTVLAConfig(PreTrainedConfig):
         if self.feature_cache_mb < 0:
             raise ValueError(f"feature_cache_mb={self.feature_cache_mb} must be >= 0 (0 turns the cache off)")
         for cam, K in self.intrinsics.items():
-            square = isinstance(K, (list, tuple)) and len(K) == 3 and all(
-                isinstance(r, (list, tuple)) and len(r) == 3 for r in K)
+            square = (
+                isinstance(K, (list, tuple))
+                and len(K) == 3
+                and all(isinstance(r, (list, tuple)) and len(r) == 3 for r in K)
+            )
             if not square or not all(isinstance(v, (int, float)) and math.isfinite(v) for r in K for v in r):
-                raise ValueError(f"--policy.intrinsics[{cam!r}]={K!r}: give a finite 3 x 3 K, "
-                                 f"[[fx, 0, cx], [0, fy, cy], [0, 0, 1]] in pixels")
+                raise ValueError(
+                    f"--policy.intrinsics[{cam!r}]={K!r}: give a finite 3 x 3 K, "
+                    f"[[fx, 0, cx], [0, fy, cy], [0, 0, 1]] in pixels"
+                )
         if self.depth_unit not in ("m", "mm"):
             raise ValueError(f"depth_unit={self.depth_unit!r}; expected 'm' or 'mm'")
 
     @classmethod
-    def from_pretrained(cls, pretrained_name_or_path, **kwargs) -> "GSTVLAConfig":
+    def from_pretrained(cls, pretrained_name_or_path, **kwargs) -> GSTVLAConfig:
         """LeRobot's loader, with a broken ``config.json`` named in the error (JSON or field errors)."""
         from draccus.utils import DraccusException
 
         try:
             return super().from_pretrained(pretrained_name_or_path, **kwargs)
         except (json.JSONDecodeError, DraccusException) as err:
-            raise ValueError(f"{pretrained_name_or_path}/config.json cannot be read as a GST-VLA config "
-                             f"({type(err).__name__}: {err}); download or save the checkpoint again") from err
+            raise ValueError(
+                f"{pretrained_name_or_path}/config.json cannot be read as a GST-VLA config "
+                f"({type(err).__name__}: {err}); download or save the checkpoint again"
+            ) from err
 
     @classmethod
-    def tiny(cls, **overrides) -> "GSTVLAConfig":
+    def tiny(cls, **overrides) -> GSTVLAConfig:
         """The offline CPU preset (see lerobot_gstvla.model.presets); keyword arguments override fields."""
         from .model.presets import tiny_model_config  # heavy (transformers); only when asked for
 
         m = tiny_model_config()
         # Stage 2 trains the random LM's base as well (stage2_train_lm_base): at 2e-3 the DA-CoT template is
         # learned in about 150 steps of batch 8-16 (tests/test_stage2_learns.py); 5e-4 learns it several times slower.
-        defaults = dict(encoder=m.encoder, gst=m.gst, render=m.render, reasoning=m.reasoning, expert=m.expert,
-                        loss=m.loss, n_action_steps=5, scheduler_warmup_steps=20, scheduler_decay_steps=2000,
-                        stage1_lr=1e-3, stage2_lr=2e-3, stage3_lr=2e-4, feature_cache_mb=2048)
+        defaults = {
+            "encoder": m.encoder,
+            "gst": m.gst,
+            "render": m.render,
+            "reasoning": m.reasoning,
+            "expert": m.expert,
+            "loss": m.loss,
+            "n_action_steps": 5,
+            "scheduler_warmup_steps": 20,
+            "scheduler_decay_steps": 2000,
+            "stage1_lr": 1e-3,
+            "stage2_lr": 2e-3,
+            "stage3_lr": 2e-4,
+            "feature_cache_mb": 2048,
+        }
         defaults["expert"].temporal_ensemble_coeff = None
         return cls(**{**defaults, **overrides})
 
@@ -189,7 +220,9 @@ class GSTVLAConfig(PreTrainedConfig):
         return {1: self.stage1_lr, 2: self.stage2_lr, 3: self.stage3_lr}[self.stage]
 
     def get_optimizer_preset(self) -> AdamWConfig:
-        return AdamWConfig(lr=self.stage_lr, weight_decay=self.weight_decay, grad_clip_norm=self.grad_clip_norm)
+        return AdamWConfig(
+            lr=self.stage_lr, weight_decay=self.weight_decay, grad_clip_norm=self.grad_clip_norm
+        )
 
     def get_scheduler_preset(self) -> CosineDecayWithWarmupSchedulerConfig:
         return CosineDecayWithWarmupSchedulerConfig(
@@ -200,7 +233,11 @@ class GSTVLAConfig(PreTrainedConfig):
         )
 
     def rgb_camera_keys(self) -> list[str]:
-        return [k for k, f in self.input_features.items() if f.type is FeatureType.VISUAL and not k.startswith(OBS_DEPTH)]
+        return [
+            k
+            for k, f in self.input_features.items()
+            if f.type is FeatureType.VISUAL and not k.startswith(OBS_DEPTH)
+        ]
 
     @property
     def camera_name(self) -> str:
@@ -220,7 +257,9 @@ class GSTVLAConfig(PreTrainedConfig):
         cam = self.camera_name
         image_key = f"observation.images.{cam}"
         if image_key not in self.input_features:
-            raise ValueError(f"camera {cam!r}: {image_key} is not among the input features {sorted(self.input_features)}")
+            raise ValueError(
+                f"camera {cam!r}: {image_key} is not among the input features {sorted(self.input_features)}"
+            )
         if OBS_STATE not in self.input_features:
             raise ValueError(f"GST-VLA needs {OBS_STATE} (proprioception); the dataset/env has none")
         if self.encoder.depth_source == "observation" and f"{OBS_DEPTH}.{cam}" not in self.input_features:
@@ -237,7 +276,12 @@ class GSTVLAConfig(PreTrainedConfig):
     def set_dataset_feature_metadata(self, features: dict) -> None:
         """Called by LeRobot's ``make_policy`` with the training dataset's features (lerobot-train), before
         any step: stages 2 and 3 train the DA-CoT, so the dataset must carry its annotations."""
-        if self.stage >= 2 and self.reasoning.use_cot and self.loss.cot_weight > 0 and OBS_DACOT not in features:
+        if (
+            self.stage >= 2
+            and self.reasoning.use_cot
+            and self.loss.cot_weight > 0
+            and OBS_DACOT not in features
+        ):
             raise ValueError(
                 f"--policy.stage={self.stage} trains the DA-CoT but the dataset has no {OBS_DACOT}: annotate it "
                 f"with gstvla-annotate, or set --policy.reasoning.use_cot=false for the no-DA-CoT ablation"
@@ -257,5 +301,13 @@ class GSTVLAConfig(PreTrainedConfig):
     def model_config(self) -> GSTVLAModelConfig:
         state = self.input_features[OBS_STATE].shape[0]
         action = self.output_features["action"].shape[0]
-        return GSTVLAModelConfig(self.encoder, self.gst, self.render, self.reasoning, self.expert, self.loss,
-                                 state_dim=state, action_dim=action)
+        return GSTVLAModelConfig(
+            self.encoder,
+            self.gst,
+            self.render,
+            self.reasoning,
+            self.expert,
+            self.loss,
+            state_dim=state,
+            action_dim=action,
+        )

@@ -18,8 +18,8 @@ from lerobot.configs.types import FeatureType
 from lerobot.policies.common.flow_matching import FlowConvention, euler_integrate
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.policies.rtc.modeling_rtc import RTCProcessor
-from lerobot.utils.device_utils import resolve_safetensors_device
 from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS, OBS_STATE
+from lerobot.utils.device_utils import resolve_safetensors_device
 from torch import Tensor, nn
 
 from .configuration_gstvla import (
@@ -31,15 +31,24 @@ from .configuration_gstvla import (
     GSTVLAConfig,
 )
 from .dacot.schema import parse
-from .model.ensembling import TemporalEnsembler
 from .model.encoders import FrozenFeatureCache
+from .model.ensembling import TemporalEnsembler
 from .model.gstvla import LOSS_KEYS, GSTVLAModel, ModelInputs
 
 # Which parameter roles train in each stage (docs/design.md, Stages). Encoders never train.
 STAGE_ROLES = {
     1: {"gst", "projector_base", "expert", "embeddings"},
     2: {"gst", "projector_lora", "lm_lora", "cot_cross_attention", "expert", "embeddings"},
-    3: {"gst", "projector_base", "projector_lora", "lm_lora", "cot_cross_attention", "expert", "embeddings", "lm_base"},
+    3: {
+        "gst",
+        "projector_base",
+        "projector_lora",
+        "lm_lora",
+        "cot_cross_attention",
+        "expert",
+        "embeddings",
+        "lm_base",
+    },
 }
 # Optimizer groups (all at the stage learning rate; named so logs and checkpoints say what is what).
 OPTIM_GROUPS = {
@@ -91,7 +100,9 @@ class GSTVLAPolicy(PreTrainedPolicy):
             roles[name] = (role, p)
         for group, params in self.model.reasoning.parameter_groups().items():
             for sub, p in params.items():
-                role = {"lora": "projector_lora" if sub.startswith("projector.") else "lm_lora"}.get(group, group)
+                role = {"lora": "projector_lora" if sub.startswith("projector.") else "lm_lora"}.get(
+                    group, group
+                )
                 roles[f"model.reasoning.{sub}"] = (role, p)
         missing = [n for n, r in roles.items() if r is None]
         if missing:
@@ -144,37 +155,58 @@ class GSTVLAPolicy(PreTrainedPolicy):
             super()._save_pretrained(save_directory)
         finally:
             hook.remove()
-        (Path(save_directory) / ARCHITECTURE_FILE).write_text(json.dumps(self.config.architecture(), indent=2) + "\n")
+        (Path(save_directory) / ARCHITECTURE_FILE).write_text(
+            json.dumps(self.config.architecture(), indent=2) + "\n"
+        )
 
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path, *, config: GSTVLAConfig | None = None, **kwargs):
         """LeRobot's loader; the config is read by GSTVLAConfig.from_pretrained, which names a broken
         ``config.json`` in its error."""
         if config is None:
-            hub = ("force_download", "resume_download", "proxies", "token", "cache_dir", "local_files_only", "revision")
-            config = GSTVLAConfig.from_pretrained(pretrained_name_or_path, **{k: kwargs[k] for k in hub if k in kwargs},
-                                                  trust_remote_code=bool(kwargs.get("trust_remote_code")))
+            hub = (
+                "force_download",
+                "resume_download",
+                "proxies",
+                "token",
+                "cache_dir",
+                "local_files_only",
+                "revision",
+            )
+            config = GSTVLAConfig.from_pretrained(
+                pretrained_name_or_path,
+                **{k: kwargs[k] for k in hub if k in kwargs},
+                trust_remote_code=bool(kwargs.get("trust_remote_code")),
+            )
         return super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)
 
     @classmethod
-    def _load_checkpoint(cls, model: "GSTVLAPolicy", checkpoint, map_location: str, strict: bool):
+    def _load_checkpoint(cls, model: GSTVLAPolicy, checkpoint, map_location: str, strict: bool):
         """Strict about everything the checkpoint must hold (LeRobot's default only warns). A tied weight
         (the LM's embedding and output head) is stored once and counts as loaded under either name."""
         files = ", ".join(map(str, checkpoint.files))
         try:
             state = checkpoint.load_state_dict(device=resolve_safetensors_device(map_location))
         except Exception as err:  # noqa: BLE001  (safetensors raises several types; name the file)
-            raise RuntimeError(f"{files} cannot be read ({type(err).__name__}: {err}): truncated or not a "
-                               "safetensors file; download or save the checkpoint again") from err
+            raise RuntimeError(
+                f"{files} cannot be read ({type(err).__name__}: {err}): truncated or not a "
+                "safetensors file; download or save the checkpoint again"
+            ) from err
         cls._check_architecture(model, Path(str(checkpoint.files[0])).parent)
         broken = [k for k, t in state.items() if t.is_floating_point() and not torch.isfinite(t).all()]
         if broken:
-            raise RuntimeError(f"{files}: non-finite values in {broken[:8]} ({len(broken)} tensors); the checkpoint "
-                               "was saved after a diverged step: use an earlier one")
+            raise RuntimeError(
+                f"{files}: non-finite values in {broken[:8]} ({len(broken)} tensors); the checkpoint "
+                "was saved after a diverged step: use an earlier one"
+            )
         _, unexpected = model.load_state_dict(state, strict=False)
         storage = {name: t.untyped_storage().data_ptr() for name, t in model.state_dict().items()}
         loaded = {storage[k] for k in state if k in storage}
-        missing = [k for k, ptr in storage.items() if ptr not in loaded and not k.startswith(model.reloadable_prefixes())]
+        missing = [
+            k
+            for k, ptr in storage.items()
+            if ptr not in loaded and not k.startswith(model.reloadable_prefixes())
+        ]
         if missing or unexpected:
             raise RuntimeError(
                 f"{', '.join(map(str, checkpoint.files))} does not match this GSTVLAConfig: missing {missing[:8]} "
@@ -184,21 +216,28 @@ class GSTVLAPolicy(PreTrainedPolicy):
         return model
 
     @staticmethod
-    def _check_architecture(model: "GSTVLAPolicy", folder: Path) -> None:
+    def _check_architecture(model: GSTVLAPolicy, folder: Path) -> None:
         """The checkpoint's recorded architecture must equal the config it is loaded into: settings that
         change what the weights compute without changing their shapes (attention heads, token type,
         DA-CoT text format, ...) would otherwise load silently and act differently."""
         path = folder / ARCHITECTURE_FILE
         if not path.is_file():  # checkpoints of versions before the record: loadable, but unchecked
-            logging.warning("%s missing: the checkpoint does not record its architecture, so a config that "
-                            "differs from the one it was trained with cannot be detected; save it again", path)
+            logging.warning(
+                "%s missing: the checkpoint does not record its architecture, so a config that "
+                "differs from the one it was trained with cannot be detected; save it again",
+                path,
+            )
             return
         saved, now = json.loads(path.read_text()), model.config.architecture()
-        diff = {k: (saved.get(k), now.get(k)) for k in sorted(set(saved) | set(now)) if saved.get(k) != now.get(k)}
+        diff = {
+            k: (saved.get(k), now.get(k)) for k in sorted(set(saved) | set(now)) if saved.get(k) != now.get(k)
+        }
         if diff:
             lines = "; ".join(f"{k}: checkpoint {a!r}, config {b!r}" for k, (a, b) in list(diff.items())[:8])
-            raise ValueError(f"{path}: the checkpoint was trained with another architecture ({lines}); drop the "
-                             "overrides that change it")
+            raise ValueError(
+                f"{path}: the checkpoint was trained with another architecture ({lines}); drop the "
+                "overrides that change it"
+            )
 
     # ---- batch -> model inputs ---------------------------------------------------------------------
 
@@ -213,7 +252,9 @@ class GSTVLAPolicy(PreTrainedPolicy):
             images=self._require(batch, f"observation.images.{cam}", "the RGB camera GST-VLA reads"),
             intrinsics=self._require(batch, f"{OBS_INTRINSICS}.{cam}", "run the gstvla preprocessor"),
             state=self._require(batch, OBS_STATE, "proprioception"),
-            instruction_ids=self._require(batch, OBS_LANGUAGE_TOKENS, "run the gstvla preprocessor on a batch with 'task'"),
+            instruction_ids=self._require(
+                batch, OBS_LANGUAGE_TOKENS, "run the gstvla preprocessor on a batch with 'task'"
+            ),
             instruction_mask=self._require(batch, OBS_LANGUAGE_ATTENTION_MASK, "run the gstvla preprocessor"),
             depth=batch.get(f"{OBS_DEPTH}.{cam}"),
         )
@@ -224,12 +265,15 @@ class GSTVLAPolicy(PreTrainedPolicy):
             x.actions = self._require(batch, ACTION, "the dataset's actions")
             if dtype is not None:
                 x.actions = x.actions.to(dtype)
-            x.action_is_pad = batch.get(f"{ACTION}_is_pad", torch.zeros(x.actions.shape[:2], dtype=torch.bool,
-                                                                       device=x.actions.device))
+            x.action_is_pad = batch.get(
+                f"{ACTION}_is_pad",
+                torch.zeros(x.actions.shape[:2], dtype=torch.bool, device=x.actions.device),
+            )
             x.frame_ids = batch.get("index")  # the dataset's frame index: the feature cache's key
             if self.config.stage >= 2 and self.config.reasoning.use_cot and self.config.loss.cot_weight > 0:
                 x.cot_ids = self._require(
-                    batch, OBS_DACOT_TOKENS,
+                    batch,
+                    OBS_DACOT_TOKENS,
                     "stages 2-3 train the DA-CoT: annotate the dataset with gstvla-annotate (observation.dacot), "
                     "or set --policy.reasoning.use_cot=false for the no-DA-CoT ablation",
                 )
@@ -245,13 +289,17 @@ class GSTVLAPolicy(PreTrainedPolicy):
         pad = x.action_is_pad[..., None] if x.action_is_pad is not None else False
         bad = ~(torch.isfinite(x.actions) | pad)  # padded targets are masked out of the loss
         if bad.any():
-            raise ValueError(f"{ACTION}: non-finite targets at {self._frames(batch, bad.flatten(1).any(1))}; "
-                             "clean the dataset (a NaN action reaches every weight in one step)")
+            raise ValueError(
+                f"{ACTION}: non-finite targets at {self._frames(batch, bad.flatten(1).any(1))}; "
+                "clean the dataset (a NaN action reaches every weight in one step)"
+            )
         loss, terms = self.model(x)
         if not torch.isfinite(loss):
             broken = [k for k in LOSS_KEYS if not torch.isfinite(terms[k])]
-            raise FloatingPointError(f"non-finite loss terms {broken} on the batch of frames "
-                                     f"{self._frames(batch, None)}; not stepping the optimizer")
+            raise FloatingPointError(
+                f"non-finite loss terms {broken} on the batch of frames "
+                f"{self._frames(batch, None)}; not stepping the optimizer"
+            )
         return loss, {k: float(terms[k].detach()) for k in LOSS_KEYS}
 
     @staticmethod
@@ -283,7 +331,9 @@ class GSTVLAPolicy(PreTrainedPolicy):
 
     def chunk_inference_spec(self):
         if self.config.expert.temporal_ensemble_coeff is not None:
-            raise ValueError("chunked inference serves whole chunks: set --policy.expert.temporal_ensemble_coeff=null")
+            raise ValueError(
+                "chunked inference serves whole chunks: set --policy.expert.temporal_ensemble_coeff=null"
+            )
         return super().chunk_inference_spec()
 
     def validate_chunk_input_features(self, features) -> None:
@@ -293,20 +343,31 @@ class GSTVLAPolicy(PreTrainedPolicy):
         expected = self.config.input_features
         supplied = {f.name: f for f in features}
         if supplied.keys() != expected.keys():
-            raise ValueError(f"served features {sorted(supplied)} must be this policy's input features {sorted(expected)}")
+            raise ValueError(
+                f"served features {sorted(supplied)} must be this policy's input features {sorted(expected)}"
+            )
         for name, feature in expected.items():
             f = supplied[name]
             if name.startswith(OBS_DEPTH):
-                ok, want = f.kind == "tensor" and len(f.shape) == 3 and f.shape[0] == 1, "a (1, H, W) float depth map"
+                ok, want = (
+                    f.kind == "tensor" and len(f.shape) == 3 and f.shape[0] == 1,
+                    "a (1, H, W) float depth map",
+                )
             elif feature.type is FeatureType.VISUAL:
                 ok, want = f.kind == "rgb", "an HWC uint8 RGB image"
             else:
-                ok, want = f.kind == "tensor" and f.shape == tuple(feature.shape), f"a tensor of shape {tuple(feature.shape)}"
+                ok, want = (
+                    f.kind == "tensor" and f.shape == tuple(feature.shape),
+                    f"a tensor of shape {tuple(feature.shape)}",
+                )
             if not ok:
-                raise ValueError(f"served feature {name} is {f.kind} {f.shape} {f.dtype}; GST-VLA needs {want}")
+                raise ValueError(
+                    f"served feature {name} is {f.kind} {f.shape} {f.dtype}; GST-VLA needs {want}"
+                )
 
-    def _rtc_integrator(self, inference_delay: int | None, prev_chunk_left_over: Tensor | None,
-                        execution_horizon: int | None):
+    def _rtc_integrator(
+        self, inference_delay: int | None, prev_chunk_left_over: Tensor | None, execution_horizon: int | None
+    ):
         """LeRobot's guided Euler integration in this expert's convention (t = 0 noise), or None (plain
         Euler) when RTC is off or there is no previous chunk to continue."""
         rtc = self.config.rtc_config
@@ -315,18 +376,30 @@ class GSTVLAPolicy(PreTrainedPolicy):
 
         def integrate(field, noise: Tensor, steps: int) -> Tensor:
             return euler_integrate(
-                field, noise, steps, convention=FlowConvention.NOISE_AT_ZERO, rtc_processor=self.rtc_processor,
-                rtc_enabled=True, inference_delay=inference_delay,
-                prev_chunk_left_over=prev_chunk_left_over.to(noise.dtype), execution_horizon=execution_horizon,
+                field,
+                noise,
+                steps,
+                convention=FlowConvention.NOISE_AT_ZERO,
+                rtc_processor=self.rtc_processor,
+                rtc_enabled=True,
+                inference_delay=inference_delay,
+                prev_chunk_left_over=prev_chunk_left_over.to(noise.dtype),
+                execution_horizon=execution_horizon,
             )
 
         return integrate
 
     @torch.no_grad()
-    def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None,
-                             timings: dict[str, float] | None = None, inference_delay: int | None = None,
-                             prev_chunk_left_over: Tensor | None = None, execution_horizon: int | None = None,
-                             **kwargs) -> Tensor:
+    def predict_action_chunk(
+        self,
+        batch: dict[str, Tensor],
+        noise: Tensor | None = None,
+        timings: dict[str, float] | None = None,
+        inference_delay: int | None = None,
+        prev_chunk_left_over: Tensor | None = None,
+        execution_horizon: int | None = None,
+        **kwargs,
+    ) -> Tensor:
         """The model's (B, chunk, A) normalised chunk for one observation (no queue, no ensembling).
 
         With ``config.rtc_config`` set and the unexecuted rest of the previous chunk given
@@ -335,9 +408,13 @@ class GSTVLAPolicy(PreTrainedPolicy):
         ``self.last_cot`` (texts) and ``self.last_cot_parsed`` (parsed records); ``timings`` receives
         milliseconds per phase."""
         integrate = self._rtc_integrator(inference_delay, prev_chunk_left_over, execution_horizon)
-        out = self.model.sample_actions(self._inputs(batch, training=False), noise=noise,
-                                        generate_cot=self.config.reasoning.use_cot, timings=timings,
-                                        integrate=integrate)
+        out = self.model.sample_actions(
+            self._inputs(batch, training=False),
+            noise=noise,
+            generate_cot=self.config.reasoning.use_cot,
+            timings=timings,
+            integrate=integrate,
+        )
         self.last_cot = out.reasoning.cot_text or []
         self.last_cot_parsed = [parse(t) for t in self.last_cot]
         return out.actions.float()

@@ -47,8 +47,8 @@ from .configuration_gstvla import (
     OBS_INTRINSICS,
     GSTVLAConfig,
 )
-from .model.geometry import resize_intrinsics, valid_depth_mask
 from .model.config import ReasoningConfig
+from .model.geometry import resize_intrinsics, valid_depth_mask
 from .model.text import build_tokenizer, encode_dacot, encode_instructions
 
 # Plausible median metric depth of a scene seen by a manipulation camera (metres): outside it the
@@ -75,16 +75,22 @@ def check_intrinsics(K: torch.Tensor, key: str, height: int, width: int) -> None
         rows = _rows(~torch.isfinite(K).flatten(1).all(1))
         raise ValueError(f"{key}: K has non-finite entries in rows {rows}; {fix}")
     if (K[:, 0, 0] <= 0).any() or (K[:, 1, 1] <= 0).any():
-        raise ValueError(f"{key}: focal lengths fx, fy must be > 0, got fx={K[:, 0, 0].tolist()}, "
-                         f"fy={K[:, 1, 1].tolist()}; {fix}")
+        raise ValueError(
+            f"{key}: focal lengths fx, fy must be > 0, got fx={K[:, 0, 0].tolist()}, "
+            f"fy={K[:, 1, 1].tolist()}; {fix}"
+        )
     lower = torch.stack([K[:, 1, 0], K[:, 2, 0], K[:, 2, 1]], -1)
     if lower.abs().max() > 1e-6 or (K[:, 2, 2] - 1).abs().max() > 1e-6:
-        raise ValueError(f"{key}: K must be upper triangular with last row [0, 0, 1], got {K[0].tolist()} "
-                         f"(a transposed K?); {fix}")
+        raise ValueError(
+            f"{key}: K must be upper triangular with last row [0, 0, 1], got {K[0].tolist()} "
+            f"(a transposed K?); {fix}"
+        )
     cx, cy = K[:, 0, 2], K[:, 1, 2]
     if (cx < 0).any() or (cx > width).any() or (cy < 0).any() or (cy > height).any():
-        raise ValueError(f"{key}: principal point (cx, cy) = ({cx.tolist()}, {cy.tolist()}) lies outside the "
-                         f"{width} x {height} image: K of another resolution? {fix}")
+        raise ValueError(
+            f"{key}: principal point (cx, cy) = ({cx.tolist()}, {cy.tolist()}) lies outside the "
+            f"{width} x {height} image: K of another resolution? {fix}"
+        )
 
 
 @ProcessorStepRegistry.register(name="gstvla_observation_check")
@@ -117,7 +123,9 @@ class GSTVLAObservationCheckStep(ObservationProcessorStep):
             raise ValueError(f"{key}: the batch is empty (batch size 0)")
         if img.shape[1] != 3:
             hint = ": channels-last (B, H, W, 3)? permute to (B, 3, H, W)" if img.shape[-1] == 3 else ""
-            raise ValueError(f"{key}: expected 3 colour channels in dim 1, got shape {tuple(img.shape)}{hint}")
+            raise ValueError(
+                f"{key}: expected 3 colour channels in dim 1, got shape {tuple(img.shape)}{hint}"
+            )
         if img.dtype == torch.uint8:
             return img.float() / 255.0
         if not img.is_floating_point():
@@ -125,18 +133,24 @@ class GSTVLAObservationCheckStep(ObservationProcessorStep):
         img = img.to(torch.float32) if img.dtype in (torch.float16, torch.float64) else img
         finite = torch.isfinite(img)
         if not finite.all():
-            raise ValueError(f"{key}: {int((~finite).sum())} non-finite pixel values in images "
-                             f"{_rows(~finite.flatten(1).all(1))}; RGB must be finite")
+            raise ValueError(
+                f"{key}: {int((~finite).sum())} non-finite pixel values in images "
+                f"{_rows(~finite.flatten(1).all(1))}; RGB must be finite"
+            )
         lo, hi = float(img.min()), float(img.max())
         if lo < -1e-3 or hi > 1 + 1e-3:
-            raise ValueError(f"{key}: values in [{lo:.4g}, {hi:.4g}]; float RGB must be in [0, 1] "
-                             f"(divide 0-255 values by 255, or pass uint8)")
+            raise ValueError(
+                f"{key}: values in [{lo:.4g}, {hi:.4g}]; float RGB must be in [0, 1] "
+                f"(divide 0-255 values by 255, or pass uint8)"
+            )
         return img
 
     def check_state(self, state: torch.Tensor) -> None:
         if self.state_dim is not None and state.shape[-1] != self.state_dim:
-            raise ValueError(f"{OBS_STATE}: width {state.shape[-1]} but the policy was trained with "
-                             f"{self.state_dim} (shape {tuple(state.shape)}); give the same proprioception")
+            raise ValueError(
+                f"{OBS_STATE}: width {state.shape[-1]} but the policy was trained with "
+                f"{self.state_dim} (shape {tuple(state.shape)}); give the same proprioception"
+            )
         finite = torch.isfinite(state)
         if not finite.all():
             rows = _rows(~finite.reshape(state.shape[0], -1).all(1))
@@ -176,7 +190,11 @@ class GSTVLACameraProcessorStep(ObservationProcessorStep):
 
     def observation(self, obs: dict[str, Any]) -> dict[str, Any]:
         cam = self.camera
-        key_img, key_depth, key_k = f"observation.images.{cam}", f"{OBS_DEPTH}.{cam}", f"{OBS_INTRINSICS}.{cam}"
+        key_img, key_depth, key_k = (
+            f"observation.images.{cam}",
+            f"{OBS_DEPTH}.{cam}",
+            f"{OBS_INTRINSICS}.{cam}",
+        )
         if key_img not in obs:
             raise KeyError(f"{key_img} missing from the observation (keys: {sorted(obs)})")
         img = obs[key_img]  # (B, 3, H, W) in [0, 1]
@@ -187,20 +205,28 @@ class GSTVLACameraProcessorStep(ObservationProcessorStep):
                 raise KeyError(f"{key_k} missing and no --policy.intrinsics entry for camera {cam!r}")
             K = torch.tensor(self.intrinsics, dtype=torch.float32, device=img.device).expand(B, 3, 3)
         if K.numel() != B * 9:
-            raise ValueError(f"{key_k}: shape {tuple(K.shape)}; expected (B, 3, 3) or (3, 3) for a batch of {B}")
+            raise ValueError(
+                f"{key_k}: shape {tuple(K.shape)}; expected (B, 3, 3) or (3, 3) for a batch of {B}"
+            )
         K = K.to(torch.float32).reshape(B, 3, 3)
         check_intrinsics(K, key_k if key_k in obs else f"--policy.intrinsics[{cam!r}]", H, W)
         size = (self.image_size, self.image_size)
         if key_depth in obs:
             depth = obs[key_depth].to(torch.float32).reshape(B, 1, *obs[key_depth].shape[-2:])
             if depth.shape[-2:] != (H, W):
-                raise ValueError(f"{key_depth} is {tuple(depth.shape[-2:])} but {key_img} is {(H, W)}: sizes must agree")
+                raise ValueError(
+                    f"{key_depth} is {tuple(depth.shape[-2:])} but {key_img} is {(H, W)}: sizes must agree"
+                )
             depth = self.to_metres(depth, key_depth)
-            obs[key_depth] = F.interpolate(depth, size=size, mode="nearest-exact") if (H, W) != size else depth
+            obs[key_depth] = (
+                F.interpolate(depth, size=size, mode="nearest-exact") if size != (H, W) else depth
+            )
         elif self.require_depth:
             raise KeyError(f"{key_depth} missing (encoder.depth_source='observation'); keys: {sorted(obs)}")
-        if (H, W) != size:
-            img = F.interpolate(img, size=size, mode="bilinear", antialias=True, align_corners=False).clamp(0, 1)
+        if size != (H, W):
+            img = F.interpolate(img, size=size, mode="bilinear", antialias=True, align_corners=False).clamp(
+                0, 1
+            )
             K = resize_intrinsics(K, (H, W), size)
         obs[key_img], obs[key_k] = img, K
         return obs
@@ -214,38 +240,54 @@ class GSTVLACameraProcessorStep(ObservationProcessorStep):
         depth = torch.where(valid, depth, torch.zeros_like(depth))
         if self.depth_unit == "mm":
             depth = depth / 1000.0
-        unit = (f"LeRobot datasets read depth in mm unless --dataset.depth_output_unit=m (then keep "
-                f"--policy.depth_unit=m), simulated envs give metres")
+        unit = (
+            "LeRobot datasets read depth in mm unless --dataset.depth_output_unit=m (then keep "
+            "--policy.depth_unit=m), simulated envs give metres"
+        )
         frac = valid.flatten(1).float().mean(1)
         if (frac < MIN_VALID_DEPTH_FRACTION).any():
             i = int(frac.argmin())
-            raise ValueError(f"{key}: image {i} has {100 * frac[i]:.2f}% valid depth pixels (finite and > 0; at "
-                             f"least {100 * MIN_VALID_DEPTH_FRACTION:.0f}% needed): it carries no geometry. Check "
-                             f"that the depth stream is recorded and read (all zero, NaN or inf is no depth)")
+            raise ValueError(
+                f"{key}: image {i} has {100 * frac[i]:.2f}% valid depth pixels (finite and > 0; at "
+                f"least {100 * MIN_VALID_DEPTH_FRACTION:.0f}% needed): it carries no geometry. Check "
+                f"that the depth stream is recorded and read (all zero, NaN or inf is no depth)"
+            )
         medians = torch.where(valid, depth, float("nan")).flatten(1).nanmedian(dim=1).values
         lo, hi = PLAUSIBLE_MEDIAN_DEPTH_M
         for i, median in enumerate(medians.tolist()):
             if not lo <= median <= hi:
-                raise ValueError(f"{key}: median depth {median:.4g} m (image {i}) after reading it as "
-                                 f"'{self.depth_unit}' is implausible; {unit}")
+                raise ValueError(
+                    f"{key}: median depth {median:.4g} m (image {i}) after reading it as "
+                    f"'{self.depth_unit}' is implausible; {unit}"
+                )
             ref = self.reference_median_m
             if ref and not ref / DEPTH_SCALE_TOLERANCE <= median <= ref * DEPTH_SCALE_TOLERANCE:
-                raise ValueError(f"{key}: median depth {median:.4g} m (image {i}) is {median / ref:.3g} x the "
-                                 f"{ref:.4g} m of the data this policy was trained on: depth in another scale "
-                                 f"or unit? {unit}")
+                raise ValueError(
+                    f"{key}: median depth {median:.4g} m (image {i}) is {median / ref:.3g} x the "
+                    f"{ref:.4g} m of the data this policy was trained on: depth in another scale "
+                    f"or unit? {unit}"
+                )
         if self.reference_median_m is None:
             self.reference_median_m = float(medians.median())
         return depth
 
     def get_config(self) -> dict[str, Any]:
-        return {"camera": self.camera, "image_size": self.image_size, "depth_unit": self.depth_unit,
-                "intrinsics": self.intrinsics, "require_depth": self.require_depth,
-                "reference_median_m": self.reference_median_m}
+        return {
+            "camera": self.camera,
+            "image_size": self.image_size,
+            "depth_unit": self.depth_unit,
+            "intrinsics": self.intrinsics,
+            "require_depth": self.require_depth,
+            "reference_median_m": self.reference_median_m,
+        }
 
     def transform_features(self, features):
         obs = features[PipelineFeatureType.OBSERVATION]
         s = self.image_size
-        for key, shape in ((f"observation.images.{self.camera}", (3, s, s)), (f"{OBS_DEPTH}.{self.camera}", (1, s, s))):
+        for key, shape in (
+            (f"observation.images.{self.camera}", (3, s, s)),
+            (f"{OBS_DEPTH}.{self.camera}", (1, s, s)),
+        ):
             if key in obs:
                 obs[key] = PolicyFeature(obs[key].type, shape)
         obs[f"{OBS_INTRINSICS}.{self.camera}"] = PolicyFeature(FeatureType.STATE, (3, 3))
@@ -274,48 +316,73 @@ class GSTVLATextProcessorStep(ObservationProcessorStep):
 
     def __post_init__(self):
         if not self.tokenizer_json:
-            raise ValueError("GSTVLATextProcessorStep needs tokenizer_json (build it with make_gstvla_pre_post_processors)")
+            raise ValueError(
+                "GSTVLATextProcessorStep needs tokenizer_json (build it with make_gstvla_pre_post_processors)"
+            )
         self.tokenizer = PreTrainedTokenizerFast(
-            tokenizer_object=Tokenizer.from_str(self.tokenizer_json), pad_token=self.pad_token, eos_token=self.eos_token
+            tokenizer_object=Tokenizer.from_str(self.tokenizer_json),
+            pad_token=self.pad_token,
+            eos_token=self.eos_token,
         )
 
     @classmethod
-    def from_tokenizer(cls, tokenizer, **kw) -> "GSTVLATextProcessorStep":
+    def from_tokenizer(cls, tokenizer, **kw) -> GSTVLATextProcessorStep:
         if not isinstance(tokenizer, PreTrainedTokenizerFast):
-            raise TypeError(f"{type(tokenizer).__name__} is not a fast tokenizer; GST-VLA stores tokenizer.json")
-        return cls(tokenizer_json=tokenizer.backend_tokenizer.to_str(), pad_token=tokenizer.pad_token,
-                   eos_token=tokenizer.eos_token, **kw)
+            raise TypeError(
+                f"{type(tokenizer).__name__} is not a fast tokenizer; GST-VLA stores tokenizer.json"
+            )
+        return cls(
+            tokenizer_json=tokenizer.backend_tokenizer.to_str(),
+            pad_token=tokenizer.pad_token,
+            eos_token=tokenizer.eos_token,
+            **kw,
+        )
 
     def observation(self, obs: dict[str, Any]) -> dict[str, Any]:
         comp = self.transition.get(TransitionKey.COMPLEMENTARY_DATA) or {}
         task = comp.get("task")
         if task is None:
-            raise KeyError("the instruction 'task' is missing from the batch (a LeRobotDataset gives it per frame)")
+            raise KeyError(
+                "the instruction 'task' is missing from the batch (a LeRobotDataset gives it per frame)"
+            )
         batch = self._batch_size(obs)
         texts = [task] if isinstance(task, str) else list(task)
-        if len(texts) == 1:  # one instruction for the whole batch (LeRobot's to_batch wraps a string in a list)
+        if (
+            len(texts) == 1
+        ):  # one instruction for the whole batch (LeRobot's to_batch wraps a string in a list)
             texts = texts * batch
         if len(texts) != batch:
-            raise ValueError(f"'task' has {len(texts)} instructions for a batch of {batch}: give one per frame, "
-                             f"or one string for all")
+            raise ValueError(
+                f"'task' has {len(texts)} instructions for a batch of {batch}: give one per frame, "
+                f"or one string for all"
+            )
         empty = [i for i, t in enumerate(texts) if not isinstance(t, str) or not t.strip()]
         if empty:
-            raise ValueError(f"'task' is empty (or not a string) for frames {empty}; GST-VLA needs an instruction")
+            raise ValueError(
+                f"'task' is empty (or not a string) for frames {empty}; GST-VLA needs an instruction"
+            )
         ids, mask = encode_instructions(self.tokenizer, texts, self.max_instruction_tokens)
         obs[OBS_LANGUAGE_TOKENS], obs[OBS_LANGUAGE_ATTENTION_MASK] = ids, mask
         if self.use_cot and OBS_DACOT in obs:
             if OBS_DACOT_VALID not in obs:
                 raise KeyError(f"{OBS_DACOT} is present without {OBS_DACOT_VALID}")
-            vec = np.atleast_2d(obs[OBS_DACOT].detach().cpu().float().numpy())  # (B, D); a single frame is B = 1
+            vec = np.atleast_2d(
+                obs[OBS_DACOT].detach().cpu().float().numpy()
+            )  # (B, D); a single frame is B = 1
             valid = np.atleast_2d(obs[OBS_DACOT_VALID].detach().cpu().bool().numpy())
             bad = ~(np.isfinite(vec) & (np.abs(vec) <= DACOT_MAX_ABS)) & valid
             if bad.any():
                 rows = sorted(set(np.nonzero(bad)[0].tolist()))
-                raise ValueError(f"{OBS_DACOT}: valid entries that are non-finite or beyond +-{DACOT_MAX_ABS} "
-                                 f"(metres, unit vectors) in rows {rows} of the batch (e.g. {vec[bad][:3].tolist()}): "
-                                 f"a corrupt annotation; re-run gstvla-annotate or mark them invalid")
-            text_cfg = ReasoningConfig(thoughts=tuple(self.thoughts), cot_decimals=self.cot_decimals,
-                                       max_cot_tokens=self.max_cot_tokens)
+                raise ValueError(
+                    f"{OBS_DACOT}: valid entries that are non-finite or beyond +-{DACOT_MAX_ABS} "
+                    f"(metres, unit vectors) in rows {rows} of the batch (e.g. {vec[bad][:3].tolist()}): "
+                    f"a corrupt annotation; re-run gstvla-annotate or mark them invalid"
+                )
+            text_cfg = ReasoningConfig(
+                thoughts=tuple(self.thoughts),
+                cot_decimals=self.cot_decimals,
+                max_cot_tokens=self.max_cot_tokens,
+            )
             obs[OBS_DACOT_TOKENS], obs[OBS_DACOT_MASK] = encode_dacot(self.tokenizer, vec, valid, text_cfg)
         return obs
 
@@ -328,9 +395,14 @@ class GSTVLATextProcessorStep(ObservationProcessorStep):
 
     def get_config(self) -> dict[str, Any]:
         return {
-            "tokenizer_json": self.tokenizer_json, "pad_token": self.pad_token, "eos_token": self.eos_token,
-            "max_instruction_tokens": self.max_instruction_tokens, "max_cot_tokens": self.max_cot_tokens,
-            "thoughts": list(self.thoughts), "cot_decimals": self.cot_decimals, "use_cot": self.use_cot,
+            "tokenizer_json": self.tokenizer_json,
+            "pad_token": self.pad_token,
+            "eos_token": self.eos_token,
+            "max_instruction_tokens": self.max_instruction_tokens,
+            "max_cot_tokens": self.max_cot_tokens,
+            "thoughts": list(self.thoughts),
+            "cot_decimals": self.cot_decimals,
+            "use_cot": self.use_cot,
         }
 
     def transform_features(self, features):
@@ -345,13 +417,17 @@ def make_gstvla_pre_post_processors(
     dataset_stats: dict[str, dict[str, torch.Tensor]] | None = None,
     dataset_meta=None,
     tokenizer=None,
-) -> tuple[PolicyProcessorPipeline[dict[str, Any], dict[str, Any]], PolicyProcessorPipeline[PolicyAction, PolicyAction]]:
+) -> tuple[
+    PolicyProcessorPipeline[dict[str, Any], dict[str, Any]],
+    PolicyProcessorPipeline[PolicyAction, PolicyAction],
+]:
     cam = config.camera_name
     steps = make_default_policy_processor_steps(config, dataset_stats)
     steps.normalize.normalize_observation_keys = set(NORMALIZED_OBSERVATION_KEYS)
     r = config.reasoning
     check_step = GSTVLAObservationCheckStep(
-        camera=cam, state_dim=config.input_features[OBS_STATE].shape[0] if OBS_STATE in config.input_features else None
+        camera=cam,
+        state_dim=config.input_features[OBS_STATE].shape[0] if OBS_STATE in config.input_features else None,
     )
     camera_step = GSTVLACameraProcessorStep(
         camera=cam,
@@ -362,11 +438,21 @@ def make_gstvla_pre_post_processors(
     )
     text_step = GSTVLATextProcessorStep.from_tokenizer(
         tokenizer if tokenizer is not None else build_tokenizer(r),
-        max_instruction_tokens=r.max_instruction_tokens, max_cot_tokens=r.max_cot_tokens,
-        thoughts=list(r.thoughts), cot_decimals=r.cot_decimals, use_cot=r.use_cot,
+        max_instruction_tokens=r.max_instruction_tokens,
+        max_cot_tokens=r.max_cot_tokens,
+        thoughts=list(r.thoughts),
+        cot_decimals=r.cot_decimals,
+        use_cot=r.use_cot,
     )
-    input_steps = [steps.rename_observations, steps.add_batch_dim, check_step, camera_step, text_step, steps.to_device,
-                   steps.normalize]
+    input_steps = [
+        steps.rename_observations,
+        steps.add_batch_dim,
+        check_step,
+        camera_step,
+        text_step,
+        steps.to_device,
+        steps.normalize,
+    ]
     output_steps = [steps.unnormalize, steps.to_cpu]
     return make_policy_processor_pipelines(input_steps=input_steps, output_steps=output_steps)
 
@@ -383,19 +469,25 @@ def check_processor_file(path: Path) -> None:
     try:
         entries = json.loads(path.read_text())["steps"]
     except (OSError, ValueError, KeyError, TypeError) as err:
-        raise ValueError(f"{path}: not a readable processor pipeline file ({err}); re-save the checkpoint") from err
+        raise ValueError(
+            f"{path}: not a readable processor pipeline file ({err}); re-save the checkpoint"
+        ) from err
     for i, entry in enumerate(entries):
         name = entry.get("registry_name") if isinstance(entry, dict) else None
         if name is None:
-            raise ValueError(f"{path}: step {i} names no registered step (import path {entry.get('class')!r} "
-                             f"if any); GST-VLA checkpoints contain registered steps only: refusing to import it")
+            raise ValueError(
+                f"{path}: step {i} names no registered step (import path {entry.get('class')!r} "
+                f"if any); GST-VLA checkpoints contain registered steps only: refusing to import it"
+            )
         try:
             cls = ProcessorStepRegistry.get(name)
         except KeyError as err:
             raise ValueError(f"{path}: step {i} {name!r} is not a registered processor step") from err
         if not cls.__module__.startswith(("lerobot.", "lerobot_gstvla.")):
-            raise ValueError(f"{path}: step {i} {name!r} is registered by {cls.__module__}, neither LeRobot nor "
-                             f"GST-VLA; refusing it")
+            raise ValueError(
+                f"{path}: step {i} {name!r} is registered by {cls.__module__}, neither LeRobot nor "
+                f"GST-VLA; refusing it"
+            )
 
 
 def make_gstvla_pre_post_processors_from_pretrained(
@@ -422,13 +514,19 @@ def make_gstvla_pre_post_processors_from_pretrained(
             try:
                 local = Path(hf_hub_download(str(pretrained_path), filename, revision=revision))
             except Exception as err:  # noqa: BLE001  (offline, missing repo or file: name it)
-                raise FileNotFoundError(f"{filename} of {pretrained_path}: not a local file and not downloadable "
-                                        f"({type(err).__name__}: {err})") from err
+                raise FileNotFoundError(
+                    f"{filename} of {pretrained_path}: not a local file and not downloadable "
+                    f"({type(err).__name__}: {err})"
+                ) from err
         check_processor_file(local)
     pre, post = load_pretrained_policy_processors(
-        pretrained_path, revision=revision, preprocessor_overrides=preprocessor_overrides,
-        postprocessor_overrides=postprocessor_overrides, preprocessor_config_filename=preprocessor_config_filename,
-        postprocessor_config_filename=postprocessor_config_filename, trust_remote_code=False,
+        pretrained_path,
+        revision=revision,
+        preprocessor_overrides=preprocessor_overrides,
+        postprocessor_overrides=postprocessor_overrides,
+        preprocessor_config_filename=preprocessor_config_filename,
+        postprocessor_config_filename=postprocessor_config_filename,
+        trust_remote_code=False,
     )
     check_normaliser_stats(config, pre, post, pretrained_path)
     return pre, post
@@ -445,7 +543,9 @@ def check_normaliser_stats(config: GSTVLAConfig, pre, post, where) -> None:
             if not isinstance(step, (NormalizerProcessorStep, UnnormalizerProcessorStep)):
                 continue
             file = f"{pipeline.name}_step_{i}_{step.__class__.__name__}"
-            for fname in Path(where).glob(f"{pipeline.name}_step_{i}_*.safetensors") if Path(where).is_dir() else []:
+            for fname in (
+                Path(where).glob(f"{pipeline.name}_step_{i}_*.safetensors") if Path(where).is_dir() else []
+            ):
                 file = fname.name
             for key, stats in (step.stats or {}).items():
                 if key not in features or key not in (*NORMALIZED_OBSERVATION_KEYS, "action"):
@@ -456,7 +556,11 @@ def check_normaliser_stats(config: GSTVLAConfig, pre, post, where) -> None:
                     if name == "count":
                         continue
                     if tuple(value.shape) != shape:
-                        raise ValueError(f"{file}: {key} statistic {name!r} has shape {tuple(value.shape)}, the "
-                                         f"policy's is {shape}: statistics of another dataset; re-save the checkpoint")
+                        raise ValueError(
+                            f"{file}: {key} statistic {name!r} has shape {tuple(value.shape)}, the "
+                            f"policy's is {shape}: statistics of another dataset; re-save the checkpoint"
+                        )
                     if not torch.isfinite(value).all():
-                        raise ValueError(f"{file}: {key} statistic {name!r} is not finite; recompute the dataset stats")
+                        raise ValueError(
+                            f"{file}: {key} statistic {name!r} is not finite; recompute the dataset stats"
+                        )

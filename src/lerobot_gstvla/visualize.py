@@ -98,8 +98,11 @@ def attention_grid(attention: np.ndarray, grid: tuple[int, int], reduce: str = "
 
 def waypoint_positions(record: DaCoT, ee_position: np.ndarray) -> dict[str, np.ndarray]:
     """Camera-frame positions of the c4 waypoints: the current end effector plus each delta's translation."""
-    return {w: np.asarray(ee_position, np.float64) + np.asarray(getattr(record, w)[:3])
-            for w in WAYPOINTS if getattr(record, w) is not None}
+    return {
+        w: np.asarray(ee_position, np.float64) + np.asarray(getattr(record, w)[:3])
+        for w in WAYPOINTS
+        if getattr(record, w) is not None
+    }
 
 
 # ---- running the policy ----------------------------------------------------------------------------
@@ -121,9 +124,14 @@ def single_frame_batch(frame: dict) -> dict:
     return batch
 
 
-
-def capture(policy, batch: dict, image: np.ndarray, ee_position: np.ndarray | None = None,
-            target: DaCoT | None = None, noise=None) -> FieldView:
+def capture(
+    policy,
+    batch: dict,
+    image: np.ndarray,
+    ee_position: np.ndarray | None = None,
+    target: DaCoT | None = None,
+    noise=None,
+) -> FieldView:
     """Run ``policy`` (a GSTVLAPolicy) on one preprocessed ``batch`` (batch size 1) and collect its field,
     pooling attention and generated DA-CoT. ``image`` (H, W, 3) in [0, 1] is the picture to draw on (any
     resolution of the same camera: K is rescaled to it)."""
@@ -140,20 +148,29 @@ def capture(policy, batch: dict, image: np.ndarray, ee_position: np.ndarray | No
         perception = policy.model.perceive(images, K, batch.get(f"{OBS_DEPTH}.{cam}"))
     g = perception.gst
     if g.field is None:
-        raise ValueError(f"gst.token_type={policy.config.gst.token_type!r} has no Gaussians to draw; "
-                         "visualise a policy with gst.token_type='gaussian'")
+        raise ValueError(
+            f"gst.token_type={policy.config.gst.token_type!r} has no Gaussians to draw; "
+            "visualise a policy with gst.token_type='gaussian'"
+        )
     policy.predict_action_chunk(batch, noise=noise)  # fills last_cot
     text = policy.last_cot[0] if policy.last_cot else ""
     image = np.asarray(image, np.float32)
     K_image = resize_intrinsics(K[0].detach().cpu().double(), tuple(images.shape[-2:]), image.shape[:2])
     f = g.field
     return FieldView(
-        image=image, K=K_image.numpy(), means=f.means[0].cpu().numpy(), log_scales=f.log_scales[0].cpu().numpy(),
-        opacities=f.opacities[0].cpu().numpy(), valid=f.valid[0].cpu().numpy(),
+        image=image,
+        K=K_image.numpy(),
+        means=f.means[0].cpu().numpy(),
+        log_scales=f.log_scales[0].cpu().numpy(),
+        opacities=f.opacities[0].cpu().numpy(),
+        valid=f.valid[0].cpu().numpy(),
         grid=tuple(policy.model.gst.grid),
         attention=None if g.pool_attention is None else g.pool_attention[0].cpu().numpy(),
-        task=batch["task"][0] if "task" in batch else "", cot_text=text, cot=parse(text).record,
-        target=target, ee_position=None if ee_position is None else np.asarray(ee_position, np.float64),
+        task=batch["task"][0] if "task" in batch else "",
+        cot_text=text,
+        cot=parse(text).record,
+        target=target,
+        ee_position=None if ee_position is None else np.asarray(ee_position, np.float64),
     )
 
 
@@ -178,9 +195,18 @@ def draw_gaussians_2d(ax, view: FieldView, n_sigma: float = 1.0):
     major, minor, angle = ellipse_axes(image_covariances(view.means[keep], view.log_scales[keep], view.K))
     norm = plt.Normalize(0.0, 1.0)
     cmap = plt.get_cmap(OPACITY_CMAP)
-    for (u, v), a, b, ang, alpha in zip(uv[keep], major, minor, angle, view.opacities[keep]):
-        ax.add_patch(Ellipse((u, v), 2 * n_sigma * a, 2 * n_sigma * b, angle=ang, fill=False, lw=1.2,
-                             edgecolor=cmap(norm(alpha))))
+    for (u, v), a, b, ang, alpha in zip(uv[keep], major, minor, angle, view.opacities[keep], strict=True):
+        ax.add_patch(
+            Ellipse(
+                (u, v),
+                2 * n_sigma * a,
+                2 * n_sigma * b,
+                angle=ang,
+                fill=False,
+                lw=1.2,
+                edgecolor=cmap(norm(alpha)),
+            )
+        )
     ax.scatter(uv[keep, 0], uv[keep, 1], c=view.opacities[keep], cmap=cmap, norm=norm, s=6)
     return plt.cm.ScalarMappable(norm=norm, cmap=cmap)
 
@@ -189,8 +215,15 @@ def draw_attention(ax, view: FieldView, weights: np.ndarray, title: str, vmin: f
     """A (gh, gw) map of pooling weights over the image; returns the image artist (for a colourbar)."""
     show_image(ax, view, title)
     H, W = view.image.shape[:2]
-    return ax.imshow(weights, extent=(0, W, H, 0), cmap=ATTENTION_CMAP, alpha=0.6, vmin=vmin,
-                     vmax=max(vmax, vmin + 1e-9), interpolation="nearest")
+    return ax.imshow(
+        weights,
+        extent=(0, W, H, 0),
+        cmap=ATTENTION_CMAP,
+        alpha=0.6,
+        vmin=vmin,
+        vmax=max(vmax, vmin + 1e-9),
+        interpolation="nearest",
+    )
 
 
 def top_queries(attention: np.ndarray, n: int) -> np.ndarray:
@@ -206,7 +239,9 @@ def draw_field_3d(ax, view: FieldView, max_gaussians: int = 200, resolution: int
     idx = np.flatnonzero(view.valid)
     idx = idx[np.argsort(-view.opacities[idx], kind="stable")[:max_gaussians]]
     m, std = view.means[idx], np.exp(view.log_scales[idx])  # (n, 3), (n, 3)
-    lo, hi = (np.percentile(m, 2, axis=0), np.percentile(m, 98, axis=0)) if len(idx) else (np.zeros(3), np.ones(3))
+    lo, hi = (
+        (np.percentile(m, 2, axis=0), np.percentile(m, 98, axis=0)) if len(idx) else (np.zeros(3), np.ones(3))
+    )
     pad = 0.25 * float((hi - lo).max()) + 1e-2
     lo, hi = np.minimum(lo - pad, [np.inf, np.inf, 0.0]), hi + pad  # z from the camera on
     fits = std.max(axis=1) <= float((hi - lo).max()) / 2
@@ -214,13 +249,24 @@ def draw_field_3d(ax, view: FieldView, max_gaussians: int = 200, resolution: int
     cmap = plt.get_cmap(OPACITY_CMAP)
     th, ph = np.meshgrid(np.linspace(0, 2 * np.pi, resolution), np.linspace(0, np.pi, resolution // 2 + 1))
     sphere = np.stack([np.cos(th) * np.sin(ph), np.sin(th) * np.sin(ph), np.cos(ph)])  # (3, r, r)
-    for k, s in zip(idx[fits], std[fits]):
+    for k, s in zip(idx[fits], std[fits], strict=True):
         x, y, z = view.means[k][:, None, None] + s[:, None, None] * sphere
         alpha = float(view.opacities[k])
-        ax.plot_surface(x, z, -y, color=cmap(alpha), alpha=0.15 + 0.6 * alpha, linewidth=0, shade=False,
-                        axlim_clip=True)
-    ax.scatter(m[:, 0], m[:, 2], -m[:, 1], c=view.opacities[idx], cmap=cmap, vmin=0, vmax=1, s=5,
-               label="Gaussian centres", axlim_clip=True)
+        ax.plot_surface(
+            x, z, -y, color=cmap(alpha), alpha=0.15 + 0.6 * alpha, linewidth=0, shade=False, axlim_clip=True
+        )
+    ax.scatter(
+        m[:, 0],
+        m[:, 2],
+        -m[:, 1],
+        c=view.opacities[idx],
+        cmap=cmap,
+        vmin=0,
+        vmax=1,
+        s=5,
+        label="Gaussian centres",
+        axlim_clip=True,
+    )
     ax.scatter([0], [0], [0], marker="^", color="k", s=30, label="camera")
     ax.set_xlim(lo[0], hi[0])
     ax.set_ylim(lo[2], hi[2])
@@ -260,8 +306,16 @@ def draw_dacot(ax, view: FieldView) -> None:
         if z[0] <= MIN_DEPTH_M:  # behind the camera: nothing to project
             return
         marker, color, size, _ = DACOT_MARKERS[kind]
-        ax.scatter(uv[:, 0], uv[:, 1], marker=marker, s=size, linewidths=1.8, zorder=3,
-                   facecolors=color if filled else "none", edgecolors="black" if filled else color)
+        ax.scatter(
+            uv[:, 0],
+            uv[:, 1],
+            marker=marker,
+            s=size,
+            linewidths=1.8,
+            zorder=3,
+            facecolors=color if filled else "none",
+            edgecolors="black" if filled else color,
+        )
         drawn.add(kind)
 
     if view.ee_position is not None:
@@ -284,17 +338,37 @@ def draw_dacot(ax, view: FieldView) -> None:
             ax.plot(uv[ok, 0], uv[ok, 1], "-" if filled else "--", color="white", lw=1.3, zorder=2)
         for w, p in points.items():
             mark(p, w, filled)
-    handles = [Line2D([], [], ls="", marker=m, ms=np.sqrt(size) * 0.8, mfc=c, mec="black", label=label)
-               for kind, (m, c, size, label) in DACOT_MARKERS.items() if kind in drawn]
+    handles = [
+        Line2D([], [], ls="", marker=m, ms=np.sqrt(size) * 0.8, mfc=c, mec="black", label=label)
+        for kind, (m, c, size, label) in DACOT_MARKERS.items()
+        if kind in drawn
+    ]
     if handles:
-        ax.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.01), ncol=3, fontsize=7,
-                  frameon=False, columnspacing=1.0, handletextpad=0.2)
+        ax.legend(
+            handles=handles,
+            loc="upper center",
+            bbox_to_anchor=(0.5, -0.01),
+            ncol=3,
+            fontsize=7,
+            frameon=False,
+            columnspacing=1.0,
+            handletextpad=0.2,
+        )
     notes = [] if handles else ["no c1 / c2 / c4 to draw"]
     if no_origin:
         notes.append("waypoints not drawn: no end-effector position")
     if notes:
-        ax.text(0.5, 0.04, "\n".join(notes), transform=ax.transAxes, ha="center", va="bottom", color="white",
-                fontsize=8, bbox={"facecolor": "black", "alpha": 0.6})
+        ax.text(
+            0.5,
+            0.04,
+            "\n".join(notes),
+            transform=ax.transAxes,
+            ha="center",
+            va="bottom",
+            color="white",
+            fontsize=8,
+            bbox={"facecolor": "black", "alpha": 0.6},
+        )
 
 
 def draw_text(ax, view: FieldView, width: int = 58, max_lines: int = 9) -> None:
@@ -306,10 +380,23 @@ def draw_text(ax, view: FieldView, width: int = 58, max_lines: int = 9) -> None:
         lines = textwrap.wrap(text, width) or ["(empty)"]
         return "\n".join(lines[:max_lines] + (["..."] if len(lines) > max_lines else []))
 
-    parsed = [f for f in ("centroid", "contact_offset", "approach_normal", "object_to_target", "object_to_table",
-                          *WAYPOINTS) if view.cot is not None and getattr(view.cot, f) is not None]
-    parts = [("task", view.task or "(none)"), ("generated DA-CoT", view.cot_text),
-             ("parsed fields", ", ".join(parsed) or "none")]
+    parsed = [
+        f
+        for f in (
+            "centroid",
+            "contact_offset",
+            "approach_normal",
+            "object_to_target",
+            "object_to_table",
+            *WAYPOINTS,
+        )
+        if view.cot is not None and getattr(view.cot, f) is not None
+    ]
+    parts = [
+        ("task", view.task or "(none)"),
+        ("generated DA-CoT", view.cot_text),
+        ("parsed fields", ", ".join(parsed) or "none"),
+    ]
     if view.target is not None:
         parts.append(("annotation", render(view.target)))
     text = "\n\n".join(f"{k}:\n{block(v)}" for k, v in parts)
@@ -320,8 +407,13 @@ def draw_text(ax, view: FieldView, width: int = 58, max_lines: int = 9) -> None:
 # ---- the figure ----------------------------------------------------------------------------------
 
 
-def field_figure(view: FieldView, n_queries: int = 4, max_gaussians_3d: int = 200, dpi: int = 100,
-                 size: tuple[float, float] = (16.0, 10.0)):
+def field_figure(
+    view: FieldView,
+    n_queries: int = 4,
+    max_gaussians_3d: int = 200,
+    dpi: int = 100,
+    size: tuple[float, float] = (16.0, 10.0),
+):
     """The whole picture: projected Gaussians, mean pooling attention, 3D field (top); DA-CoT overlay,
     the ``n_queries`` most focused queries, the text (bottom). ``size`` inches at ``dpi``."""
     fig = plt.figure(figsize=size, dpi=dpi)
@@ -334,8 +426,14 @@ def field_figure(view: FieldView, n_queries: int = 4, max_gaussians_3d: int = 20
     else:
         mean = attention_grid(view.attention, view.grid, "mean")
         n_g = view.attention.shape[0]
-        im = draw_attention(ax, view, mean, f"pooling attention, mean of the {n_g} queries per patch",
-                            float(mean.min()), float(mean.max()))
+        im = draw_attention(
+            ax,
+            view,
+            mean,
+            f"pooling attention, mean of the {n_g} queries per patch",
+            float(mean.min()),
+            float(mean.max()),
+        )
         fig.colorbar(im, ax=ax, fraction=0.046, pad=0.02, label="weight (sums to 1 over patches)")
     draw_field_3d(fig.add_subplot(grid[0, 2], projection="3d"), view, max_gaussians_3d)
     draw_dacot(fig.add_subplot(grid[1, 0]), view)
@@ -371,7 +469,9 @@ def log_rerun(view: FieldView, path: str | Path) -> Path:
     try:
         import rerun as rr
     except ImportError as e:
-        raise ImportError("rerun logging needs the rerun SDK: pip install rerun-sdk (or leave --rerun off)") from e
+        raise ImportError(
+            "rerun logging needs the rerun SDK: pip install rerun-sdk (or leave --rerun off)"
+        ) from e
     path = Path(path)
     rr.init("gstvla_visualize", spawn=False)
     rr.save(str(path))
@@ -381,8 +481,10 @@ def log_rerun(view: FieldView, path: str | Path) -> Path:
     rr.log("camera/image/rgb", rr.Image((view.image * 255).astype(np.uint8)))
     keep = view.valid
     colors = (plt.get_cmap(OPACITY_CMAP)(view.opacities[keep])[:, :3] * 255).astype(np.uint8)
-    rr.log("camera/gaussians", rr.Ellipsoids3D(centers=view.means[keep], half_sizes=np.exp(view.log_scales[keep]),
-                                               colors=colors))
+    rr.log(
+        "camera/gaussians",
+        rr.Ellipsoids3D(centers=view.means[keep], half_sizes=np.exp(view.log_scales[keep]), colors=colors),
+    )
     if view.attention is not None:
         rr.log("camera/image/attention", rr.Tensor(attention_grid(view.attention, view.grid, "mean")))
     rr.log("reasoning", rr.TextDocument(f"task: {view.task}\n\nDA-CoT: {view.cot_text}"))

@@ -60,7 +60,10 @@ class GstvlaContractPolicy(PreTrainedPolicy):
         super().__init__(config)
         self.calls = 0
         # One stored tensor, so the policy has a model.safetensors like any LeRobot checkpoint.
-        self.register_buffer("zero_action", torch.zeros(config.output_features["action"].shape if config.output_features else (0,)))
+        self.register_buffer(
+            "zero_action",
+            torch.zeros(config.output_features["action"].shape if config.output_features else (0,)),
+        )
 
     def get_optim_params(self):
         return []
@@ -82,7 +85,7 @@ class GstvlaContractPolicy(PreTrainedPolicy):
             rgb, depth = batch[f"observation.images.{cam}"], batch[f"observation.depth.{cam}"]
             K = batch[f"observation.intrinsics.{cam}"]
             b, _, h, w = rgb.shape
-            assert rgb.shape[1] == 3 and 0.0 <= rgb.min() and rgb.max() <= 1.0, rgb.shape
+            assert rgb.shape[1] == 3 and rgb.min() >= 0.0 and rgb.max() <= 1.0, rgb.shape
             assert depth.shape == (b, 1, h, w) and (depth > 0.3).float().mean() > 0.5, depth.shape
             assert depth.max() < 5.0, f"far-plane depth leaked: {depth.max()}"
             assert K.shape == (b, 3, 3) and torch.allclose(K[:, 0, 0].abs(), K[:, 1, 1]), K
@@ -98,11 +101,18 @@ def make_gstvla_contract_pre_post_processors(config, dataset_stats=None):
     from lerobot.processor import DeviceProcessorStep, RenameObservationsProcessorStep
 
     # the two steps lerobot-eval overrides by name when it loads a checkpoint's processors
-    pre = PolicyProcessorPipeline(steps=[RenameObservationsProcessorStep(rename_map={}), DeviceProcessorStep("cpu")],
-                                  name="policy_preprocessor", to_transition=batch_to_transition,
-                                  to_output=transition_to_batch)
-    post = PolicyProcessorPipeline(steps=[], name="policy_postprocessor", to_transition=policy_action_to_transition,
-                                   to_output=transition_to_policy_action)
+    pre = PolicyProcessorPipeline(
+        steps=[RenameObservationsProcessorStep(rename_map={}), DeviceProcessorStep("cpu")],
+        name="policy_preprocessor",
+        to_transition=batch_to_transition,
+        to_output=transition_to_batch,
+    )
+    post = PolicyProcessorPipeline(
+        steps=[],
+        name="policy_postprocessor",
+        to_transition=policy_action_to_transition,
+        to_output=transition_to_policy_action,
+    )
     return pre, post
 
 

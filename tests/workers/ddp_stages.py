@@ -24,13 +24,19 @@ def main(root: str, out: str) -> None:
     dist.init_process_group("gloo")
     rank, world = dist.get_rank(), dist.get_world_size()
     torch.manual_seed(0)  # same initial weights on every rank (DDP also broadcasts rank 0's)
-    ds = LeRobotDataset("local/synthetic_rgbd", root=root, depth_output_unit="m",
-                        delta_timestamps={"action": [i / 10 for i in range(10)]})
+    ds = LeRobotDataset(
+        "local/synthetic_rgbd",
+        root=root,
+        depth_output_unit="m",
+        delta_timestamps={"action": [i / 10 for i in range(10)]},
+    )
     cfg = GSTVLAConfig.tiny(stage=1, device="cpu", push_to_hub=False)
     policy = make_policy(cfg, ds_meta=ds.meta)
     pre, _ = make_pre_post_processors(cfg, dataset_stats=ds.meta.stats)
     # each rank reads its own frames, as a distributed sampler would
-    loader = torch.utils.data.DataLoader(torch.utils.data.Subset(ds, range(rank, len(ds), world)), batch_size=2)
+    loader = torch.utils.data.DataLoader(
+        torch.utils.data.Subset(ds, range(rank, len(ds), world)), batch_size=2
+    )
     report = {"world": world, "stages": {}}
     for stage in (1, 2, 3):
         policy.config.stage = stage

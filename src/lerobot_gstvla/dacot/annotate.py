@@ -41,9 +41,13 @@ from lerobot_gstvla.dacot.schema import DACOT_DIM, SLICES, WAYPOINTS
 @dataclass
 class AnnotatorConfig:
     stop_speed: float = 0.005  # m/s: the paper's zero-velocity threshold, 0.5 cm/s
-    dip_ratio: float = 0.5  # a local speed minimum below this fraction of both neighbouring peaks is a boundary
+    dip_ratio: float = (
+        0.5  # a local speed minimum below this fraction of both neighbouring peaks is a boundary
+    )
     dip_window: int = 5  # frames on each side searched for those peaks
-    gripper_min_drop: float = 0.1  # closing onset: the opening falls by this fraction of its range in one frame
+    gripper_min_drop: float = (
+        0.1  # closing onset: the opening falls by this fraction of its range in one frame
+    )
     gripper_min_range: float = 0.005  # an opening that varies less than this (gripper units, m) never closes
     min_points: int = 10  # object pixels with valid depth needed for c1
     max_occluded: float = 0.1  # c1 invalid when more of the object's outline than this is hidden or cut
@@ -51,8 +55,12 @@ class AnnotatorConfig:
     ring_fraction: float = 0.05  # width of the support-plane ring, as a fraction of the shorter image side
     contact_radius_m: float = 0.01  # object points this close to the approach ray count as hits
     normal_radius_m: float = 0.015  # neighbourhood of the local plane fit at the contact
-    rest_gap_m: float = 0.015  # an object whose lowest point is this close to the support rests on it (0: never)
-    pusher_radius_m: float = 0.02  # how far beyond its tip point a gripper touches (finger pads, measured on Fetch push)
+    rest_gap_m: float = (
+        0.015  # an object whose lowest point is this close to the support rests on it (0: never)
+    )
+    pusher_radius_m: float = (
+        0.02  # how far beyond its tip point a gripper touches (finger pads, measured on Fetch push)
+    )
 
 
 @dataclass
@@ -289,7 +297,7 @@ def annotate_episode(ep: Episode, cfg: AnnotatorConfig) -> EpisodeResult:
             continue
         boxes[t] = rest_on(object_box(clouds[t], plane.normal), plane, cfg.rest_gap_m)
 
-    frames = {name: None for name in WAYPOINTS}
+    frames = dict.fromkeys(WAYPOINTS)
     if ep.ee_pos is not None:
         frames = find_waypoints(ep.ee_pos, ep.gripper, ep.fps, cfg)
     grasped = ep.gripper is not None and closing_onset(ep.gripper, cfg) is not None
@@ -310,7 +318,13 @@ def annotate_episode(ep: Episode, cfg: AnnotatorConfig) -> EpisodeResult:
             for t in range(T):
                 for name in WAYPOINTS:
                     w = frames[name]
-                    _put(vec, valid, t, name, waypoint_delta(ep.ee_pos[t], ep.ee_rot[t], ep.ee_pos[w], ep.ee_rot[w]))
+                    _put(
+                        vec,
+                        valid,
+                        t,
+                        name,
+                        waypoint_delta(ep.ee_pos[t], ep.ee_rot[t], ep.ee_pos[w], ep.ee_rot[w]),
+                    )
         _contact(ep, frames, boxes, clouds, centres, vec, valid, cfg)
     return EpisodeResult(vec, valid, frames, surface, occluded)
 
@@ -320,8 +334,9 @@ def half_of(box: ObjectBox) -> np.ndarray:
     return (box.hi - box.lo) / 2
 
 
-def carry_hidden(boxes: list, ep: Episode, held_from: int | None, plane: Plane | None,
-                 cfg: AnnotatorConfig) -> tuple[np.ndarray, np.ndarray]:
+def carry_hidden(
+    boxes: list, ep: Episode, held_from: int | None, plane: Plane | None, cfg: AnnotatorConfig
+) -> tuple[np.ndarray, np.ndarray]:
     """Object centre and bottom point (T, 3) per frame, NaN before it is first seen: the measured box where
     there is one; on a hidden frame, the last estimate moved as physics moves an object:
 
@@ -348,28 +363,47 @@ def carry_hidden(boxes: list, ep: Episode, held_from: int | None, plane: Plane |
             continue
         e = ep.ee_pos  # (T, 3) gripper tip, or None
         g = held_from
-        held = (g is not None and t > g and e is not None and not np.isnan(centres[g]).any()
-                and np.linalg.norm(centres[g] - e[g]) < half_of(ref).max() + cfg.pusher_radius_m)
+        held = (
+            g is not None
+            and t > g
+            and e is not None
+            and not np.isnan(centres[g]).any()
+            and np.linalg.norm(centres[g] - e[g]) < half_of(ref).max() + cfg.pusher_radius_m
+        )
         if held:
             R = np.eye(3) if ep.ee_rot is None else ep.ee_rot[t] @ ep.ee_rot[g].T
             c, b = e[t] + R @ (centres[g] - e[g]), e[t] + R @ (bottoms[g] - e[g])
-        elif e is not None and plane is not None and (ep.gripper is None or ep.gripper[t] < 2 * max(half_of(ref)[1:])):
+        elif (
+            e is not None
+            and plane is not None
+            and (ep.gripper is None or ep.gripper[t] < 2 * max(half_of(ref)[1:]))
+        ):
             n = plane.normal
             d = c - e[t]
             across = d - (d @ n) * n  # (3,) centre - gripper, along the plane
             half = half_of(ref)
             step = e[t] - e[t - 1]
             step = step - (step @ n) * n  # the gripper's motion along the plane
-            touching = abs(d @ n) < half[0] + cfg.pusher_radius_m and \
-                np.linalg.norm(across) < max(half[1], half[2]) + cfg.pusher_radius_m
+            touching = (
+                abs(d @ n) < half[0] + cfg.pusher_radius_m
+                and np.linalg.norm(across) < max(half[1], half[2]) + cfg.pusher_radius_m
+            )
             if touching and step @ across > 0:  # moving into it: the object slides with the gripper
                 c, b = c + step, b + step
         centres[t], bottoms[t] = c, b
     return centres, bottoms
 
 
-def _contact(ep: Episode, frames: dict, boxes: list, clouds: list, centres: np.ndarray, vec, valid,
-             cfg: AnnotatorConfig) -> None:
+def _contact(
+    ep: Episode,
+    frames: dict,
+    boxes: list,
+    clouds: list,
+    centres: np.ndarray,
+    vec,
+    valid,
+    cfg: AnnotatorConfig,
+) -> None:
     """c2 on every frame with a c1, from the contact found in the first frame with a box before the grasp."""
     pre, grasp = frames["pre_grasp"], frames["grasp"]
     if pre is None or grasp is None:

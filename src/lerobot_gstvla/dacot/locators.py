@@ -41,8 +41,12 @@ def parse_instruction(text: str) -> tuple[str | None, str | None]:
             phrase, i = _phrase(words, i + 1)
             target = phrase or None
             continue
-        if target is not None and re.fullmatch(_PLACE_PREPOSITIONS, words[i]) and i + 1 < len(words) \
-                and words[i + 1] == "the":
+        if (
+            target is not None
+            and re.fullmatch(_PLACE_PREPOSITIONS, words[i])
+            and i + 1 < len(words)
+            and words[i + 1] == "the"
+        ):
             phrase, _ = _phrase(words, i + 2)
             place = phrase or None
             break
@@ -65,8 +69,10 @@ def fetch_labels(instruction: str) -> list[str]:
         pattern = re.escape(spec.instruction).replace(re.escape("{color}"), r"\w+")
         if re.fullmatch(pattern, instruction.strip().lower()):
             return [f"{color} cube" for color in spec.scene.colors]
-    raise ValueError(f"instruction {instruction!r} matches no Fetch task of lerobot_gstvla.envs.tasks.TASKS; "
-                     "give the object names of the segmentation ids as --segmentation.labels='[\"red cube\", ...]'")
+    raise ValueError(
+        f"instruction {instruction!r} matches no Fetch task of lerobot_gstvla.envs.tasks.TASKS; "
+        "give the object names of the segmentation ids as --segmentation.labels='[\"red cube\", ...]'"
+    )
 
 
 # ---- geometry ---------------------------------------------------------------------------------------
@@ -94,8 +100,9 @@ class Plane:
         return np.asarray(points) @ self.normal + self.offset
 
 
-def fit_plane(points: np.ndarray, inlier_m: float = 0.005, iterations: int = 200, min_inliers: int = 20,
-              seed: int = 0) -> Plane | None:
+def fit_plane(
+    points: np.ndarray, inlier_m: float = 0.005, iterations: int = 200, min_inliers: int = 20, seed: int = 0
+) -> Plane | None:
     """RANSAC plane through points (N, 3), refined by least squares on the inliers; None if too few."""
     pts = np.asarray(points, np.float64)
     if len(pts) < max(3, min_inliers):
@@ -133,8 +140,9 @@ def ring(mask: np.ndarray, width: int) -> np.ndarray:
     return grown & ~mask
 
 
-def support_plane(points: np.ndarray, valid: np.ndarray, region: np.ndarray, width: int,
-                  exclude: np.ndarray | None = None) -> Plane | None:
+def support_plane(
+    points: np.ndarray, valid: np.ndarray, region: np.ndarray, width: int, exclude: np.ndarray | None = None
+) -> Plane | None:
     """The plane the region stands on: RANSAC on a ring of ``width`` pixels around it (minus ``exclude``)."""
     around = ring(region, width) & valid
     if exclude is not None:
@@ -142,8 +150,14 @@ def support_plane(points: np.ndarray, valid: np.ndarray, region: np.ndarray, wid
     return fit_plane(points[around])
 
 
-def box_to_mask(box: tuple[float, float, float, float], points: np.ndarray, valid: np.ndarray,
-                ring_width: int, min_height_m: float, join_m: float = 0.015) -> np.ndarray | None:
+def box_to_mask(
+    box: tuple[float, float, float, float],
+    points: np.ndarray,
+    valid: np.ndarray,
+    ring_width: int,
+    min_height_m: float,
+    join_m: float = 0.015,
+) -> np.ndarray | None:
     """Detector box (x0, y0, x1, y1) pixels -> mask of the object's pixels in it.
 
     The box holds the object and the surface behind it; the surface is the plane fitted to a ring of
@@ -193,7 +207,9 @@ def surface_components(points: np.ndarray, mask: np.ndarray, join_m: float) -> n
     return np.where(mask, flat.reshape(h, w), -1)
 
 
-def box_centre_point(box: tuple[float, float, float, float], points: np.ndarray, valid: np.ndarray) -> np.ndarray:
+def box_centre_point(
+    box: tuple[float, float, float, float], points: np.ndarray, valid: np.ndarray
+) -> np.ndarray:
     """Median 3D point (3,) of the middle third of a box (x0, y0, x1, y1); NaN when it has no valid depth."""
     h, w = valid.shape
     x0, y0, x1, y1 = box
@@ -216,8 +232,10 @@ class SegmentationLocator:
         labels = self.labels if self.labels is not None else fetch_labels(instruction)
         matches = [i for i, name in enumerate(labels) if name.lower() == phrase.lower()]
         if len(matches) > 1:
-            raise ValueError(f"phrase {phrase!r} of instruction {instruction!r} names {len(matches)} of the "
-                             f"segmentation labels {labels}; fix --segmentation.labels")
+            raise ValueError(
+                f"phrase {phrase!r} of instruction {instruction!r} names {len(matches)} of the "
+                f"segmentation labels {labels}; fix --segmentation.labels"
+            )
         return matches[0] if matches else None  # None: the instruction names no segmented object (reach)
 
     def mask(self, segmentation: np.ndarray, phrase: str, instruction: str) -> np.ndarray | None:
@@ -232,7 +250,9 @@ class SegmentationLocator:
 class DetectorLocator:
     """Open-vocabulary detector of transformers by Hub id or folder; its best box becomes a depth point set."""
 
-    def __init__(self, name: str, threshold: float, ring_fraction: float, min_height_m: float, device: str = "cpu"):
+    def __init__(
+        self, name: str, threshold: float, ring_fraction: float, min_height_m: float, device: str = "cpu"
+    ):
         import torch
         from transformers import AutoModelForZeroShotObjectDetection, AutoProcessor
 
@@ -240,9 +260,11 @@ class DetectorLocator:
             self.processor = AutoProcessor.from_pretrained(name)
             self.model = AutoModelForZeroShotObjectDetection.from_pretrained(name).to(device).eval()
         except OSError as err:
-            raise RuntimeError(f"--detector.name={name!r} could not be loaded ({err}); give a local folder or a Hub "
-                               "id of an open-vocabulary detector (e.g. google/owlv2-base-patch16-ensemble, "
-                               "IDEA-Research/grounding-dino-tiny) that is in the cache or reachable") from err
+            raise RuntimeError(
+                f"--detector.name={name!r} could not be loaded ({err}); give a local folder or a Hub "
+                "id of an open-vocabulary detector (e.g. google/owlv2-base-patch16-ensemble, "
+                "IDEA-Research/grounding-dino-tiny) that is in the cache or reachable"
+            ) from err
         self.torch, self.device = torch, device
         self.threshold, self.ring_fraction, self.min_height_m = threshold, ring_fraction, min_height_m
         self.model_type = self.model.config.model_type
@@ -252,7 +274,9 @@ class DetectorLocator:
         or None. OWL models take every phrase in one pass; Grounding DINO one pass per phrase."""
         h, w = rgb.shape[:2]
         if self.model_type.startswith("owl"):
-            result = self._run(rgb, [list(phrases)], (max(h, w), max(h, w)))  # OWL pads to a square, bottom / right
+            result = self._run(
+                rgb, [list(phrases)], (max(h, w), max(h, w))
+            )  # OWL pads to a square, bottom / right
             return [self._best(result, result["labels"] == k) for k in range(len(phrases))]
         out = []
         for phrase in phrases:  # Grounding DINO's "a cat." prompt format
@@ -265,7 +289,8 @@ class DetectorLocator:
         with self.torch.no_grad():
             outputs = self.model(**inputs)
         return self.processor.post_process_grounded_object_detection(
-            outputs, threshold=self.threshold, target_sizes=[size])[0]
+            outputs, threshold=self.threshold, target_sizes=[size]
+        )[0]
 
     @staticmethod
     def _best(result: dict, keep) -> tuple[tuple[float, ...], float] | None:

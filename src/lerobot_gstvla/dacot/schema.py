@@ -103,7 +103,9 @@ class DaCoT:
         vec = np.asarray(vector, np.float64).reshape(-1)
         ok = np.ones(DACOT_DIM, bool) if valid is None else np.asarray(valid, bool).reshape(-1)
         if vec.shape[0] != DACOT_DIM or ok.shape[0] != DACOT_DIM:
-            raise ValueError(f"observation.dacot must have {DACOT_DIM} entries, got {vec.shape[0]} / {ok.shape[0]}")
+            raise ValueError(
+                f"observation.dacot must have {DACOT_DIM} entries, got {vec.shape[0]} / {ok.shape[0]}"
+            )
         values = {}
         for f in FIELDS:
             part = vec[f.slice]
@@ -129,7 +131,9 @@ def render(record: DaCoT, thoughts=THOUGHTS, decimals: int = DEFAULT_DECIMALS) -
     """
     unknown = set(thoughts) - set(THOUGHTS)
     if unknown:
-        raise ValueError(f"reasoning.thoughts has unknown entries {sorted(unknown)}; use a subset of {THOUGHTS}")
+        raise ValueError(
+            f"reasoning.thoughts has unknown entries {sorted(unknown)}; use a subset of {THOUGHTS}"
+        )
     clauses = []
     for thought in THOUGHTS:
         if thought not in thoughts:
@@ -163,7 +167,9 @@ _NUMBER = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
 @dataclass
 class ParseResult:
     record: DaCoT
-    failed: list[str] = field(default_factory=list)  # fields whose label was found but the numbers were not readable
+    failed: list[str] = field(
+        default_factory=list
+    )  # fields whose label was found but the numbers were not readable
     missing: list[str] = field(default_factory=list)  # fields whose label never appears
 
 
@@ -173,7 +179,7 @@ def parse(text: str) -> ParseResult:
     text = text if isinstance(text, str) else ""
     for f in FIELDS:
         # "grasp" must not match inside "pre-grasp": the label starts the text or follows a separator/space.
-        pattern = rf"(?:^|[\s;,:])" + re.escape(f.label) + r"\s*:\s*[\(\[]([^\)\]]*)[\)\]]"
+        pattern = r"(?:^|[\s;,:])" + re.escape(f.label) + r"\s*:\s*[\(\[]([^\)\]]*)[\)\]]"
         match = re.search(pattern, text)
         if match is None:
             (failed if re.search(rf"(?:^|[\s;,:]){re.escape(f.label)}\s*:", text) else missing).append(f.name)

@@ -8,6 +8,8 @@ from lerobot_gstvla.envs.tasks import TASKS
 
 for _task in TASKS:
     if gym_id(_task) not in gym.registry:
-        gym.register(gym_id(_task), entry_point="lerobot_gstvla.envs.fetch:GstvlaFetchEnv", kwargs={"task": _task})
+        gym.register(
+            gym_id(_task), entry_point="lerobot_gstvla.envs.fetch:GstvlaFetchEnv", kwargs={"task": _task}
+        )
 
 __all__ = ["GstvlaFetchEnvConfig", "GstvlaLiberoEnvConfig", "TASKS", "gym_id"]

@@ -20,7 +20,6 @@ from typing import Any
 
 import gymnasium as gym
 from gymnasium.vector import AutoresetMode
-
 from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.configs.types import PipelineFeatureType
 from lerobot.envs.configs import EnvConfig
@@ -46,7 +45,9 @@ def rgbd_features_map(camera: str) -> dict[str, str]:
     }
 
 
-def rgbd_sim_features(camera: str, height: int, width: int, state_dim: int, action_dim: int) -> dict[str, list[int]]:
+def rgbd_sim_features(
+    camera: str, height: int, width: int, state_dim: int, action_dim: int
+) -> dict[str, list[int]]:
     """The env's observation and action shapes in LeRobot keys (SimSettings.features)."""
     return {
         f"{OBS_IMAGES}.{camera}": [height, width, 3],  # uint8 HWC, as LeRobot's sims give RGB
@@ -57,7 +58,9 @@ def rgbd_sim_features(camera: str, height: int, width: int, state_dim: int, acti
     }
 
 
-def envhub_settings(cfg: EnvConfig, env: str, make_env_kwargs: dict[str, Any], features: dict) -> dict[str, Any]:
+def envhub_settings(
+    cfg: EnvConfig, env: str, make_env_kwargs: dict[str, Any], features: dict
+) -> dict[str, Any]:
     """SimSettings of one of this package's envs, served by LeRobot's EnvHub integration (module docstring)."""
     return {
         "type": "envhub",
@@ -130,8 +133,10 @@ class GstvlaFetchEnvConfig(EnvConfig):
     def __post_init__(self):
         unknown = [t for t in self.tasks if t not in TASKS]
         if unknown or not self.tasks:
-            raise ValueError(f"--env.task={self.task!r}: unknown task(s) {unknown}; choose from {sorted(TASKS)}, "
-                             "several separated by commas")
+            raise ValueError(
+                f"--env.task={self.task!r}: unknown task(s) {unknown}; choose from {sorted(TASKS)}, "
+                "several separated by commas"
+            )
         if self.obs_type not in ("pixels_depth_agent_pos", "agent_pos"):
             raise ValueError(f"--env.obs_type={self.obs_type!r}; use 'pixels_depth_agent_pos' or 'agent_pos'")
         if self.obs_type == "pixels_depth_agent_pos":
@@ -151,7 +156,9 @@ class GstvlaFetchEnvConfig(EnvConfig):
     @property
     def gym_id(self) -> str:
         if len(self.tasks) != 1:
-            raise ValueError(f"--env.task={self.task!r} names several tasks; each has its own gym id (gym_id(task))")
+            raise ValueError(
+                f"--env.task={self.task!r} names several tasks; each has its own gym id (gym_id(task))"
+            )
         return gym_id(self.tasks[0])
 
     @property
@@ -166,8 +173,10 @@ class GstvlaFetchEnvConfig(EnvConfig):
 
     def sim_settings(self) -> dict[str, Any]:
         if self.obs_type != "pixels_depth_agent_pos":
-            raise ValueError("--env.obs_type=agent_pos renders nothing and is for gstvla-record's experts; "
-                             "lerobot-eval needs --env.obs_type=pixels_depth_agent_pos")
+            raise ValueError(
+                "--env.obs_type=agent_pos renders nothing and is for gstvla-record's experts; "
+                "lerobot-eval needs --env.obs_type=pixels_depth_agent_pos"
+            )
         features = rgbd_sim_features(CAMERA, self.observation_height, self.observation_width, STATE_DIM, 4)
         return envhub_settings(self, "fetch", {"tasks": self.tasks, **self.gym_kwargs}, features)
 
@@ -204,7 +213,9 @@ class GstvlaLiberoEnvConfig(EnvConfig):
     def __post_init__(self):
         unknown = [s for s in self.suites if s not in LIBERO_SUITES]
         if unknown or not self.suites:
-            raise ValueError(f"--env.task={self.task!r}: unknown suite(s) {unknown}; choose from {LIBERO_SUITES}")
+            raise ValueError(
+                f"--env.task={self.task!r}: unknown suite(s) {unknown}; choose from {LIBERO_SUITES}"
+            )
         if self.orientation not in ("lerobot", "upright"):
             raise ValueError(f"--env.orientation={self.orientation!r}; use 'lerobot' or 'upright'")
         hw = (self.observation_height, self.observation_width)
@@ -233,8 +244,12 @@ class GstvlaLiberoEnvConfig(EnvConfig):
         features = rgbd_sim_features(LIBERO_CAMERA, self.observation_height, self.observation_width, 8, 7)
         if self.wrist_camera:
             features[f"{OBS_IMAGES}.image2"] = [self.observation_height, self.observation_width, 3]
-        kwargs = {"suites": self.suites, "task_ids": self.task_ids, "episode_length": self.episode_length,
-                  **self.gym_kwargs}
+        kwargs = {
+            "suites": self.suites,
+            "task_ids": self.task_ids,
+            "episode_length": self.episode_length,
+            **self.gym_kwargs,
+        }
         return envhub_settings(self, "libero", kwargs, features)
 
     def get_env_processors(self):
@@ -263,8 +278,21 @@ def make_envs(env: str, n_envs: int, **kwargs) -> dict[str, dict[int, gym.vector
         for name in suites:
             suite = _get_suite(name)
             out[name] = {
-                tid: _sync([partial(GstvlaLiberoEnv, suite, tid, name, episode_length=length, episode_index=i,
-                                    n_envs=n_envs, **kwargs) for i in range(n_envs)])
+                tid: _sync(
+                    [
+                        partial(
+                            GstvlaLiberoEnv,
+                            suite,
+                            tid,
+                            name,
+                            episode_length=length,
+                            episode_index=i,
+                            n_envs=n_envs,
+                            **kwargs,
+                        )
+                        for i in range(n_envs)
+                    ]
+                )
                 for tid in _select_task_ids(len(suite.tasks), task_ids)
             }
         return out

@@ -115,7 +115,12 @@ class PickPlaceExpert:
 
 def make_expert(task: str):
     """A fresh scripted expert for a task of :data:`lerobot_gstvla.envs.tasks.TASKS`."""
-    experts = {"reach": ReachExpert, "push": PushExpert, "pick_place": PickPlaceExpert, "pick_color": PickPlaceExpert}
+    experts = {
+        "reach": ReachExpert,
+        "push": PushExpert,
+        "pick_place": PickPlaceExpert,
+        "pick_color": PickPlaceExpert,
+    }
     if task not in experts:
         raise ValueError(f"no scripted expert for task {task!r}; choose one of {sorted(experts)}")
     return experts[task]()

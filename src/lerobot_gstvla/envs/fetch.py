@@ -18,8 +18,7 @@ import mujoco
 import numpy as np
 
 from lerobot_gstvla.envs.camera import camera_from_world, intrinsics_from_fovy, world_from_mujoco_camera
-from lerobot_gstvla.envs.fetch_scene import CAMERA as MJ_CAMERA
-from lerobot_gstvla.envs.fetch_scene import FetchScene
+from lerobot_gstvla.envs.fetch_scene import CAMERA as MJ_CAMERA, FetchScene
 from lerobot_gstvla.envs.tasks import CUBE_HALF, FPS, task_spec
 
 CAMERA = "front"
@@ -53,7 +52,9 @@ class GstvlaFetchEnv(gym.Env):
         spaces = {"agent_pos": gym.spaces.Box(-np.inf, np.inf, shape=(len(STATE_NAMES),), dtype=np.float32)}
         if obs_type == "pixels_depth_agent_pos":
             hw = (self.height, self.width)
-            spaces["pixels"] = gym.spaces.Dict({CAMERA: gym.spaces.Box(0, 255, shape=(*hw, 3), dtype=np.uint8)})
+            spaces["pixels"] = gym.spaces.Dict(
+                {CAMERA: gym.spaces.Box(0, 255, shape=(*hw, 3), dtype=np.uint8)}
+            )
             spaces[f"depth.{CAMERA}"] = gym.spaces.Box(0.0, np.inf, shape=(1, *hw), dtype=np.float32)
             spaces[f"intrinsics.{CAMERA}"] = gym.spaces.Box(-np.inf, np.inf, shape=(3, 3), dtype=np.float32)
         self.observation_space = gym.spaces.Dict(spaces)

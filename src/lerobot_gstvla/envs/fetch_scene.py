@@ -11,11 +11,10 @@ import os
 import tempfile
 from pathlib import Path
 
+import gymnasium_robotics
 import mujoco
 import numpy as np
 from gymnasium_robotics.envs.fetch.fetch_env import MujocoFetchEnv
-
-import gymnasium_robotics
 
 from lerobot_gstvla.envs.tasks import CUBE_HALF, TABLE_TOP_Z, SceneSpec
 
@@ -102,6 +101,7 @@ class FetchScene(MujocoFetchEnv):
             width=width,
             height=height,
         )
+
     # --- gymnasium-robotics hooks -------------------------------------------------------------
     def _env_setup(self, initial_qpos):
         def named(kind, name):
@@ -125,9 +125,13 @@ class FetchScene(MujocoFetchEnv):
         placed: list[np.ndarray] = []
         for adr in self._object_qpos_adr:
             while True:
-                xy = start_xy + self.np_random.uniform(-self.spec_scene.obj_range, self.spec_scene.obj_range, 2)
+                xy = start_xy + self.np_random.uniform(
+                    -self.spec_scene.obj_range, self.spec_scene.obj_range, 2
+                )
                 far_from_gripper = np.linalg.norm(xy - start_xy) >= 0.1
-                if far_from_gripper and all(np.linalg.norm(xy - p) >= self.spec_scene.min_object_gap for p in placed):
+                if far_from_gripper and all(
+                    np.linalg.norm(xy - p) >= self.spec_scene.min_object_gap for p in placed
+                ):
                     break
             placed.append(xy)
             self.data.qpos[adr : adr + 7] = [xy[0], xy[1], self.height_offset, 1.0, 0.0, 0.0, 0.0]
@@ -141,7 +145,9 @@ class FetchScene(MujocoFetchEnv):
         start = self.initial_gripper_xpos[:3] if self.n_objects == 0 else self.object_pos(self.target_object)
         others = [self.object_pos(i)[:2] for i in range(self.n_objects) if i != self.target_object]
         while True:
-            goal = self.initial_gripper_xpos[:3] + self.np_random.uniform(-spec.target_range, spec.target_range, 3)
+            goal = self.initial_gripper_xpos[:3] + self.np_random.uniform(
+                -spec.target_range, spec.target_range, 3
+            )
             if spec.goal_on_table:
                 goal[2] = self.height_offset
             if spec.goal_in_air_prob > 0 and self.np_random.uniform() < spec.goal_in_air_prob:
@@ -152,7 +158,11 @@ class FetchScene(MujocoFetchEnv):
 
     def _get_obs(self):
         achieved = self.grip_pos() if self.n_objects == 0 else self.object_pos(self.target_object)
-        return {"observation": np.zeros(1), "achieved_goal": achieved.copy(), "desired_goal": self.goal.copy()}
+        return {
+            "observation": np.zeros(1),
+            "achieved_goal": achieved.copy(),
+            "desired_goal": self.goal.copy(),
+        }
 
     def _render_callback(self):
         self.place_target_marker()

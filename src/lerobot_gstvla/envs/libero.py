@@ -58,33 +58,51 @@ def state_from_obs(raw_obs: dict) -> np.ndarray:
     w = np.clip(quat[3], -1.0, 1.0)
     den = np.sqrt(max(1.0 - w * w, 0.0))
     axis_angle = quat[:3] / den * 2.0 * np.arccos(w) if den > 1e-10 else np.zeros(3)
-    return np.concatenate([raw_obs["robot0_eef_pos"], axis_angle, raw_obs["robot0_gripper_qpos"]]).astype(np.float32)
+    return np.concatenate([raw_obs["robot0_eef_pos"], axis_angle, raw_obs["robot0_gripper_qpos"]]).astype(
+        np.float32
+    )
 
 
 class GstvlaLiberoEnv(LiberoEnv):
     """One LIBERO task with the agentview RGB-D observation described in the module docstring."""
 
-    def __init__(self, task_suite, task_id: int, task_suite_name: str, orientation: str = "lerobot",
-                 wrist_camera: bool = False, **kwargs):
+    def __init__(
+        self,
+        task_suite,
+        task_id: int,
+        task_suite_name: str,
+        orientation: str = "lerobot",
+        wrist_camera: bool = False,
+        **kwargs,
+    ):
         if orientation not in ORIENTATIONS:
             raise ValueError(f"--env.orientation={orientation!r}; choose one of {ORIENTATIONS}")
         # LeRobot loads init states with torch.load(<name>.pruned_init); libero-pro ships them as .npz and
         # loads them itself, so the base class is told not to and they are set here.
-        super().__init__(task_suite, task_id, task_suite_name, camera_name="agentview_image",
-                         obs_type="pixels_agent_pos", init_states=False,
-                         camera_name_mapping={"agentview_image": CAMERA}, **kwargs)
+        super().__init__(
+            task_suite,
+            task_id,
+            task_suite_name,
+            camera_name="agentview_image",
+            obs_type="pixels_agent_pos",
+            init_states=False,
+            camera_name_mapping={"agentview_image": CAMERA},
+            **kwargs,
+        )
         self.init_states = True
         self._init_states = task_suite.get_task_init_states(task_id)
         self.orientation = orientation
         self.wrist_camera = wrist_camera
         hw = (self.observation_height, self.observation_width)
         cams = [CAMERA, WRIST_CAMERA] if wrist_camera else [CAMERA]
-        self.observation_space = spaces.Dict({
-            "pixels": spaces.Dict({c: spaces.Box(0, 255, shape=(*hw, 3), dtype=np.uint8) for c in cams}),
-            f"depth.{CAMERA}": spaces.Box(0.0, np.inf, shape=(1, *hw), dtype=np.float32),
-            f"intrinsics.{CAMERA}": spaces.Box(-np.inf, np.inf, shape=(3, 3), dtype=np.float32),
-            "agent_pos": spaces.Box(-np.inf, np.inf, shape=(8,), dtype=np.float32),
-        })
+        self.observation_space = spaces.Dict(
+            {
+                "pixels": spaces.Dict({c: spaces.Box(0, 255, shape=(*hw, 3), dtype=np.uint8) for c in cams}),
+                f"depth.{CAMERA}": spaces.Box(0.0, np.inf, shape=(1, *hw), dtype=np.float32),
+                f"intrinsics.{CAMERA}": spaces.Box(-np.inf, np.inf, shape=(3, 3), dtype=np.float32),
+                "agent_pos": spaces.Box(-np.inf, np.inf, shape=(8,), dtype=np.float32),
+            }
+        )
 
     def _ensure_env(self) -> None:
         if self._env is not None:
@@ -92,9 +110,15 @@ class GstvlaLiberoEnv(LiberoEnv):
         cams, depths = [ROBOSUITE_CAMERA], [True]
         if self.wrist_camera:
             cams, depths = [ROBOSUITE_CAMERA, ROBOSUITE_WRIST], [True, False]
-        env = OffScreenRenderEnv(bddl_file_name=self._task_bddl_file, camera_heights=self.observation_height,
-                                 camera_widths=self.observation_width, camera_names=cams, camera_depths=depths,
-                                 control_freq=self.control_freq, hard_reset=self.hard_reset)
+        env = OffScreenRenderEnv(
+            bddl_file_name=self._task_bddl_file,
+            camera_heights=self.observation_height,
+            camera_widths=self.observation_width,
+            camera_names=cams,
+            camera_depths=depths,
+            control_freq=self.control_freq,
+            hard_reset=self.hard_reset,
+        )
         env.reset()
         self._env = env
 
@@ -103,7 +127,9 @@ class GstvlaLiberoEnv(LiberoEnv):
         depth = orient(self.metric_depth(raw_obs[f"{ROBOSUITE_CAMERA}_depth"][..., 0]), self.orientation)
         pixels = {CAMERA: np.ascontiguousarray(rgb)}
         if self.wrist_camera:
-            pixels[WRIST_CAMERA] = np.ascontiguousarray(orient(raw_obs[f"{ROBOSUITE_WRIST}_image"], self.orientation))
+            pixels[WRIST_CAMERA] = np.ascontiguousarray(
+                orient(raw_obs[f"{ROBOSUITE_WRIST}_image"], self.orientation)
+            )
         return {
             "pixels": pixels,
             f"depth.{CAMERA}": np.ascontiguousarray(depth[None], dtype=np.float32),

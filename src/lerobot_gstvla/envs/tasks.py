@@ -24,6 +24,7 @@ class SceneSpec:
     min_object_gap: float = 0.1  # centre distance between cubes, and from the goal to other cubes
     min_goal_distance: float = 0.1  # goal distance from where the task's point starts
 
+
 @dataclass(frozen=True)
 class TaskSpec:
     """A task: its scene, its instruction template and its time limit."""
@@ -35,20 +36,30 @@ class TaskSpec:
 
 TASKS = {
     "reach": TaskSpec(
-        SceneSpec(colors=(), block_gripper=True, gripper_extra_height=0.2, goal_in_air_prob=1.0, goal_on_table=False),
+        SceneSpec(
+            colors=(), block_gripper=True, gripper_extra_height=0.2, goal_in_air_prob=1.0, goal_on_table=False
+        ),
         "move the gripper to the purple target",
         50,
     ),
     "push": TaskSpec(
         SceneSpec(
-            colors=("red",), block_gripper=True, gripper_extra_height=0.0, goal_in_air_prob=0.0, goal_on_table=True
+            colors=("red",),
+            block_gripper=True,
+            gripper_extra_height=0.0,
+            goal_in_air_prob=0.0,
+            goal_on_table=True,
         ),
         "push the red cube to the purple target",
         100,
     ),
     "pick_place": TaskSpec(
         SceneSpec(
-            colors=("red",), block_gripper=False, gripper_extra_height=0.2, goal_in_air_prob=0.5, goal_on_table=True
+            colors=("red",),
+            block_gripper=False,
+            gripper_extra_height=0.2,
+            goal_in_air_prob=0.5,
+            goal_on_table=True,
         ),
         "pick up the red cube and move it to the purple target",
         100,

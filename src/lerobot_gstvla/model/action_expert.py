@@ -108,7 +108,7 @@ class MoEFeedForward(nn.Module):
             order = flat.argsort(stable=True)
             token = order // self.top_k  # (N k,) token of each assignment, grouped by expert
             groups = x[token].split(counts.tolist())  # E tensors (n_e, d); n_e may be 0
-            outs = torch.cat([expert(g) for expert, g in zip(self.experts, groups)])  # (N k, d)
+            outs = torch.cat([expert(g) for expert, g in zip(self.experts, groups, strict=True)])  # (N k, d)
             outs = outs * weight.reshape(-1)[order, None]
             y = torch.zeros_like(x).index_add(0, token, outs)
         fraction = counts.float() / index.numel()  # f_e
@@ -174,22 +174,33 @@ class FlowMatchingActionExpert(nn.Module):
         """Per-layer cross-attention keys/values of H_vlm and L_action (computed once per chunk)."""
         return [layer.project_memory(context, action_tokens) for layer in self.layers]
 
-    def velocity(self, noisy: Tensor, time: Tensor, state: Tensor, memory: list, context_mask: Tensor,
-                 action_mask: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    def velocity(
+        self,
+        noisy: Tensor,
+        time: Tensor,
+        state: Tensor,
+        memory: list,
+        context_mask: Tensor,
+        action_mask: Tensor | None = None,
+    ) -> tuple[Tensor, Tensor]:
         """noisy (B, T, A), time (B,), state (B, S) -> velocity (B, T, A), mean load-balancing loss."""
         b, t, _ = noisy.shape
         if t > self.cfg.chunk_size:
-            raise ValueError(f"action chunk of {t} steps exceeds ActionExpertConfig.chunk_size={self.cfg.chunk_size}")
+            raise ValueError(
+                f"action chunk of {t} steps exceeds ActionExpertConfig.chunk_size={self.cfg.chunk_size}"
+            )
         c = self.cfg
         sin = sinusoidal_embedding(time, c.width, c.time_min_period, c.time_max_period)  # float32 (B, d)
         time_emb = self.time_mlp(sin.to(self.position.dtype))  # in the module's dtype (bf16 runs)
         tokens = self.action_in(noisy) + time_emb.to(noisy.dtype)[:, None, :]  # (B, T, d)
-        h = torch.cat([self.state_proj(state)[:, None, :], tokens], dim=1) + self.position[: t + 1]  # (B, 1+T, d)
+        h = (
+            torch.cat([self.state_proj(state)[:, None, :], tokens], dim=1) + self.position[: t + 1]
+        )  # (B, 1+T, d)
         self_mask = None
         if action_mask is not None:  # (B, T) True = valid step; e_s is always a valid key
             self_mask = torch.cat([action_mask.new_ones(b, 1), action_mask], dim=1)  # (B, 1+T)
         balance = h.new_zeros(())
-        for layer, mem in zip(self.layers, memory):
+        for layer, mem in zip(self.layers, memory, strict=True):
             h, layer_balance = layer(h, self_mask, mem, context_mask)
             balance = balance + layer_balance
         return self.action_out(self.norm_out(h[:, 1:])), balance / len(self.layers)
@@ -203,9 +214,17 @@ class FlowMatchingActionExpert(nn.Module):
         noise_level = beta.sample((batch,)) * (1 - c.time_min) + c.time_min  # in [time_min, 1]
         return (1 - noise_level).to(device)
 
-    def loss(self, actions: Tensor, action_is_pad: Tensor, state: Tensor, context: Tensor,
-             context_mask: Tensor, action_tokens: Tensor, noise: Tensor | None = None,
-             time: Tensor | None = None) -> tuple[Tensor, dict[str, Tensor]]:
+    def loss(
+        self,
+        actions: Tensor,
+        action_is_pad: Tensor,
+        state: Tensor,
+        context: Tensor,
+        context_mask: Tensor,
+        action_tokens: Tensor,
+        noise: Tensor | None = None,
+        time: Tensor | None = None,
+    ) -> tuple[Tensor, dict[str, Tensor]]:
         """Masked conditional flow-matching loss L_flow and {"load_balance", "load_balance_loss"}."""
         b = actions.shape[0]
         noise = torch.randn_like(actions) if noise is None else noise  # a_0 (B, T, A)
@@ -231,8 +250,16 @@ class FlowMatchingActionExpert(nn.Module):
         return field
 
     @torch.no_grad()
-    def sample(self, state: Tensor, context: Tensor, context_mask: Tensor, action_tokens: Tensor,
-               noise: Tensor | None = None, num_steps: int | None = None, integrate=None) -> Tensor:
+    def sample(
+        self,
+        state: Tensor,
+        context: Tensor,
+        context_mask: Tensor,
+        action_tokens: Tensor,
+        noise: Tensor | None = None,
+        num_steps: int | None = None,
+        integrate=None,
+    ) -> Tensor:
         """Euler integration of da/dt = v from noise (t = 0) to actions (t = 1): (B, chunk, A).
 
         ``integrate(field, noise, num_steps) -> actions`` replaces the plain Euler loop (the policy passes
@@ -240,7 +267,11 @@ class FlowMatchingActionExpert(nn.Module):
         b = state.shape[0]
         steps = self.cfg.num_inference_steps if num_steps is None else num_steps
         shape = (b, self.cfg.chunk_size, self.action_dim)
-        x = torch.randn(shape, device=state.device, dtype=context.dtype) if noise is None else noise.to(context.dtype)
+        x = (
+            torch.randn(shape, device=state.device, dtype=context.dtype)
+            if noise is None
+            else noise.to(context.dtype)
+        )
         field = self.velocity_field(state, context, context_mask, action_tokens)
         if integrate is not None:
             return integrate(field, x, steps)

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-
 # Architecture of google/siglip-so400m-patch14-224's vision tower (its config.json), for config-built copies.
 SIGLIP_SO400M_14_224 = {
     "hidden_size": 1152,

@@ -85,22 +85,29 @@ class SiglipEncoder(SemanticEncoder):
         self.freeze()
 
     @classmethod
-    def from_config(cls, cfg: EncoderConfig) -> "SiglipEncoder":
+    def from_config(cls, cfg: EncoderConfig) -> SiglipEncoder:
         from transformers import SiglipVisionConfig, SiglipVisionModel
 
         if cfg.semantic_random_init:
             config = SiglipVisionConfig(**cfg.semantic_config_overrides, vision_use_head=False)
             return cls(SiglipVisionModel(config))
         if not cfg.semantic_name:
-            raise ValueError("EncoderConfig.semantic_name is empty: name a SigLIP checkpoint or set semantic_random_init")
+            raise ValueError(
+                "EncoderConfig.semantic_name is empty: name a SigLIP checkpoint or set semantic_random_init"
+            )
         try:
             config = SiglipVisionConfig.from_pretrained(cfg.semantic_name)  # also reads a full SiglipModel's
             config.vision_use_head = False
             model, info = SiglipVisionModel.from_pretrained(
-                cfg.semantic_name, config=config, dtype=torch.float32, output_loading_info=True)
+                cfg.semantic_name, config=config, dtype=torch.float32, output_loading_info=True
+            )
         except OSError as err:
-            raise hub_error("SigLIP vision encoder", cfg.semantic_name, err,
-                            "semantic_random_init=True builds it with random weights") from err
+            raise hub_error(
+                "SigLIP vision encoder",
+                cfg.semantic_name,
+                err,
+                "semantic_random_init=True builds it with random weights",
+            ) from err
         check_complete(info, cfg.semantic_name)
         return cls(model)
 
@@ -148,12 +155,16 @@ class EfficientNetLite0Encoder(SemanticEncoder):
         source = efficientnet_lite0_weights()
         target = self.model.state_dict()
         if len(source) != len(target):
-            raise RuntimeError(f"efficientnet-lite0 weights hold {len(source)} tensors, timm expects {len(target)}")
+            raise RuntimeError(
+                f"efficientnet-lite0 weights hold {len(source)} tensors, timm expects {len(target)}"
+            )
         mapped = {}
-        for (src_key, value), (key, ref) in zip(source.items(), target.items()):
+        for (src_key, value), (key, ref) in zip(source.items(), target.items(), strict=True):
             if value.shape != ref.shape:
-                raise RuntimeError(f"efficientnet-lite0 weight {src_key} {tuple(value.shape)} does not fit "
-                                   f"timm's {key} {tuple(ref.shape)}")
+                raise RuntimeError(
+                    f"efficientnet-lite0 weight {src_key} {tuple(value.shape)} does not fit "
+                    f"timm's {key} {tuple(ref.shape)}"
+                )
             mapped[key] = value
         self.model.load_state_dict(mapped, strict=True)
 
@@ -184,7 +195,7 @@ class MetricDepthExpert(FrozenEncoder):
         self.freeze()
 
     @classmethod
-    def from_config(cls, cfg: EncoderConfig) -> "MetricDepthExpert":
+    def from_config(cls, cfg: EncoderConfig) -> MetricDepthExpert:
         from transformers import AutoConfig, AutoModelForDepthEstimation, DepthAnythingConfig
 
         if cfg.depth_random_init:
@@ -192,15 +203,22 @@ class MetricDepthExpert(FrozenEncoder):
             check_metric(config, "depth_config_overrides")
             return cls(AutoModelForDepthEstimation.from_config(config), cfg.depth_input_size)
         if not cfg.depth_name:
-            raise ValueError("EncoderConfig.depth_name is empty: name a metric depth checkpoint or use depth_source='observation'")
+            raise ValueError(
+                "EncoderConfig.depth_name is empty: name a metric depth checkpoint or use depth_source='observation'"
+            )
         try:
             config = AutoConfig.from_pretrained(cfg.depth_name)
             check_metric(config, cfg.depth_name)
             model, info = AutoModelForDepthEstimation.from_pretrained(
-                cfg.depth_name, dtype=torch.float32, output_loading_info=True)
+                cfg.depth_name, dtype=torch.float32, output_loading_info=True
+            )
         except OSError as err:
-            raise hub_error("depth expert", cfg.depth_name, err,
-                            "or use depth_source='observation' with sensor / simulator depth") from err
+            raise hub_error(
+                "depth expert",
+                cfg.depth_name,
+                err,
+                "or use depth_source='observation' with sensor / simulator depth",
+            ) from err
         check_complete(info, cfg.depth_name)
         return cls(model, cfg.depth_input_size)
 
@@ -226,8 +244,10 @@ def check_complete(info: dict, name: str) -> None:
     missing = sorted(map(str, info["missing_keys"]))
     mismatched = sorted(map(str, info.get("mismatched_keys") or ()))
     if missing or mismatched:
-        raise RuntimeError(f"{name!r} does not hold all weights of the encoder (missing e.g. {missing[:3]}, "
-                           f"mismatched {mismatched[:3]}): is it the right kind of checkpoint?")
+        raise RuntimeError(
+            f"{name!r} does not hold all weights of the encoder (missing e.g. {missing[:3]}, "
+            f"mismatched {mismatched[:3]}): is it the right kind of checkpoint?"
+        )
 
 
 def check_metric(config, source: str) -> None:
@@ -289,8 +309,11 @@ class FrozenFeatureCache:
         if len(ids) != images.shape[0]:
             raise ValueError(f"{len(ids)} frame ids for {images.shape[0]} images")
         prints = [self.fingerprint(im) for im in images]
-        missing = [k for k, (i, fp) in enumerate(zip(ids, prints))
-                   if i not in self.entries or not torch.equal(self.entries[i][0], fp)]
+        missing = [
+            k
+            for k, (i, fp) in enumerate(zip(ids, prints, strict=True))
+            if i not in self.entries or not torch.equal(self.entries[i][0], fp)
+        ]
         self.misses += len(missing)
         self.hits += len(ids) - len(missing)
         fresh = compute(images[missing]) if missing else None
@@ -302,7 +325,7 @@ class FrozenFeatureCache:
         for k, i in enumerate(ids):
             if rows[k] is None:
                 rows[k] = self.entries[i][1]
-        return tuple(torch.stack(parts) for parts in zip(*rows))
+        return tuple(torch.stack(parts) for parts in zip(*rows, strict=True))
 
     def _store(self, frame_id: tuple[str, int], fp: Tensor, row: tuple[Tensor, ...]) -> None:
         old = self.entries.pop(frame_id, None)

@@ -47,8 +47,10 @@ class TemporalEnsembler:
             self.weighted_sum, self.weight_sum = contribution, w.clone()
         else:
             if self.weighted_sum.shape[0] != b or self.weighted_sum.shape[2] != a:
-                raise ValueError(f"chunk shape {(b, t, a)} differs from earlier ones "
-                                 f"{tuple(self.weighted_sum.shape)}: call reset() between episodes")
+                raise ValueError(
+                    f"chunk shape {(b, t, a)} differs from earlier ones "
+                    f"{tuple(self.weighted_sum.shape)}: call reset() between episodes"
+                )
             self.weighted_sum = self.weighted_sum + contribution
             self.weight_sum = self.weight_sum + w
         action = self.weighted_sum[:, 0] / self.weight_sum[0]  # (B, A)
@@ -56,4 +58,3 @@ class TemporalEnsembler:
         self.weighted_sum = torch.cat([self.weighted_sum[:, 1:], self.weighted_sum.new_zeros(b, 1, a)], dim=1)
         self.weight_sum = torch.cat([self.weight_sum[1:], self.weight_sum.new_zeros(1)])
         return action.to(chunk.dtype)
-

@@ -114,7 +114,9 @@ def patch_anchors(
     return anchors.flatten(2).transpose(1, 2), patch_valid.flatten(1), count.flatten(1)
 
 
-def patch_normals(points: torch.Tensor, valid: torch.Tensor, patch_size: int) -> tuple[torch.Tensor, torch.Tensor]:
+def patch_normals(
+    points: torch.Tensor, valid: torch.Tensor, patch_size: int
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Per-patch unit surface normal from the point map (for the surface-normal token ablation).
 
     The normal at a pixel is the cross product of the point map's horizontal and vertical

@@ -61,14 +61,16 @@ def fourier_encode(x: torch.Tensor, octaves: int) -> torch.Tensor:
 def mlp(widths: list[int]) -> nn.Sequential:
     """Linear layers with GELU between them (none after the last)."""
     layers: list[nn.Module] = []
-    for i, (a, b) in enumerate(zip(widths[:-1], widths[1:])):
+    for i, (a, b) in enumerate(zip(widths[:-1], widths[1:], strict=True)):
         layers.append(nn.Linear(a, b))
         if i < len(widths) - 2:
             layers.append(nn.GELU())
     return nn.Sequential(*layers)
 
 
-def multiscale_pyramid(features: torch.Tensor, grid: tuple[int, int], scales: tuple[int, ...]) -> torch.Tensor:
+def multiscale_pyramid(
+    features: torch.Tensor, grid: tuple[int, int], scales: tuple[int, ...]
+) -> torch.Tensor:
     """MIP(F)_k: each patch's feature concatenated with its s x s average-pooled neighbourhood
     (the block of the s-times coarser grid that contains it), for every scale s.
 
@@ -110,7 +112,9 @@ class AttentionPooling(nn.Module):
         q = self.queries.view(1, -1, h, dh).transpose(1, 2)  # (1, h, N_g, dh)
         k = self.key(tokens).view(B, N, h, dh).transpose(1, 2)  # (B, h, N_p, dh)
         v = self.value(tokens).view(B, N, h, dh).transpose(1, 2)
-        attn = masked_softmax(q @ k.transpose(-1, -2) / math.sqrt(dh), mask[:, None, None, :])  # (B, h, N_g, N_p)
+        attn = masked_softmax(
+            q @ k.transpose(-1, -2) / math.sqrt(dh), mask[:, None, None, :]
+        )  # (B, h, N_g, N_p)
         pooled = (attn @ v).transpose(1, 2).reshape(B, -1, D)  # (B, N_g, d_g)
         return pooled, attn.mean(dim=1)
 
@@ -132,7 +136,9 @@ class GaussianSpatialTokenizer(nn.Module):
         if cfg.token_type not in TOKEN_TYPES:
             raise ValueError(f"gst.token_type={cfg.token_type!r}; expected one of {TOKEN_TYPES}")
         if cfg.position_encoding not in ("fourier3d", "learned2d"):
-            raise ValueError(f"gst.position_encoding={cfg.position_encoding!r}; expected fourier3d or learned2d")
+            raise ValueError(
+                f"gst.position_encoding={cfg.position_encoding!r}; expected fourier3d or learned2d"
+            )
         if cfg.pooling not in ("attention", "average"):
             raise ValueError(f"gst.pooling={cfg.pooling!r}; expected attention or average")
         self.cfg, self.grid, self.patch_size = cfg, tuple(grid), patch_size
@@ -182,7 +188,7 @@ class GaussianSpatialTokenizer(nn.Module):
     def forward(self, features: torch.Tensor, depth: torch.Tensor, K: torch.Tensor) -> GSTOutput:
         """features (B, N_p, C); depth (B, 1, H, W) metres; K (B, 3, 3) of the depth image."""
         B, N, _ = features.shape
-        if N != self.grid[0] * self.grid[1]:
+        if self.grid[0] * self.grid[1] != N:
             raise ValueError(f"got {N} patch features for a {self.grid[0]}x{self.grid[1]} grid")
         points, pix_valid = backproject(depth, K)  # (B, H, W, 3), (B, H, W)
         anchors, valid, _ = patch_anchors(points, pix_valid, self.patch_size)  # (B, N_p, 3), (B, N_p)

@@ -70,8 +70,12 @@ class GSTVLAModel(nn.Module):
         C = self.semantic_encoder.feature_dim
         self.gst = GaussianSpatialTokenizer(cfg.gst, C, grid, self.semantic_encoder.patch_size)
         self.reasoning = ReasoningCore(cfg.reasoning, cfg.gst.token_dim, C, cfg.state_dim, tokenizer)
-        self.expert = FlowMatchingActionExpert(cfg.expert, cfg.action_dim, cfg.state_dim, self.reasoning.hidden_size)
-        self.feature_cache: FrozenFeatureCache | None = None  # set by the trainer (GSTVLAConfig.feature_cache_mb)
+        self.expert = FlowMatchingActionExpert(
+            cfg.expert, cfg.action_dim, cfg.state_dim, self.reasoning.hidden_size
+        )
+        self.feature_cache: FrozenFeatureCache | None = (
+            None  # set by the trainer (GSTVLAConfig.feature_cache_mb)
+        )
 
     @property
     def tokenizer(self):
@@ -82,7 +86,9 @@ class GSTVLAModel(nn.Module):
 
     # ---- perception --------------------------------------------------------------------------------
 
-    def encode(self, images: Tensor, depth: Tensor | None, frame_ids: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    def encode(
+        self, images: Tensor, depth: Tensor | None, frame_ids: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
         """Frozen encoders: patch features (B, N_p, C) and the metric depth (B, 1, H, W) to tokenise.
         With ``frame_ids`` and a feature cache, frames seen before are not encoded again."""
         if depth is None and self.depth_expert is None:
@@ -101,20 +107,31 @@ class GSTVLAModel(nn.Module):
                 out = run(images)
             semantic, depth = out if depth is None else (out[0], depth)
         if depth.shape[-2:] != images.shape[-2:]:
-            raise ValueError(f"depth {tuple(depth.shape[-2:])} and image {tuple(images.shape[-2:])} sizes differ")
+            raise ValueError(
+                f"depth {tuple(depth.shape[-2:])} and image {tuple(images.shape[-2:])} sizes differ"
+            )
         return semantic, depth
 
     def tokenize(self, semantic: Tensor, depth: Tensor, intrinsics: Tensor) -> Perception:
         return Perception(semantic, depth, self.gst(semantic, depth, intrinsics))
 
-    def perceive(self, images: Tensor, intrinsics: Tensor, depth: Tensor | None,
-                 frame_ids: Tensor | None = None) -> Perception:
+    def perceive(
+        self, images: Tensor, intrinsics: Tensor, depth: Tensor | None, frame_ids: Tensor | None = None
+    ) -> Perception:
         return self.tokenize(*self.encode(images, depth, frame_ids), intrinsics)
 
     def reason(self, p: Perception, x: ModelInputs, **kw) -> ReasoningOutput:
         g = p.gst
-        return self.reasoning(g.pooled, p.semantic, g.raw_tokens, g.raw_mask, x.instruction_ids,
-                              x.instruction_mask, x.state, **kw)
+        return self.reasoning(
+            g.pooled,
+            p.semantic,
+            g.raw_tokens,
+            g.raw_mask,
+            x.instruction_ids,
+            x.instruction_mask,
+            x.state,
+            **kw,
+        )
 
     # ---- training ------------------------------------------------------------------------------------
 
@@ -125,22 +142,38 @@ class GSTVLAModel(nn.Module):
         w = self.cfg.loss
         p = self.perceive(x.images, x.intrinsics, x.depth, x.frame_ids)
         use_cot = self.cfg.reasoning.use_cot and x.cot_ids is not None and w.cot_weight > 0
-        r = self.reason(p, x, cot_ids=x.cot_ids if use_cot else None, cot_mask=x.cot_mask if use_cot else None)
-        flow, aux = self.expert.loss(x.actions, x.action_is_pad, x.state, r.hidden, r.hidden_mask, r.action_tokens)
+        r = self.reason(
+            p, x, cot_ids=x.cot_ids if use_cot else None, cot_mask=x.cot_mask if use_cot else None
+        )
+        flow, aux = self.expert.loss(
+            x.actions, x.action_is_pad, x.state, r.hidden, r.hidden_mask, r.action_tokens
+        )
         zero = flow.new_zeros(())
         depth = zero
         if p.gst.field is not None and w.depth_weight > 0:
             depth, _ = depth_render_loss(p.gst.field, p.depth, x.intrinsics, self.cfg.render)
         cot = r.cot_loss if use_cot else zero
         total = w.flow_weight * flow + w.cot_weight * cot + w.depth_weight * depth + aux["load_balance_loss"]
-        terms = {"loss": total, "flow_loss": flow, "cot_loss": cot, "depth_loss": depth, "load_balance": aux["load_balance"]}
+        terms = {
+            "loss": total,
+            "flow_loss": flow,
+            "cot_loss": cot,
+            "depth_loss": depth,
+            "load_balance": aux["load_balance"],
+        }
         return total, terms
 
     # ---- inference -------------------------------------------------------------------------------
 
     @torch.no_grad()
-    def sample_actions(self, x: ModelInputs, noise: Tensor | None = None, generate_cot: bool = True,
-                       timings: dict[str, float] | None = None, integrate=None) -> ActionSample:
+    def sample_actions(
+        self,
+        x: ModelInputs,
+        noise: Tensor | None = None,
+        generate_cot: bool = True,
+        timings: dict[str, float] | None = None,
+        integrate=None,
+    ) -> ActionSample:
         """An action chunk (B, chunk, A); with ``timings`` given, fills it with milliseconds per phase:
         encode (frozen encoders), gst, cot (DA-CoT generation + action queries), ode (Euler steps).
         ``integrate`` replaces the expert's Euler loop (FlowMatchingActionExpert.sample)."""
@@ -151,11 +184,20 @@ class GSTVLAModel(nn.Module):
         clock.lap("gst")
         g = p.gst
         max_new = None if generate_cot else 0
-        r = self.reasoning.generate(g.pooled, p.semantic, g.raw_tokens, g.raw_mask, x.instruction_ids,
-                                    x.instruction_mask, x.state, max_new_tokens=max_new)
+        r = self.reasoning.generate(
+            g.pooled,
+            p.semantic,
+            g.raw_tokens,
+            g.raw_mask,
+            x.instruction_ids,
+            x.instruction_mask,
+            x.state,
+            max_new_tokens=max_new,
+        )
         clock.lap("cot")
-        actions = self.expert.sample(x.state, r.hidden, r.hidden_mask, r.action_tokens, noise=noise,
-                                     integrate=integrate)
+        actions = self.expert.sample(
+            x.state, r.hidden, r.hidden_mask, r.action_tokens, noise=noise, integrate=integrate
+        )
         clock.lap("ode")
         return ActionSample(actions, r, p)
 
@@ -175,4 +217,3 @@ class _Clock:
         now = time.perf_counter()
         self.out[name] = self.out.get(name, 0.0) + 1e3 * (now - self.t)
         self.t = now
-

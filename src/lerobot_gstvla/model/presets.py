@@ -21,7 +21,9 @@ from .reasoning import QWEN25_05B_CONFIG, tiny_reasoning_config
 PRESETS = ("paper", "tiny")
 
 
-def paper_model_config(state_dim: int = 7, action_dim: int = 7, random_init: bool = False) -> GSTVLAModelConfig:
+def paper_model_config(
+    state_dim: int = 7, action_dim: int = 7, random_init: bool = False
+) -> GSTVLAModelConfig:
     cfg = GSTVLAModelConfig(state_dim=state_dim, action_dim=action_dim)
     if random_init:
         cfg.encoder = replace(cfg.encoder, semantic_random_init=True, depth_random_init=True)
@@ -31,7 +33,9 @@ def paper_model_config(state_dim: int = 7, action_dim: int = 7, random_init: boo
 
 def tiny_model_config(state_dim: int = 7, action_dim: int = 7) -> GSTVLAModelConfig:
     return GSTVLAModelConfig(
-        encoder=EncoderConfig(semantic="efficientnet_lite0", semantic_name=None, depth_name=None, image_size=128),
+        encoder=EncoderConfig(
+            semantic="efficientnet_lite0", semantic_name=None, depth_name=None, image_size=128
+        ),
         gst=GSTConfig(mlp_hidden=(128, 64), opacity_hidden=64, token_dim=128, num_queries=32),
         # The exact ray-to-centre distance: with the paper's (t - c.d) proxy a Gaussian's falloff is
         # ~rho^4 / (4 t^2), so every Gaussian covers nearly every ray and L_depth barely localises them.

@@ -36,7 +36,9 @@ class CrossAttention(nn.Module):
     def __init__(self, dim: int, context_dim: int, heads: int):
         super().__init__()
         if dim % heads:
-            raise ValueError(f"cross-attention width {dim} is not divisible by heads={heads}; change the heads")
+            raise ValueError(
+                f"cross-attention width {dim} is not divisible by heads={heads}; change the heads"
+            )
         self.heads = heads
         self.norm = nn.LayerNorm(dim)
         self.q_proj = nn.Linear(dim, dim)
@@ -112,7 +114,9 @@ class DaCoTDecoderLayer(nn.Module):
         out = self.block(hidden_states, *args, **kwargs)
         h = out[0] if isinstance(out, tuple) else out  # (B, L, d_vlm)
         kv = dacot_context.kv(self.layer_idx, self.cross_attn)
-        h = h + torch.tanh(self.gate) * self.cross_attn(h, kv, dacot_context.key_mask, dacot_context.row_scale)
+        h = h + torch.tanh(self.gate) * self.cross_attn(
+            h, kv, dacot_context.key_mask, dacot_context.row_scale
+        )
         return (h, *out[1:]) if isinstance(out, tuple) else h
 
 
@@ -122,8 +126,12 @@ def build_language_model(cfg: ReasoningConfig) -> PreTrainedModel:
         values = dict(cfg.lm_config)
         model_type = values.pop("model_type", None)
         if model_type is None:
-            raise ValueError("reasoning.lm_config needs a 'model_type' entry, e.g. {'model_type': 'qwen2', ...}")
-        return AutoModelForCausalLM.from_config(AutoConfig.for_model(model_type, **values), dtype=torch.float32)
+            raise ValueError(
+                "reasoning.lm_config needs a 'model_type' entry, e.g. {'model_type': 'qwen2', ...}"
+            )
+        return AutoModelForCausalLM.from_config(
+            AutoConfig.for_model(model_type, **values), dtype=torch.float32
+        )
     if cfg.lm_name is None:
         raise ValueError("set reasoning.lm_name (Hub id or folder) or reasoning.lm_config (a config dict)")
     return AutoModelForCausalLM.from_pretrained(cfg.lm_name, dtype=torch.float32)
@@ -144,7 +152,9 @@ class ReasoningOutput:
 class ReasoningCore(nn.Module):
     """Psi + LM with DA-CoT cross-attention + LoRA; see the module docstring for the sequence."""
 
-    def __init__(self, cfg: ReasoningConfig, token_dim: int, semantic_dim: int, state_dim: int, tokenizer=None):
+    def __init__(
+        self, cfg: ReasoningConfig, token_dim: int, semantic_dim: int, state_dim: int, tokenizer=None
+    ):
         super().__init__()
         self.cfg = cfg
         self.tokenizer = tokenizer if tokenizer is not None else build_tokenizer(cfg)
@@ -163,7 +173,9 @@ class ReasoningCore(nn.Module):
             raise ValueError(f"{name} has no decoder .layers ModuleList; this LM family is unsupported")
         for i, block in enumerate(layers):
             layers[i] = DaCoTDecoderLayer(block, i, d, cfg.cot_cross_attn_heads, cfg.cot_gate_init)
-        self.projector = SpatialProjector(token_dim, semantic_dim, d, cfg.projector_layers, cfg.projector_heads)
+        self.projector = SpatialProjector(
+            token_dim, semantic_dim, d, cfg.projector_layers, cfg.projector_heads
+        )
         self.raw_proj = nn.Linear(token_dim, d)  # T_raw (d_g) -> LM width, shared by all blocks
         self.state_proj = nn.Linear(state_dim, d)  # e_s
         std = getattr(self.lm.config, "initializer_range", 0.02)  # the LM's own embedding init scale
@@ -184,7 +196,9 @@ class ReasoningCore(nn.Module):
         lm = [n for n, m in self.lm.named_modules() if isinstance(m, nn.Linear) and ".self_attn." in f".{n}"]
         psi = [n for n, m in self.projector.named_modules() if isinstance(m, nn.Linear)]
         if not lm:
-            raise ValueError(f"no self_attn linear layers found in {type(self.lm).__name__}; cannot place LoRA")
+            raise ValueError(
+                f"no self_attn linear layers found in {type(self.lm).__name__}; cannot place LoRA"
+            )
         return lm, psi
 
     def _inject_lora(self) -> None:
@@ -277,10 +291,22 @@ class ReasoningCore(nn.Module):
 
     # ---- training forward -----------------------------------------------------------------------------
 
-    def forward(self, pooled, semantic, raw_tokens, raw_mask, instruction_ids, instruction_mask, state,
-                cot_ids=None, cot_mask=None) -> ReasoningOutput:
+    def forward(
+        self,
+        pooled,
+        semantic,
+        raw_tokens,
+        raw_mask,
+        instruction_ids,
+        instruction_mask,
+        state,
+        cot_ids=None,
+        cot_mask=None,
+    ) -> ReasoningOutput:
         if cot_ids is not None and not self.cfg.use_cot:
-            raise ValueError("reasoning.use_cot is False (no-DA-CoT ablation) but cot_ids were given; drop them")
+            raise ValueError(
+                "reasoning.use_cot is False (no-DA-CoT ablation) but cot_ids were given; drop them"
+            )
         ctx = self._context(raw_tokens, raw_mask)
         prefix, prefix_mask = self._prefix(pooled, semantic, instruction_ids, instruction_mask, state)
         b, p = prefix_mask.shape
@@ -306,8 +332,18 @@ class ReasoningCore(nn.Module):
     # ---- inference ------------------------------------------------------------------------------------
 
     @torch.no_grad()
-    def generate(self, pooled, semantic, raw_tokens, raw_mask, instruction_ids, instruction_mask, state,
-                 max_new_tokens: int | None = None, use_cache: bool = True) -> ReasoningOutput:
+    def generate(
+        self,
+        pooled,
+        semantic,
+        raw_tokens,
+        raw_mask,
+        instruction_ids,
+        instruction_mask,
+        state,
+        max_new_tokens: int | None = None,
+        use_cache: bool = True,
+    ) -> ReasoningOutput:
         """Greedy DA-CoT (stops per sample at EOS), then the action queries in one more pass."""
         ctx = self._context(raw_tokens, raw_mask)
         seq, mask = self._prefix(pooled, semantic, instruction_ids, instruction_mask, state)
@@ -319,8 +355,9 @@ class ReasoningCore(nn.Module):
         if not self.cfg.use_cot or n_new == 0:
             mask = torch.cat([mask, q_mask], dim=1)
             hidden = self._run(torch.cat([seq, queries], dim=1), mask, ctx)
-            return ReasoningOutput(None, hidden, mask, hidden[:, -queries.shape[1] :], None, empty,
-                                   empty.bool(), [""] * b)
+            return ReasoningOutput(
+                None, hidden, mask, hidden[:, -queries.shape[1] :], None, empty, empty.bool(), [""] * b
+            )
         cache = DynamicCache(config=self.lm.config) if use_cache else None
         eos, pad = self.tokenizer.eos_token_id, self.tokenizer.pad_token_id
         pieces = [self._run(seq, mask, ctx, cache)]  # hidden states, (B, P, d_vlm) first
@@ -337,7 +374,9 @@ class ReasoningCore(nn.Module):
                 break
             new, mask = self.embed_ids(token)[:, None], torch.cat([mask, alive[:, None]], dim=1)
             seq = torch.cat([seq, new], dim=1)
-            pieces.append(self._run(new, mask, ctx, cache) if use_cache else self._run(seq, mask, ctx)[:, -1:])
+            pieces.append(
+                self._run(new, mask, ctx, cache) if use_cache else self._run(seq, mask, ctx)[:, -1:]
+            )
         # The last generated token and the N_a action queries in one pass.
         final = torch.cat([self.embed_ids(ids[-1])[:, None], queries], dim=1)  # (B, 1 + N_a, d_vlm)
         mask = torch.cat([mask, valid[-1][:, None], q_mask], dim=1)  # (B, L)
@@ -347,8 +386,16 @@ class ReasoningCore(nn.Module):
         else:
             hidden = self._run(torch.cat([seq, final], dim=1), mask, ctx)
         cot_ids, cot_mask = torch.stack(ids, dim=1), torch.stack(valid, dim=1)  # (B, Lg)
-        return ReasoningOutput(None, hidden, mask, hidden[:, -queries.shape[1] :], None, cot_ids, cot_mask,
-                               decode_cot(self.tokenizer, cot_ids, cot_mask))
+        return ReasoningOutput(
+            None,
+            hidden,
+            mask,
+            hidden[:, -queries.shape[1] :],
+            None,
+            cot_ids,
+            cot_mask,
+            decode_cot(self.tokenizer, cot_ids, cot_mask),
+        )
 
 
 def tiny_reasoning_config() -> ReasoningConfig:

@@ -37,11 +37,16 @@ def sort_front_to_back(field: GaussianField) -> GaussianField:
     """Reorder each image's Gaussians by camera-frame z (invalid ones last)."""
     z = field.means[..., 2].masked_fill(~field.valid, float("inf"))
     order = z.argsort(dim=-1)  # (B, N)
-    take = lambda x: torch.gather(x, 1, order.view(*order.shape, *([1] * (x.dim() - 2))).expand_as(x))
+
+    def take(x):
+        return torch.gather(x, 1, order.view(*order.shape, *([1] * (x.dim() - 2))).expand_as(x))
+
     return GaussianField(take(field.means), take(field.log_scales), take(field.opacities), take(field.valid))
 
 
-def composite(field: GaussianField, dirs: torch.Tensor, cfg: RenderConfig) -> tuple[torch.Tensor, torch.Tensor]:
+def composite(
+    field: GaussianField, dirs: torch.Tensor, cfg: RenderConfig
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Front-to-back compositing of a sorted field along unit rays.
 
     dirs: (B, R, 3) unit directions. Returns the ray distance sum_k w_k (c_k . d) and the accumulated
@@ -68,13 +73,17 @@ def composite(field: GaussianField, dirs: torch.Tensor, cfg: RenderConfig) -> tu
     return (weights * proj).sum(-1), weights.sum(-1)
 
 
-def finish_depth(distance: torch.Tensor, acc: torch.Tensor, dirs: torch.Tensor, cfg: RenderConfig) -> torch.Tensor:
+def finish_depth(
+    distance: torch.Tensor, acc: torch.Tensor, dirs: torch.Tensor, cfg: RenderConfig
+) -> torch.Tensor:
     if cfg.normalize_weights:
         distance = distance / acc.clamp_min(1e-6)
     return distance * dirs[..., 2] if cfg.compare_z_depth else distance
 
 
-def render_rays_reference(field: GaussianField, dirs: torch.Tensor, cfg: RenderConfig) -> tuple[torch.Tensor, torch.Tensor]:
+def render_rays_reference(
+    field: GaussianField, dirs: torch.Tensor, cfg: RenderConfig
+) -> tuple[torch.Tensor, torch.Tensor]:
     """All rays at once (reference for tests). dirs (B, R, 3) unit. Returns depth (B, R) and acc (B, R)."""
     distance, acc = composite(sort_front_to_back(field), dirs, cfg)
     return finish_depth(distance, acc, dirs, cfg), acc
@@ -87,10 +96,13 @@ class _ChunkedComposite(torch.autograd.Function):
     def forward(ctx, means, log_scales, opacities, valid, dirs, cfg):
         field = GaussianField(means, log_scales, opacities, valid)
         with torch.no_grad():
-            outs = [composite(field, dirs[:, i : i + cfg.ray_chunk], cfg) for i in range(0, dirs.shape[1], cfg.ray_chunk)]
+            outs = [
+                composite(field, dirs[:, i : i + cfg.ray_chunk], cfg)
+                for i in range(0, dirs.shape[1], cfg.ray_chunk)
+            ]
         ctx.save_for_backward(means, log_scales, opacities, valid, dirs)
         ctx.cfg = cfg
-        return tuple(torch.cat(x, dim=1) for x in zip(*outs))
+        return tuple(torch.cat(x, dim=1) for x in zip(*outs, strict=True))
 
     @staticmethod
     def backward(ctx, grad_distance, grad_acc):
@@ -103,22 +115,29 @@ class _ChunkedComposite(torch.autograd.Function):
             with torch.enable_grad():
                 outs = composite(GaussianField(*leaves, valid), dirs[:, sl], cfg)
                 chunk_grads = torch.autograd.grad(outs, leaves, (grad_distance[:, sl], grad_acc[:, sl]))
-            for g, cg in zip(grads, chunk_grads):
+            for g, cg in zip(grads, chunk_grads, strict=True):
                 g += cg
         return *grads, None, None, None
 
 
-def render_rays(field: GaussianField, dirs: torch.Tensor, cfg: RenderConfig) -> tuple[torch.Tensor, torch.Tensor]:
+def render_rays(
+    field: GaussianField, dirs: torch.Tensor, cfg: RenderConfig
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Chunked rendering with bounded memory; same result as ``render_rays_reference``. Compositing runs
     in at least float32 whatever the model's dtype (transmittance products lose too much in bf16)."""
     f = sort_front_to_back(field)
-    wide = lambda t: t.to(torch.promote_types(t.dtype, torch.float32))  # bf16 -> float32; float64 stays
+
+    def wide(t):
+        return t.to(torch.promote_types(t.dtype, torch.float32))  # bf16 -> float32; float64 stays
+
     params = (wide(f.means), wide(f.log_scales), wide(f.opacities))
     distance, acc = _ChunkedComposite.apply(*params, f.valid, wide(dirs.detach()), cfg)
     return finish_depth(distance, acc, dirs, cfg), acc
 
 
-def silog_loss(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor, lam: float, min_depth: float) -> torch.Tensor:
+def silog_loss(
+    pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor, lam: float, min_depth: float
+) -> torch.Tensor:
     """Scale-invariant log loss per image, averaged over images with at least one valid pixel.
 
     pred, target, valid: (B, R). (1 - lam) (log s)^2 for a prediction uniformly scaled by s.

@@ -97,7 +97,9 @@ def build_tokenizer(cfg: ReasoningConfig) -> PreTrainedTokenizerBase:
     raise ValueError(f"reasoning.tokenizer={cfg.tokenizer!r}: use 'lm', 'byte' or 'dacot_bpe'")
 
 
-def _encode(tokenizer, texts: list[str], max_len: int, eos: bool, key: str) -> tuple[torch.Tensor, torch.Tensor]:
+def _encode(
+    tokenizer, texts: list[str], max_len: int, eos: bool, key: str
+) -> tuple[torch.Tensor, torch.Tensor]:
     tail = [tokenizer.eos_token_id] if eos else []
     rows = [tokenizer(t, add_special_tokens=False)["input_ids"] + tail for t in texts]
     longest = max((len(r) for r in rows), default=0)

@@ -14,7 +14,6 @@ rerunning the same command resumes from the last finished episode. ``--in_place=
 input root and keeps the original as ``<root>.bak``.
 """
 
-
 import json
 import logging
 import os
@@ -44,8 +43,10 @@ from lerobot_gstvla.scripts.interrupt import StopRequest
 PROGRESS_FILE = "meta/gstvla_annotate.json"
 DEFAULT_FEATURES = ("timestamp", "frame_index", "episode_index", "index", "task_index")
 OBS_DACOT, OBS_DACOT_VALID = "observation.dacot", "observation.dacot_valid"
-THOUGHT_COLUMNS = {th: np.concatenate([np.arange(f.start, f.start + f.size) for f in FIELDS if f.thought == th])
-                   for th in THOUGHTS}  # entries of the DA-CoT vector per thought
+THOUGHT_COLUMNS = {
+    th: np.concatenate([np.arange(f.start, f.start + f.size) for f in FIELDS if f.thought == th])
+    for th in THOUGHTS
+}  # entries of the DA-CoT vector per thought
 
 
 @dataclass
@@ -56,7 +57,9 @@ class InputDatasetConfig:
 
 @dataclass
 class DepthConfig:
-    name: str | None = None  # metric depth model (Hub id or folder) for datasets without depth; None = required in data
+    name: str | None = (
+        None  # metric depth model (Hub id or folder) for datasets without depth; None = required in data
+    )
     input_size: int = 518  # shorter image side fed to it (Depth Anything V2: 518)
     batch_size: int = 8  # frames per forward pass
     device: str = "cpu"
@@ -88,7 +91,9 @@ class DemoConfig:
     ee_key: str = "sim.ee_pose"  # end-effector pose per frame: [x, y, z, qw, qx, qy, qz]
     ee_frame: str = "world"  # "world" (mapped with extrinsics_key) or "camera"
     extrinsics_key: str | None = None  # world_from_camera (4, 4); None = sim.camera_extrinsics.<camera>
-    gripper_key: str | None = "sim.gripper_open"  # gripper opening (larger = more open); None = no gripper events
+    gripper_key: str | None = (
+        "sim.gripper_open"  # gripper opening (larger = more open); None = no gripper events
+    )
     gripper_index: int = 0  # entry of that feature
     place_key: str | None = "sim.goal"  # world place target (3,) used with --locator=segmentation
 
@@ -127,21 +132,31 @@ def output_features(meta, cfg: AnnotateConfig) -> tuple[dict, bool, bool]:
         if name in meta.depth_keys:
             spec["info"] = {"is_depth_map": True}
         feats[name] = spec
-    h, w = feats[image_key]["shape"][:2] if feats[image_key]["shape"][-1] == 3 else feats[image_key]["shape"][1:]
+    h, w = (
+        feats[image_key]["shape"][:2] if feats[image_key]["shape"][-1] == 3 else feats[image_key]["shape"][1:]
+    )
     add_depth = depth_key not in feats
     if add_depth and not cfg.depth.name:
-        raise ValueError(f"the dataset has no {depth_key}: give a metric depth model with --depth.name=<Hub id or "
-                         "folder> (e.g. depth-anything/Depth-Anything-V2-Metric-Indoor-Large-hf)")
+        raise ValueError(
+            f"the dataset has no {depth_key}: give a metric depth model with --depth.name=<Hub id or "
+            "folder> (e.g. depth-anything/Depth-Anything-V2-Metric-Indoor-Large-hf)"
+        )
     if not add_depth and cfg.depth.name:
         raise ValueError(f"the dataset already has {depth_key}; drop --depth.name={cfg.depth.name}")
     if add_depth:
-        feats[depth_key] = {"dtype": "image", "shape": (h, w, 1), "names": ["height", "width", "channels"],
-                            "info": {"is_depth_map": True}}
+        feats[depth_key] = {
+            "dtype": "image",
+            "shape": (h, w, 1),
+            "names": ["height", "width", "channels"],
+            "info": {"is_depth_map": True},
+        }
     add_k = k_key not in feats
     given = cfg.intrinsics.fovy is not None or cfg.intrinsics.matrix is not None
     if add_k and not given:
-        raise ValueError(f"the dataset has no {k_key}: give --intrinsics.fovy=<deg> or "
-                         "--intrinsics.matrix='[[fx,0,cx],[0,fy,cy],[0,0,1]]' (pixels of the stored image)")
+        raise ValueError(
+            f"the dataset has no {k_key}: give --intrinsics.fovy=<deg> or "
+            "--intrinsics.matrix='[[fx,0,cx],[0,fy,cy],[0,0,1]]' (pixels of the stored image)"
+        )
     if not add_k and given:
         raise ValueError(f"the dataset already has {k_key}; drop --intrinsics.*")
     if add_k:
@@ -173,7 +188,9 @@ def to_output(frame: dict, feats: dict) -> dict:
             if spec.get("info", {}).get("is_depth_map"):
                 out[name] = arr.reshape(spec["shape"]).astype(np.float32)  # (H, W, 1) metres, lossless TIFF
             else:
-                out[name] = np.round(np.clip(arr.transpose(1, 2, 0), 0, 1) * 255).astype(np.uint8)  # (H, W, 3)
+                out[name] = np.round(np.clip(arr.transpose(1, 2, 0), 0, 1) * 255).astype(
+                    np.uint8
+                )  # (H, W, 3)
         elif spec["dtype"] == "string":
             out[name] = str(value)
         else:
@@ -191,8 +208,11 @@ class EpisodeBuilder:
     def __init__(self, cfg: AnnotateConfig, meta, add_depth: bool, add_k: bool):
         self.cfg, self.meta, self.fps = cfg, meta, meta.fps
         cam = cfg.camera
-        self.image_key, self.depth_key, self.k_key = (f"observation.images.{cam}", f"observation.depth.{cam}",
-                                                      f"observation.intrinsics.{cam}")
+        self.image_key, self.depth_key, self.k_key = (
+            f"observation.images.{cam}",
+            f"observation.depth.{cam}",
+            f"observation.intrinsics.{cam}",
+        )
         self.seg_key = cfg.segmentation.key or f"sim.segmentation.{cam}"
         self.ext_key = cfg.demo.extrinsics_key or f"sim.camera_extrinsics.{cam}"
         self.expert = None
@@ -200,7 +220,9 @@ class EpisodeBuilder:
             from lerobot_gstvla.model.config import EncoderConfig
             from lerobot_gstvla.model.encoders import build_depth_expert
 
-            enc = EncoderConfig(depth_source="expert", depth_name=cfg.depth.name, depth_input_size=cfg.depth.input_size)
+            enc = EncoderConfig(
+                depth_source="expert", depth_name=cfg.depth.name, depth_input_size=cfg.depth.input_size
+            )
             self.expert = build_depth_expert(enc).to(cfg.depth.device)
         shape = meta.features[self.image_key]["shape"]
         self.K = constant_intrinsics(cfg.intrinsics, shape[0], shape[1]) if add_k else None
@@ -211,8 +233,11 @@ class EpisodeBuilder:
         cfg, feats = self.cfg, self.meta.features
         if cfg.locator == "segmentation":
             if self.seg_key not in feats:
-                logging.warning("no %s in the dataset and no detector (--locator=detector): c1, c2 and c3 are marked "
-                                "invalid on every frame; only c4 (waypoints) is annotated", self.seg_key)
+                logging.warning(
+                    "no %s in the dataset and no detector (--locator=detector): c1, c2 and c3 are marked "
+                    "invalid on every frame; only c4 (waypoints) is annotated",
+                    self.seg_key,
+                )
                 return None
             return SegmentationLocator(cfg.segmentation.labels)
         if cfg.locator == "detector":
@@ -224,7 +249,11 @@ class EpisodeBuilder:
         if self.expert is not None:
             bs = self.cfg.depth.batch_size
             for i in range(0, len(frames), bs):
-                rgb = torch.stack([f[self.image_key] for f in frames[i : i + bs]]).float().to(self.cfg.depth.device)
+                rgb = (
+                    torch.stack([f[self.image_key] for f in frames[i : i + bs]])
+                    .float()
+                    .to(self.cfg.depth.device)
+                )
                 depth = self.expert(rgb).cpu()  # (b, 1, H, W) metres
                 for f, d in zip(frames[i : i + bs], depth, strict=True):
                     f[self.depth_key] = d
@@ -244,14 +273,21 @@ class EpisodeBuilder:
                 masks = [self.locator.mask(f[self.seg_key].numpy(), target, instruction) for f in frames]
                 place = self._world_points(frames, self.cfg.demo.place_key)
                 # "move the gripper to the purple target": no segmented object, the place is the target
-                target_is_place = self.locator.object_index(target, instruction) is None and place_phrase is not None
+                target_is_place = (
+                    self.locator.object_index(target, instruction) is None and place_phrase is not None
+                )
             else:
                 masks, place = self._detect(frames, depth, K, target, place_phrase)
         ee_pos, ee_rot = self._ee(frames)
         gripper = None
         if self.cfg.demo.gripper_key and self.cfg.demo.gripper_key in frames[0]:
-            gripper = np.array([np.asarray(f[self.cfg.demo.gripper_key]).reshape(-1)[self.cfg.demo.gripper_index]
-                                for f in frames], np.float64)
+            gripper = np.array(
+                [
+                    np.asarray(f[self.cfg.demo.gripper_key]).reshape(-1)[self.cfg.demo.gripper_index]
+                    for f in frames
+                ],
+                np.float64,
+            )
         return Episode(depth, K, masks, self.fps, ee_pos, ee_rot, gripper, place, target_is_place)
 
     def _detect(self, frames, depth, K, target, place_phrase):
@@ -266,6 +302,7 @@ class EpisodeBuilder:
                 place[t] = box_centre_point(found[1][0], points, ok)
             self.tick(f"detecting {t + 1}/{len(frames)}")
         return masks, place
+
     def _world_from_camera(self, frames) -> np.ndarray | None:
         if self.ext_key not in frames[0]:
             return None
@@ -284,11 +321,15 @@ class EpisodeBuilder:
 
         key = self.cfg.demo.ee_key
         if key not in frames[0]:
-            self._warn(f"no {key} in the dataset: c2 and c4 (need the demonstration's end-effector) are invalid")
+            self._warn(
+                f"no {key} in the dataset: c2 and c4 (need the demonstration's end-effector) are invalid"
+            )
             return None, None
         pose = np.stack([np.asarray(f[key]).reshape(-1) for f in frames]).astype(np.float64)
         if pose.shape[1] != 7:
-            raise ValueError(f"--demo.ee_key={key} must hold [x, y, z, qw, qx, qy, qz], got {pose.shape[1]} values")
+            raise ValueError(
+                f"--demo.ee_key={key} must hold [x, y, z, qw, qx, qy, qz], got {pose.shape[1]} values"
+            )
         rot = np.stack([quat_to_mat(q) for q in pose[:, 3:]])
         if self.cfg.demo.ee_frame == "camera":
             return pose[:, :3], rot
@@ -296,8 +337,10 @@ class EpisodeBuilder:
             raise ValueError(f"--demo.ee_frame={self.cfg.demo.ee_frame!r}: expected 'world' or 'camera'")
         T = self._world_from_camera(frames)
         if T is None:
-            raise KeyError(f"--demo.ee_frame=world needs the camera pose {self.ext_key} (world_from_camera, 4 x 4); "
-                           "set --demo.extrinsics_key or --demo.ee_frame=camera")
+            raise KeyError(
+                f"--demo.ee_frame=world needs the camera pose {self.ext_key} (world_from_camera, 4 x 4); "
+                "set --demo.extrinsics_key or --demo.ee_frame=camera"
+            )
         R = T[:, :3, :3]
         return np.einsum("tji,tj->ti", R, pose[:, :3] - T[:, :3, 3]), np.einsum("tji,tjk->tik", R, rot)
 
@@ -330,7 +373,9 @@ def _paths(cfg: AnnotateConfig, input_root: Path) -> tuple[Path, Path, Path | No
             raise ValueError("--in_place=true writes over --dataset.root; drop --output_root")
         out = input_root
     elif not cfg.output_root:
-        raise ValueError("give --output_root=<new dir> (or --in_place=true to replace the input, keeping a backup)")
+        raise ValueError(
+            "give --output_root=<new dir> (or --in_place=true to replace the input, keeping a backup)"
+        )
     else:
         out = Path(cfg.output_root).resolve()
         if out == input_root:
@@ -348,8 +393,9 @@ def _open_partial(cfg, partial: Path, feats: dict, meta, repo_id: str):
     if progress_path.exists():
         progress = json.loads(progress_path.read_text())
         if progress["settings"] != _settings(cfg):
-            raise ValueError(f"{partial} holds a run with other settings; delete it or rerun with "
-                             f"{progress['settings']}")
+            raise ValueError(
+                f"{partial} holds a run with other settings; delete it or rerun with {progress['settings']}"
+            )
         try:
             ds = LeRobotDataset.resume(repo_id, root=partial)
             done = progress["episodes_done"] + (ds.meta.total_episodes == progress["episodes_done"] + 1)
@@ -362,17 +408,17 @@ def _open_partial(cfg, partial: Path, feats: dict, meta, repo_id: str):
     if partial.exists():
         shutil.rmtree(partial)
     use_videos = any(f["dtype"] == "video" for f in feats.values())
-    ds = LeRobotDataset.create(repo_id, meta.fps, feats, root=partial, robot_type=meta.robot_type,
-                               use_videos=use_videos)
+    ds = LeRobotDataset.create(
+        repo_id, meta.fps, feats, root=partial, robot_type=meta.robot_type, use_videos=use_videos
+    )
     progress = {"settings": _settings(cfg), "episodes_done": 0, "pending": None, "complete": False}
     _save_progress(partial, progress)
     return ds, progress
 
 
 def _finish(partial: Path, out: Path, backup: Path | None) -> None:
-    if backup is not None:
-        if out.exists():
-            os.rename(out, backup)
+    if backup is not None and out.exists():
+        os.rename(out, backup)
     os.rename(partial, out)
 
 
@@ -383,15 +429,19 @@ def check_input(root: Path, repo_id: str, given_root: bool) -> None:
     where = f"--dataset.root={root}" if given_root else f"{root} (HF_LEROBOT_HOME/--dataset.repo_id)"
     if not (root / "meta" / "info.json").is_file():
         what = "does not exist" if not root.exists() else "is not a LeRobot dataset (no meta/info.json)"
-        raise FileNotFoundError(f"{where} {what}; give the root of a local dataset (gstvla-annotate does not "
-                                f"download: fetch a Hub dataset first, e.g. hf download --repo-type dataset "
-                                f"{repo_id} --local-dir DIR)")
+        raise FileNotFoundError(
+            f"{where} {what}; give the root of a local dataset (gstvla-annotate does not "
+            f"download: fetch a Hub dataset first, e.g. hf download --repo-type dataset "
+            f"{repo_id} --local-dir DIR)"
+        )
     record = root / "meta" / "gstvla_record.json"
     if record.is_file():
         recorded = json.loads(record.read_text()).get("repo_id")
         if recorded is not None and recorded != repo_id:
-            raise ValueError(f"--dataset.repo_id={repo_id} but {root} was recorded as {recorded}; pass "
-                             f"--dataset.repo_id={recorded} (the output is stamped with it)")
+            raise ValueError(
+                f"--dataset.repo_id={repo_id} but {root} was recorded as {recorded}; pass "
+                f"--dataset.repo_id={recorded} (the output is stamped with it)"
+            )
 
 
 @parser.wrap()
@@ -400,7 +450,9 @@ def annotate(cfg: AnnotateConfig) -> Path:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.utils.constants import HF_LEROBOT_HOME
 
-    input_root = Path(cfg.dataset.root).resolve() if cfg.dataset.root else HF_LEROBOT_HOME / cfg.dataset.repo_id
+    input_root = (
+        Path(cfg.dataset.root).resolve() if cfg.dataset.root else HF_LEROBOT_HOME / cfg.dataset.repo_id
+    )
     check_input(input_root, cfg.dataset.repo_id, given_root=cfg.dataset.root is not None)
     out, partial, backup = _paths(cfg, input_root)
     progress_path = partial / PROGRESS_FILE
@@ -421,7 +473,7 @@ def annotate(cfg: AnnotateConfig) -> Path:
     starts = np.concatenate([[0], np.cumsum(lengths)])
     done = progress["episodes_done"]
     bar = tqdm(total=int(starts[-1]), initial=int(starts[done]), desc="gstvla-annotate", unit="frame")
-    counts = {t: 0 for t in THOUGHTS}
+    counts = dict.fromkeys(THOUGHTS, 0)
     timing = {"read": 0.0, "depth": 0.0, "locate": 0.0, "annotate": 0.0, "write": 0.0}
     builder.tick = lambda stage: bar.set_postfix_str(f"episode {ep}: {stage}")
     n_frames, stopped = 0, False
@@ -450,7 +502,9 @@ def annotate(cfg: AnnotateConfig) -> Path:
                 _save_progress(partial, progress)
                 for th, cols in THOUGHT_COLUMNS.items():
                     counts[th] += int(result.valid[:, cols].all(1).sum())
-                for k, dt in zip(timing, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, time.perf_counter() - t4), strict=True):
+                for k, dt in zip(
+                    timing, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, time.perf_counter() - t4), strict=True
+                ):
                     timing[k] += dt
                 n_frames += len(frames)
                 bar.update(len(frames))
@@ -463,14 +517,21 @@ def annotate(cfg: AnnotateConfig) -> Path:
     if n_frames:
         per = {k: v / n_frames for k, v in timing.items()}
         parts = ", ".join(f"{k} {v:.3f}" for k, v in per.items())
-        print(f"gstvla-annotate: {n_frames} frames, {sum(per.values()):.3f} s/frame ({parts}); frames with each "
-              f"thought valid: " + ", ".join(f"{k} {v}/{n_frames}" for k, v in counts.items()), flush=True)
+        print(
+            f"gstvla-annotate: {n_frames} frames, {sum(per.values()):.3f} s/frame ({parts}); frames with each "
+            f"thought valid: " + ", ".join(f"{k} {v}/{n_frames}" for k, v in counts.items()),
+            flush=True,
+        )
         for thought in ("c1", "c2", "c3", "c4"):
             if counts[thought] == 0:
                 logging.warning("no frame got a valid %s in this run", thought)
     if stopped:
-        logging.warning("stopped by signal after %d/%d episodes; %s is untouched; rerun the same command to resume",
-                        progress["episodes_done"], len(lengths), input_root)
+        logging.warning(
+            "stopped by signal after %d/%d episodes; %s is untouched; rerun the same command to resume",
+            progress["episodes_done"],
+            len(lengths),
+            input_root,
+        )
         raise SystemExit(130)
     progress["complete"] = True
     _save_progress(partial, progress)

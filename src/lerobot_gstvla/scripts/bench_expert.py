@@ -42,18 +42,26 @@ def params_m(module: torch.nn.Module) -> float:
 
 def expert_inputs(batch: int, context_dim: int, context_len: int):
     g = torch.Generator().manual_seed(0)
-    return (torch.randn(batch, STATE, generator=g), torch.randn(batch, context_len, context_dim, generator=g),
-            torch.ones(batch, context_len, dtype=torch.bool),
-            torch.randn(batch, ACTION_QUERIES, context_dim, generator=g))
+    return (
+        torch.randn(batch, STATE, generator=g),
+        torch.randn(batch, context_len, context_dim, generator=g),
+        torch.ones(batch, context_len, dtype=torch.bool),
+        torch.randn(batch, ACTION_QUERIES, context_dim, generator=g),
+    )
 
 
-def flow_ode_row(name: str, cfg: ActionExpertConfig, context_dim: int, context_len: int, repeats: int) -> dict:
+def flow_ode_row(
+    name: str, cfg: ActionExpertConfig, context_dim: int, context_len: int, repeats: int
+) -> dict:
     torch.manual_seed(0)
     expert = FlowMatchingActionExpert(cfg, ACTION, STATE, context_dim).eval()
     inputs = expert_inputs(1, context_dim, context_len)
     ms = timed_ms(lambda: expert.sample(*inputs), repeats)
-    return {"name": f"flow ODE ({cfg.num_inference_steps} Euler steps, chunk {cfg.chunk_size}), {name}",
-            "ms": ms, "params_m": params_m(expert)}
+    return {
+        "name": f"flow ODE ({cfg.num_inference_steps} Euler steps, chunk {cfg.chunk_size}), {name}",
+        "ms": ms,
+        "params_m": params_m(expert),
+    }
 
 
 def train_step_row(batch: int, repeats: int) -> dict:
@@ -68,8 +76,11 @@ def train_step_row(batch: int, repeats: int) -> dict:
         loss, aux = expert.loss(actions, pad, *inputs)
         (loss + aux["load_balance_loss"]).backward()
 
-    return {"name": f"flow loss fwd+bwd, paper expert, batch {batch}", "ms": timed_ms(step, repeats),
-            "params_m": params_m(expert)}
+    return {
+        "name": f"flow loss fwd+bwd, paper expert, batch {batch}",
+        "ms": timed_ms(step, repeats),
+        "params_m": params_m(expert),
+    }
 
 
 def encoder_row(name: str, cfg: EncoderConfig, repeats: int) -> dict:
@@ -78,21 +89,33 @@ def encoder_row(name: str, cfg: EncoderConfig, repeats: int) -> dict:
     images = torch.rand(1, 3, cfg.image_size, cfg.image_size)
     ms = timed_ms(lambda: encoder(images), repeats)
     gh, gw = encoder.grid_size(cfg.image_size, cfg.image_size)
-    return {"name": f"encoder {name} at {cfg.image_size} px -> {gh}x{gw}x{encoder.feature_dim}", "ms": ms,
-            "params_m": params_m(encoder)}
+    return {
+        "name": f"encoder {name} at {cfg.image_size} px -> {gh}x{gw}x{encoder.feature_dim}",
+        "ms": ms,
+        "params_m": params_m(encoder),
+    }
 
 
 def run(quick: bool = False) -> list[dict]:
     repeats = 3 if quick else 10
     rows = [
         flow_ode_row("tiny expert (d 64, 2 layers, 4 experts)", TINY, 64, 64, repeats),
-        flow_ode_row(f"paper expert, {PAPER_CONTEXT} context tokens", ActionExpertConfig(), PAPER_VLM,
-                     PAPER_CONTEXT, repeats),
-        encoder_row("efficientnet_lite0 (ImageNet weights)", EncoderConfig(semantic="efficientnet_lite0"), repeats),
+        flow_ode_row(
+            f"paper expert, {PAPER_CONTEXT} context tokens",
+            ActionExpertConfig(),
+            PAPER_VLM,
+            PAPER_CONTEXT,
+            repeats,
+        ),
+        encoder_row(
+            "efficientnet_lite0 (ImageNet weights)", EncoderConfig(semantic="efficientnet_lite0"), repeats
+        ),
     ]
     if not quick:
         rows.append(train_step_row(8, 3))
-        rows.append(encoder_row("SigLIP So400m/14 (random weights)", EncoderConfig(semantic_random_init=True), 3))
+        rows.append(
+            encoder_row("SigLIP So400m/14 (random weights)", EncoderConfig(semantic_random_init=True), 3)
+        )
     for row in rows:
         row["section"] = "expert"
     return rows
@@ -108,7 +131,9 @@ def print_table(rows: list[dict]) -> None:
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="fewer repeats, skip SigLIP and the training step")
+    parser.add_argument(
+        "--quick", action="store_true", help="fewer repeats, skip SigLIP and the training step"
+    )
     args = parser.parse_args()
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
     print_table(run(args.quick))

@@ -87,8 +87,12 @@ def _to(x: ModelInputs, device: torch.device, dtype: torch.dtype) -> ModelInputs
 
 def _batch(model: GSTVLAModel, batch: int) -> ModelInputs:
     one = _inputs(model)
-    x = ModelInputs(**{k: (v.expand(batch, *v.shape[1:]).clone() if isinstance(v, torch.Tensor) else v)
-                       for k, v in vars(one).items()})
+    x = ModelInputs(
+        **{
+            k: (v.expand(batch, *v.shape[1:]).clone() if isinstance(v, torch.Tensor) else v)
+            for k, v in vars(one).items()
+        }
+    )
     g = torch.Generator().manual_seed(1)
     x.actions = torch.randn(batch, model.cfg.expert.chunk_size, model.cfg.action_dim, generator=g)
     x.action_is_pad = torch.zeros(batch, model.cfg.expert.chunk_size, dtype=torch.bool)
@@ -110,8 +114,14 @@ def run(device: str, dtype: str, preset: str, cot_tokens: int, batch: int, repea
     x = _to(_inputs(model), dev, dt)
     med, total, tokens = measure_latency(model, x, repeats, sync=lambda: _sync(dev))
     rows += [{"name": f"latency {p}", "ms": med[p]} for p in PHASES]
-    rows.append({"name": "latency total (timed around the call)", "ms": total, "hz": 1e3 / total,
-                 "cot_tokens": tokens})
+    rows.append(
+        {
+            "name": "latency total (timed around the call)",
+            "ms": total,
+            "hz": 1e3 / total,
+            "cot_tokens": tokens,
+        }
+    )
 
     # DA-CoT decoding against the weight-reading bound
     lm = model.reasoning.lm
@@ -125,9 +135,17 @@ def run(device: str, dtype: str, preset: str, cot_tokens: int, batch: int, repea
         model.sample_actions(x, generate_cot=False, timings=t)
         prefix_only.append(t["cot"])
     per_token = max(med["cot"] - statistics.median(prefix_only), 1e-6) / max(tokens, 1)
-    rows.append({"name": "DA-CoT decoding", "ms": per_token, "tokens_per_s": 1e3 / per_token,
-                 "bound_tokens_per_s": bound, "of_bound": 1e3 / per_token / bound,
-                 "lm_weights_mb": lm_bytes / 2**20, "bandwidth_gbs": bw})
+    rows.append(
+        {
+            "name": "DA-CoT decoding",
+            "ms": per_token,
+            "tokens_per_s": 1e3 / per_token,
+            "bound_tokens_per_s": bound,
+            "of_bound": 1e3 / per_token / bound,
+            "lm_weights_mb": lm_bytes / 2**20,
+            "bandwidth_gbs": bw,
+        }
+    )
 
     # render loss forward + backward at the paper's resolution and Gaussian count
     model.train()
@@ -144,10 +162,19 @@ def run(device: str, dtype: str, preset: str, cot_tokens: int, batch: int, repea
 
     ms = _timed(render_step, dev, repeats)
     n_gauss = int(field.valid.shape[1])
-    pairs = batch * depth.shape[-1] * depth.shape[-2] * n_gauss if cfg.render.num_rays is None else \
-        batch * cfg.render.num_rays * n_gauss
-    rows.append({"name": f"render loss fwd+bwd (batch {batch}, {n_gauss} Gaussians)", "ms": ms,
-                 "ray_gaussian_pairs_per_s": pairs / (ms / 1e3), "peak_mb": _peak_mb(dev, render_step)})
+    pairs = (
+        batch * depth.shape[-1] * depth.shape[-2] * n_gauss
+        if cfg.render.num_rays is None
+        else batch * cfg.render.num_rays * n_gauss
+    )
+    rows.append(
+        {
+            "name": f"render loss fwd+bwd (batch {batch}, {n_gauss} Gaussians)",
+            "ms": ms,
+            "ray_gaussian_pairs_per_s": pairs / (ms / 1e3),
+            "peak_mb": _peak_mb(dev, render_step),
+        }
+    )
 
     # one full training step (stage 3: every trainable part), AdamW
     params = [p for p in model.parameters() if p.requires_grad]
@@ -160,15 +187,23 @@ def run(device: str, dtype: str, preset: str, cot_tokens: int, batch: int, repea
         opt.zero_grad(set_to_none=True)
 
     ms = _timed(train_step, dev, repeats)
-    rows.append({"name": f"training step (batch {batch}, {sum(p.numel() for p in params) / 1e6:.0f} M trainable)",
-                 "ms": ms, "samples_per_s": batch / (ms / 1e3), "peak_mb": _peak_mb(dev, train_step)})
+    rows.append(
+        {
+            "name": f"training step (batch {batch}, {sum(p.numel() for p in params) / 1e6:.0f} M trainable)",
+            "ms": ms,
+            "samples_per_s": batch / (ms / 1e3),
+            "peak_mb": _peak_mb(dev, train_step),
+        }
+    )
     for r in rows:
         r.update(section="gpu", preset=preset, dtype=dtype, device=device)
     return rows
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--device", default="cuda")
     parser.add_argument("--dtype", default="bfloat16", choices=["bfloat16", "float16", "float32"])
     parser.add_argument("--preset", default="paper", choices=["paper", "tiny"])
@@ -178,7 +213,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--out", default="outputs/bench_gpu.json")
     args = parser.parse_args(argv)
     if args.device.startswith("cuda") and not torch.cuda.is_available():
-        raise SystemExit("--device=cuda but no CUDA device is visible; run on a GPU machine or pass --device=cpu")
+        raise SystemExit(
+            "--device=cuda but no CUDA device is visible; run on a GPU machine or pass --device=cpu"
+        )
     rows = run(args.device, args.dtype, args.preset, args.cot_tokens, args.batch, args.repeats)
     name = torch.cuda.get_device_name(args.device) if args.device.startswith("cuda") else "cpu"
     print(f"device: {name}; torch {torch.__version__}; preset {args.preset} in {args.dtype}")

@@ -29,13 +29,21 @@ PHASES = ("encode", "gst", "cot", "ode")
 def _inputs(model: GSTVLAModel) -> ModelInputs:
     g = torch.Generator().manual_seed(0)
     s = model.cfg.encoder.image_size
-    ids, mask = encode_instructions(model.tokenizer, ["pick up the red cube and move it to the purple target"],
-                                    model.cfg.reasoning.max_instruction_tokens)
+    ids, mask = encode_instructions(
+        model.tokenizer,
+        ["pick up the red cube and move it to the purple target"],
+        model.cfg.reasoning.max_instruction_tokens,
+    )
     f = s / (2 * 0.397)  # a 43.3 degree field of view
     K = torch.tensor([[[f, 0, s / 2], [0, f, s / 2], [0, 0, 1.0]]])
-    return ModelInputs(images=torch.rand(1, 3, s, s, generator=g), intrinsics=K,
-                       state=torch.randn(1, model.cfg.state_dim, generator=g), instruction_ids=ids,
-                       instruction_mask=mask, depth=0.6 + torch.rand(1, 1, s, s, generator=g))
+    return ModelInputs(
+        images=torch.rand(1, 3, s, s, generator=g),
+        intrinsics=K,
+        state=torch.randn(1, model.cfg.state_dim, generator=g),
+        instruction_ids=ids,
+        instruction_mask=mask,
+        depth=0.6 + torch.rand(1, 1, s, s, generator=g),
+    )
 
 
 def measure_latency(model: GSTVLAModel, x: ModelInputs, repeats: int, sync=lambda: None):
@@ -67,7 +75,9 @@ def latency_rows(preset: str, repeats: int) -> list[dict]:
     rows[2]["cot_tokens"] = tokens
     rows[2]["ms_per_token"] = med["cot"] / max(tokens, 1)
     rows.append({"name": "latency sum of parts", "preset": preset, "ms": sum(med.values())})
-    rows.append({"name": "latency total (timed around the call)", "preset": preset, "ms": total, "hz": 1e3 / total})
+    rows.append(
+        {"name": "latency total (timed around the call)", "preset": preset, "ms": total, "hz": 1e3 / total}
+    )
     return rows
 
 

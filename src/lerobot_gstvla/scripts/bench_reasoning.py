@@ -28,12 +28,28 @@ def _presets(quick: bool) -> list[dict]:
     paper = ReasoningConfig(lm_name=None, lm_config=dict(QWEN25_05B_CONFIG), tokenizer="dacot_bpe")
     return [
         # Tiny: GST width 64, 32 pooled tokens, 7 x 7 EfficientNet-Lite0 patches of width 1280.
-        dict(preset="tiny", cfg=tiny_reasoning_config(), token_dim=64, semantic_dim=1280, n_g=32, n_p=49,
-             tokens=80, repeats=3 if quick else 10),
+        {
+            "preset": "tiny",
+            "cfg": tiny_reasoning_config(),
+            "token_dim": 64,
+            "semantic_dim": 1280,
+            "n_g": 32,
+            "n_p": 49,
+            "tokens": 80,
+            "repeats": 3 if quick else 10,
+        },
         # Paper: d_g 768, N_g 128, N_p 256 SigLIP patches of width 1152; the Qwen tokenizer is not offline,
         # so the prompt is tokenised with dacot_bpe (only its length matters here).
-        dict(preset="paper_qwen2.5_0.5b", cfg=paper, token_dim=768, semantic_dim=1152, n_g=128, n_p=256,
-             tokens=8 if quick else 32, repeats=1),
+        {
+            "preset": "paper_qwen2.5_0.5b",
+            "cfg": paper,
+            "token_dim": 768,
+            "semantic_dim": 1152,
+            "n_g": 128,
+            "n_p": 256,
+            "tokens": 8 if quick else 32,
+            "repeats": 1,
+        },
     ]
 
 
@@ -54,43 +70,68 @@ def run(quick: bool) -> list[dict]:
         tokenizer = build_tokenizer(cfg) if cfg.tokenizer != "lm" else None
         core = ReasoningCore(cfg, p["token_dim"], p["semantic_dim"], state_dim=7, tokenizer=tokenizer).eval()
         ids, mask = encode_instructions(core.tokenizer, [INSTRUCTION], cfg.max_instruction_tokens)
-        inputs = dict(
-            pooled=torch.randn(1, p["n_g"], p["token_dim"]),  # (1, N_g, d_g)
-            semantic=torch.randn(1, p["n_p"], p["semantic_dim"]),  # (1, N_p, C)
-            raw_tokens=torch.randn(1, p["n_p"], p["token_dim"]),  # (1, N_p, d_g)
-            raw_mask=torch.ones(1, p["n_p"], dtype=torch.bool),
-            instruction_ids=ids,
-            instruction_mask=mask,
-            state=torch.randn(1, 7),
-        )
+        inputs = {
+            "pooled": torch.randn(1, p["n_g"], p["token_dim"]),  # (1, N_g, d_g)
+            "semantic": torch.randn(1, p["n_p"], p["semantic_dim"]),  # (1, N_p, C)
+            "raw_tokens": torch.randn(1, p["n_p"], p["token_dim"]),  # (1, N_p, d_g)
+            "raw_mask": torch.ones(1, p["n_p"], dtype=torch.bool),
+            "instruction_ids": ids,
+            "instruction_mask": mask,
+            "state": torch.randn(1, 7),
+        }
         n = p["tokens"]
         prompt = p["n_g"] + ids.shape[1] + 1
         core.generate(**inputs, max_new_tokens=2)  # warm-up
-        prefill_ms, _ = _time(lambda: core.generate(**inputs, max_new_tokens=1), p["repeats"])
+        prefill_ms, _ = _time(
+            lambda core=core, inputs=inputs: core.generate(**inputs, max_new_tokens=1), p["repeats"]
+        )
         results = {}
         for cache in (True, False):
-            ms, out = _time(lambda c=cache: core.generate(**inputs, max_new_tokens=n, use_cache=c), p["repeats"])
+            ms, out = _time(
+                lambda c=cache, core=core, inputs=inputs, n=n: core.generate(
+                    **inputs, max_new_tokens=n, use_cache=c
+                ),
+                p["repeats"],
+            )
             results[cache] = (ms, out.cot_ids)
         if not torch.equal(results[True][1], results[False][1]):
             raise RuntimeError(f"{p['preset']}: cached and uncached generation disagree")
         generated = int(results[True][1].shape[1])
-        base = dict(preset=p["preset"], prompt_tokens=prompt, threads=torch.get_num_threads())
-        rows.append(dict(name="prefill+actions", **base, kv_cache=True, new_tokens=1, ms=round(prefill_ms, 1)))
+        base = {"preset": p["preset"], "prompt_tokens": prompt, "threads": torch.get_num_threads()}
+        rows.append(
+            dict(name="prefill+actions", **base, kv_cache=True, new_tokens=1, ms=round(prefill_ms, 1))
+        )
         for cache in (True, False):
             ms = results[cache][0]
-            rows.append(dict(
-                name="dacot_generation", **base, kv_cache=cache, new_tokens=generated, ms=round(ms, 1),
-                tokens_per_s=round(generated / ms * 1000.0, 1),
-                ms_per_token=round((ms - prefill_ms) / max(generated - 1, 1), 2),
-                speedup=round(results[False][0] / results[True][0], 2) if cache else 1.0,
-            ))
+            rows.append(
+                dict(
+                    name="dacot_generation",
+                    **base,
+                    kv_cache=cache,
+                    new_tokens=generated,
+                    ms=round(ms, 1),
+                    tokens_per_s=round(generated / ms * 1000.0, 1),
+                    ms_per_token=round((ms - prefill_ms) / max(generated - 1, 1), 2),
+                    speedup=round(results[False][0] / results[True][0], 2) if cache else 1.0,
+                )
+            )
         del core
     return rows
 
 
 def _print(rows: list[dict]) -> None:
-    keys = ["name", "preset", "kv_cache", "prompt_tokens", "new_tokens", "ms", "tokens_per_s", "ms_per_token",
-            "speedup", "threads"]
+    keys = [
+        "name",
+        "preset",
+        "kv_cache",
+        "prompt_tokens",
+        "new_tokens",
+        "ms",
+        "tokens_per_s",
+        "ms_per_token",
+        "speedup",
+        "threads",
+    ]
     print("| " + " | ".join(keys) + " |")
     print("|" + "---|" * len(keys))
     for r in rows:

@@ -64,8 +64,12 @@ class Demo:
         self.out = Path(cfg.output_dir).resolve()
         (self.out / "logs").mkdir(parents=True, exist_ok=True)
         self.bin = Path(sys.executable).parent
-        self.env = {**os.environ, "HF_HUB_OFFLINE": "1",
-                    "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "TOKENIZERS_PARALLELISM": "false"}
+        self.env = {
+            **os.environ,
+            "HF_HUB_OFFLINE": "1",
+            "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
+            "TOKENIZERS_PARALLELISM": "false",
+        }
         self.timings: dict[str, float] = {}
         self.t0 = time.perf_counter()
 
@@ -79,8 +83,9 @@ class Demo:
         print(f"\n[demo] {name} ({time.perf_counter() - self.t0:.0f} s in): {' '.join(cmd)}", flush=True)
         start = time.perf_counter()
         with open(self.out / "logs" / f"{name}.log", "w") as log:
-            proc = subprocess.Popen(cmd, env=self.env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                                    bufsize=1)
+            proc = subprocess.Popen(
+                cmd, env=self.env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1
+            )
             for line in proc.stdout:
                 log.write(line)
                 if not _noise(line):
@@ -98,16 +103,36 @@ class Demo:
         c = self.cfg
         size = [f"--env.observation_height={c.image_size}", f"--env.observation_width={c.image_size}"]
         coverage = [f"--hold_steps={c.hold_steps}", f"--action_noise={c.action_noise}"]
-        for name, episodes, seed, extra in (("train_raw", c.episodes, DEMO_SEED, coverage),
-                                            ("heldout_raw", c.heldout_episodes, HELDOUT_SEED, [])):
-            self.run(f"record_{name}", [str(self.bin / "gstvla-record"), "--env.type=gstvla_fetch", f"--env.task={c.tasks}",
-                                        *size, f"--episodes={episodes}", f"--seed={seed}", "--dataset.video=false",
-                                        *extra, *self.data(name)])
+        for name, episodes, seed, extra in (
+            ("train_raw", c.episodes, DEMO_SEED, coverage),
+            ("heldout_raw", c.heldout_episodes, HELDOUT_SEED, []),
+        ):
+            self.run(
+                f"record_{name}",
+                [
+                    str(self.bin / "gstvla-record"),
+                    "--env.type=gstvla_fetch",
+                    f"--env.task={c.tasks}",
+                    *size,
+                    f"--episodes={episodes}",
+                    f"--seed={seed}",
+                    "--dataset.video=false",
+                    *extra,
+                    *self.data(name),
+                ],
+            )
         for name in ("train", "heldout"):
             annotated = self.out / "data" / f"{name}_annotated"
-            self.run(f"annotate_{name}", [str(self.bin / "gstvla-annotate"), *self.data(f"{name}_raw"),
-                                          f"--output_root={annotated}", f"--output_repo_id=local/{name}"],
-                     done=annotated / "meta" / "info.json")
+            self.run(
+                f"annotate_{name}",
+                [
+                    str(self.bin / "gstvla-annotate"),
+                    *self.data(f"{name}_raw"),
+                    f"--output_root={annotated}",
+                    f"--output_repo_id=local/{name}",
+                ],
+                done=annotated / "meta" / "info.json",
+            )
             self.drop_segmentation(annotated, self.out / "data" / name, f"local/{name}")
 
     def drop_segmentation(self, src: Path, dst: Path, repo_id: str) -> None:
@@ -126,15 +151,25 @@ class Demo:
         """The three stages; returns stage 3's checkpoint. One data worker overlaps sample loading
         (about 0.6 s per batch of 16 here) with the optimizer step."""
         prev = None
-        for stage, steps in zip((1, 2, 3), self.cfg.steps):
+        for stage, steps in zip((1, 2, 3), self.cfg.steps, strict=True):
             run_dir = self.out / "train" / f"{tag}_s{stage}"
             policy = [f"--config_path={REPO_CONFIGS / f'tiny_stage{stage}.json'}"]
             policy += list(extra) if stage == 1 else [f"--policy.path={prev}", f"--policy.stage={stage}"]
-            self.run(f"train_{tag}_s{stage}", [str(self.bin / "lerobot-train"), *policy, *self.data("train"),
-                                               f"--steps={steps}", f"--batch_size={self.cfg.batch_size}",
-                                               f"--save_freq={steps}", f"--log_freq={max(steps // 10, 1)}",
-                                               "--num_workers=1", f"--output_dir={run_dir}"],
-                     done=run_dir / "checkpoints" / "last" / "pretrained_model" / "model.safetensors")
+            self.run(
+                f"train_{tag}_s{stage}",
+                [
+                    str(self.bin / "lerobot-train"),
+                    *policy,
+                    *self.data("train"),
+                    f"--steps={steps}",
+                    f"--batch_size={self.cfg.batch_size}",
+                    f"--save_freq={steps}",
+                    f"--log_freq={max(steps // 10, 1)}",
+                    "--num_workers=1",
+                    f"--output_dir={run_dir}",
+                ],
+                done=run_dir / "checkpoints" / "last" / "pretrained_model" / "model.safetensors",
+            )
             prev = run_dir / "checkpoints" / "last" / "pretrained_model"
         return prev
 
@@ -147,44 +182,89 @@ class Demo:
             from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
             ds = LeRobotDataset("local/train", root=self.out / "data" / "train")
-            drop = ["observation.depth.front", "observation.intrinsics.front", "observation.dacot", "observation.dacot_valid"]
-            remove_feature(ds, [k for k in drop if k in ds.meta.features], output_dir=rgb, repo_id="local/train_rgb")
+            drop = [
+                "observation.depth.front",
+                "observation.intrinsics.front",
+                "observation.dacot",
+                "observation.dacot_valid",
+            ]
+            remove_feature(
+                ds, [k for k in drop if k in ds.meta.features], output_dir=rgb, repo_id="local/train_rgb"
+            )
         run_dir = self.out / "train" / "act"
         steps = sum(self.cfg.steps)
         # Fitted to these short episodes and this budget, as GST-VLA is: the same chunk (10) and executed
         # steps (5); a randomly initialised ResNet backbone (no ImageNet download offline), so the backbone
         # trains at the same learning rate as the rest; 1e-4 instead of ACT's 1e-5 for runs of a few
         # thousand steps (ACT's default is tuned for 100k-step runs with a pretrained backbone).
-        self.run("train_act", [str(self.bin / "lerobot-train"), "--policy.type=act", "--policy.device=cpu",
-                               "--policy.push_to_hub=false", "--policy.pretrained_backbone_weights=null",
-                               "--policy.chunk_size=10", "--policy.n_action_steps=5", "--policy.optimizer_lr=1e-4",
-                               "--policy.optimizer_lr_backbone=1e-4",
-                               *self.data("train_rgb"), f"--steps={steps}", f"--batch_size={self.cfg.batch_size}",
-                               f"--save_freq={steps}", f"--log_freq={max(steps // 10, 1)}", "--num_workers=1",
-                               "--trackio.enable=false", f"--output_dir={run_dir}"],
-                 done=run_dir / "checkpoints" / "last" / "pretrained_model" / "model.safetensors")
+        self.run(
+            "train_act",
+            [
+                str(self.bin / "lerobot-train"),
+                "--policy.type=act",
+                "--policy.device=cpu",
+                "--policy.push_to_hub=false",
+                "--policy.pretrained_backbone_weights=null",
+                "--policy.chunk_size=10",
+                "--policy.n_action_steps=5",
+                "--policy.optimizer_lr=1e-4",
+                "--policy.optimizer_lr_backbone=1e-4",
+                *self.data("train_rgb"),
+                f"--steps={steps}",
+                f"--batch_size={self.cfg.batch_size}",
+                f"--save_freq={steps}",
+                f"--log_freq={max(steps // 10, 1)}",
+                "--num_workers=1",
+                "--trackio.enable=false",
+                f"--output_dir={run_dir}",
+            ],
+            done=run_dir / "checkpoints" / "last" / "pretrained_model" / "model.safetensors",
+        )
         return run_dir / "checkpoints" / "last" / "pretrained_model"
 
     def evaluate(self, tag: str, ckpt: Path) -> dict:
         c = self.cfg
         out = self.out / "eval" / tag
         length = [f"--env.episode_length={c.episode_length}"] if c.episode_length else []
-        self.run(f"eval_{tag}", [str(self.bin / "lerobot-eval"), f"--policy.path={ckpt}", "--env.type=gstvla_fetch",
-                                 f"--env.task={c.tasks}", f"--env.observation_height={c.image_size}",
-                                 f"--env.observation_width={c.image_size}", *length, f"--eval.n_episodes={c.eval_episodes}",
-                                 f"--eval.batch_size={min(c.eval_batch_size, c.eval_episodes)}",
-                                 "--eval.use_async_envs=false", f"--seed={EVAL_SEED}", f"--output_dir={out}"],
-                 done=out / "eval_info.json")
+        self.run(
+            f"eval_{tag}",
+            [
+                str(self.bin / "lerobot-eval"),
+                f"--policy.path={ckpt}",
+                "--env.type=gstvla_fetch",
+                f"--env.task={c.tasks}",
+                f"--env.observation_height={c.image_size}",
+                f"--env.observation_width={c.image_size}",
+                *length,
+                f"--eval.n_episodes={c.eval_episodes}",
+                f"--eval.batch_size={min(c.eval_batch_size, c.eval_episodes)}",
+                "--eval.use_async_envs=false",
+                f"--seed={EVAL_SEED}",
+                f"--output_dir={out}",
+            ],
+            done=out / "eval_info.json",
+        )
         return json.loads((out / "eval_info.json").read_text())
 
     def training_curves(self, tag: str) -> dict:
         """Loss terms and step-time split of the three stages of ``tag``, read from lerobot-train's logs."""
-        return {stage: parse_train_log(self.out / "logs" / f"train_{tag}_s{stage}.log") for stage in (1, 2, 3)}
+        return {
+            stage: parse_train_log(self.out / "logs" / f"train_{tag}_s{stage}.log") for stage in (1, 2, 3)
+        }
 
     def picture(self, ckpt: Path) -> Path:
         png = self.out / "gaussian_field.png"
-        self.run("visualize", [str(self.bin / "gstvla-visualize"), f"--policy.path={ckpt}", *self.data("heldout"),
-                               "--frame=0", f"--out={png}"], done=png)
+        self.run(
+            "visualize",
+            [
+                str(self.bin / "gstvla-visualize"),
+                f"--policy.path={ckpt}",
+                *self.data("heldout"),
+                "--frame=0",
+                f"--out={png}",
+            ],
+            done=png,
+        )
         return png
 
     def main(self) -> dict:
@@ -193,21 +273,33 @@ class Demo:
         ckpts = {"GST-VLA": self.train_gstvla("gstvla")}
         if c.baseline:
             ckpts["no DA-CoT (L_CoT = 0)"] = self.train_gstvla("no_cot", ["--policy.reasoning.use_cot=false"])
-            ckpts["dense depth tokens"] = self.train_gstvla("dense_depth", ["--policy.gst.token_type=dense_depth"])
+            ckpts["dense depth tokens"] = self.train_gstvla(
+                "dense_depth", ["--policy.gst.token_type=dense_depth"]
+            )
             ckpts["ACT (RGB + state)"] = self.train_act()
         evals = {name: self.evaluate(_slug(name), path) for name, path in ckpts.items()}
         start = time.perf_counter()
         from lerobot_gstvla.scripts.demo_metrics import cot_accuracy_and_latency
 
-        cot = cot_accuracy_and_latency(ckpts["GST-VLA"], self.out / "data" / "heldout", "local/heldout", c.cot_frames)
+        cot = cot_accuracy_and_latency(
+            ckpts["GST-VLA"], self.out / "data" / "heldout", "local/heldout", c.cot_frames
+        )
         self.timings["cot_accuracy_and_latency"] = time.perf_counter() - start
         png = self.picture(ckpts["GST-VLA"])
         curves = self.training_curves("gstvla")
         curves_png = plot_curves(curves, self.out / "loss_curves.png")
-        results = {"config": asdict(c), "output_dir": str(self.out), "checkpoints": {k: str(v) for k, v in ckpts.items()},
-                   "eval": {k: _success_by_task(v) for k, v in evals.items()}, "dacot_and_latency": cot,
-                   "training": curves, "loss_curves": str(curves_png),
-                   "picture": str(png), "seconds": self.timings, "total_seconds": time.perf_counter() - self.t0}
+        results = {
+            "config": asdict(c),
+            "output_dir": str(self.out),
+            "checkpoints": {k: str(v) for k, v in ckpts.items()},
+            "eval": {k: _success_by_task(v) for k, v in evals.items()},
+            "dacot_and_latency": cot,
+            "training": curves,
+            "loss_curves": str(curves_png),
+            "picture": str(png),
+            "seconds": self.timings,
+            "total_seconds": time.perf_counter() - self.t0,
+        }
         (self.out / "results.json").write_text(json.dumps(results, indent=2))
         table = format_results(results)
         (self.out / "results.md").write_text(table + "\n")
@@ -225,7 +317,13 @@ def _noise(line: str) -> bool:
 
 
 def _success_by_task(info: dict) -> dict:
-    keep = lambda g: {"pc_success": g["pc_success"], "n_episodes": g["n_episodes"], "ci95": g.get("pc_success_ci95")}
+    def keep(g):
+        return {
+            "pc_success": g["pc_success"],
+            "n_episodes": g["n_episodes"],
+            "ci95": g.get("pc_success_ci95"),
+        }
+
     out = {task: keep(g) for task, g in info.get("per_group", {}).items()}
     out["overall"] = keep(info["overall"])
     return out
@@ -260,7 +358,9 @@ def parse_train_log(log: Path) -> dict:
     if out["step"] and out["step"][0] < 1000:
         out["step"] = [(i + 1) * out["step"][0] for i in range(len(out["step"]))]
     last = rows[-3:]
-    out["final"] = {k: sum(r[k] for r in last) / len(last) for k in LOSS_TERMS if last and all(k in r for r in last)}
+    out["final"] = {
+        k: sum(r[k] for r in last) / len(last) for k in LOSS_TERMS if last and all(k in r for r in last)
+    }
     times = sorted(rows, key=lambda r: r.get("step_s", 0.0))
     mid = times[len(times) // 2] if times else {}
     out["median_s"] = {k: mid[k] for k in TIME_TERMS if k in mid}
@@ -278,12 +378,12 @@ def plot_curves(curves: dict, png: Path) -> Path:
     offset = 0.0
     for stage, c in curves.items():
         steps = [offset + s for s in c["step"]]
-        for ax, term in zip(axes, ("flow_loss", "cot_loss", "depth_loss")):
+        for ax, term in zip(axes, ("flow_loss", "cot_loss", "depth_loss"), strict=True):
             ax.plot(steps, c[term], marker=".", label=f"stage {stage}")
         offset = steps[-1] if steps else offset
         for ax in axes:
             ax.axvline(offset, color="0.8", lw=0.8)
-    for ax, title in zip(axes, ("L_flow", "L_CoT (nats / token)", "L_depth (SILog)")):
+    for ax, title in zip(axes, ("L_flow", "L_CoT (nats / token)", "L_depth (SILog)"), strict=True):
         ax.set_title(title)
         ax.set_xlabel("optimizer step (stages in sequence)")
     axes[1].axhline(4.4, color="r", ls="--", lw=0.8, label="frozen random head floor")
@@ -297,31 +397,54 @@ def plot_curves(curves: dict, png: Path) -> Path:
 def format_results(r: dict) -> str:
     evals = r["eval"]
     tasks = [t for t in next(iter(evals.values())) if t != "overall"] + ["overall"]
-    lines = [f"Results of gstvla-demo (all artefacts under {r['output_dir']}); total {r['total_seconds'] / 60:.1f} min", "",
-             "| policy | " + " | ".join(tasks) + " |", "|---" * (len(tasks) + 1) + "|"]
+    lines = [
+        f"Results of gstvla-demo (all artefacts under {r['output_dir']}); total {r['total_seconds'] / 60:.1f} min",
+        "",
+        "| policy | " + " | ".join(tasks) + " |",
+        "|---" * (len(tasks) + 1) + "|",
+    ]
     for name, e in evals.items():
         lines.append(f"| {name} | " + " | ".join(_cell(e.get(t)) for t in tasks) + " |")
-    lines += ["", "Success in % (episodes), with its 95% Wilson interval; every policy runs the same seeds.", "",
-              "| stage | steps | final loss | L_flow | L_CoT | L_depth | step s (median) | of which sample loading | update |",
-              "|---|---|---|---|---|---|---|---|---|"]
+    lines += [
+        "",
+        "Success in % (episodes), with its 95% Wilson interval; every policy runs the same seeds.",
+        "",
+        "| stage | steps | final loss | L_flow | L_CoT | L_depth | step s (median) | of which sample loading | update |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for stage, c in r.get("training", {}).items():
         f, t = c.get("final", {}), c.get("median_s", {})
-        fmt = lambda v: f"{v:.3f}" if isinstance(v, float) else "-"
-        lines.append(f"| {stage} | {int(c['step'][-1]) if c['step'] else 0} | {fmt(f.get('loss'))} | {fmt(f.get('flow_loss'))} | "
-                     f"{fmt(f.get('cot_loss'))} | {fmt(f.get('depth_loss'))} | {fmt(t.get('step_s'))} | {fmt(t.get('data_s'))} | "
-                     f"{fmt(t.get('updt_s'))} |")
+
+        def fmt(v):
+            return f"{v:.3f}" if isinstance(v, float) else "-"
+
+        lines.append(
+            f"| {stage} | {int(c['step'][-1]) if c['step'] else 0} | {fmt(f.get('loss'))} | {fmt(f.get('flow_loss'))} | "
+            f"{fmt(f.get('cot_loss'))} | {fmt(f.get('depth_loss'))} | {fmt(t.get('step_s'))} | {fmt(t.get('data_s'))} | "
+            f"{fmt(t.get('updt_s'))} |"
+        )
     d = r["dacot_and_latency"]
-    lines += ["", f"DA-CoT on {d['frames']} held-out frames: median c1 {d['c1_cm']:.1f} cm, c2 {d['c2_cm']:.1f} cm, "
-              f"c4 {d['c4_cm']:.1f} cm (nan: no generated text gave the thought back); parse rate "
-              f"{100 * d['parse_rate']:.0f}% of {d['parse_frames']} annotated frames (every annotated field read back)", "",
-              "| latency per inference (ms, batch 1) | encode | GST | DA-CoT | flow ODE | total | per control step |",
-              "|---|---|---|---|---|---|---|"]
+    lines += [
+        "",
+        f"DA-CoT on {d['frames']} held-out frames: median c1 {d['c1_cm']:.1f} cm, c2 {d['c2_cm']:.1f} cm, "
+        f"c4 {d['c4_cm']:.1f} cm (nan: no generated text gave the thought back); parse rate "
+        f"{100 * d['parse_rate']:.0f}% of {d['parse_frames']} annotated frames (every annotated field read back)",
+        "",
+        "| latency per inference (ms, batch 1) | encode | GST | DA-CoT | flow ODE | total | per control step |",
+        "|---|---|---|---|---|---|---|",
+    ]
     lat = d["latency_ms"]
-    lines.append(f"| median over {d['frames']} frames ({d['cot_tokens']:.0f} CoT tokens) | {lat['encode']:.1f} | "
-                 f"{lat['gst']:.1f} | {lat['cot']:.1f} | {lat['ode']:.1f} | {lat['total']:.1f} | "
-                 f"{lat['per_step']:.1f} (a chunk serves {d['n_action_steps']} steps) |")
-    lines += ["", f"Gaussian field picture: {r['picture']}", f"Loss curves: {r.get('loss_curves', '-')}",
-              "Step times (s): " + ", ".join(f"{k} {v:.0f}" for k, v in r["seconds"].items())]
+    lines.append(
+        f"| median over {d['frames']} frames ({d['cot_tokens']:.0f} CoT tokens) | {lat['encode']:.1f} | "
+        f"{lat['gst']:.1f} | {lat['cot']:.1f} | {lat['ode']:.1f} | {lat['total']:.1f} | "
+        f"{lat['per_step']:.1f} (a chunk serves {d['n_action_steps']} steps) |"
+    )
+    lines += [
+        "",
+        f"Gaussian field picture: {r['picture']}",
+        f"Loss curves: {r.get('loss_curves', '-')}",
+        "Step times (s): " + ", ".join(f"{k} {v:.0f}" for k, v in r["seconds"].items()),
+    ]
     return "\n".join(lines)
 
 

@@ -22,8 +22,9 @@ THOUGHT_OF = {f.name: f.thought for f in FIELDS}
 
 
 def cot_accuracy_and_latency(ckpt: Path, root: Path, repo_id: str, n_frames: int) -> dict:
-    import lerobot_policy_gstvla  # noqa: F401
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    import lerobot_policy_gstvla  # noqa: F401
     from lerobot_gstvla.modeling_gstvla import GSTVLAPolicy
     from lerobot_gstvla.processor_gstvla import make_gstvla_pre_post_processors_from_pretrained
 
@@ -31,11 +32,16 @@ def cot_accuracy_and_latency(ckpt: Path, root: Path, repo_id: str, n_frames: int
     pre, _ = make_gstvla_pre_post_processors_from_pretrained(policy.config, ckpt)  # registered steps only
     ds = LeRobotDataset(repo_id, root=root, depth_output_unit="m")
     thoughts = set(policy.config.reasoning.thoughts)
-    rows, parsed_ok, phases, tokens = [], [], {k: [] for k in ("pre", "encode", "gst", "cot", "ode", "total")}, []
+    rows, parsed_ok, phases, tokens = (
+        [],
+        [],
+        {k: [] for k in ("pre", "encode", "gst", "cot", "ode", "total")},
+        [],
+    )
     for i in np.linspace(0, len(ds) - 1, min(n_frames, len(ds))).astype(int).tolist():
         frame = ds[i]
         t0 = time.perf_counter()
-        batch = pre({k: v for k, v in frame.items()})
+        batch = pre(dict(frame.items()))
         t1 = time.perf_counter()
         timings: dict[str, float] = {}
         policy.predict_action_chunk(batch, timings=timings)
@@ -45,7 +51,9 @@ def cot_accuracy_and_latency(ckpt: Path, root: Path, repo_id: str, n_frames: int
             phases[k].append(timings[k])
         text = policy.last_cot[0]
         tokens.append(len(policy.model.tokenizer(text, add_special_tokens=False)["input_ids"]) + 1)
-        truth = DaCoT.from_vector(frame["observation.dacot"].numpy(), frame["observation.dacot_valid"].numpy())
+        truth = DaCoT.from_vector(
+            frame["observation.dacot"].numpy(), frame["observation.dacot_valid"].numpy()
+        )
         result = parse(text)
         rows.append(thought_errors(result.record, truth))
         expected = [f for f, v in vars(truth).items() if v is not None and THOUGHT_OF[f] in thoughts]
@@ -54,8 +62,17 @@ def cot_accuracy_and_latency(ckpt: Path, root: Path, repo_id: str, n_frames: int
     med = median_errors(rows)
     lat = {k: statistics.median(v) for k, v in phases.items()}
     lat["per_step"] = lat["total"] / policy.config.n_action_steps
-    return {"frames": len(rows), "c1_cm": med["median_c1_cm"], "c2_cm": med["median_c2_cm"], "c4_cm": med["median_c4_cm"],
-            "n": {k: med[f"n_{k}"] for k in ("c1_cm", "c2_cm", "c4_cm")}, "parse_rate": float(np.mean(parsed_ok)) if parsed_ok else float("nan"),
-            "parse_frames": len(parsed_ok),
-            "cot_tokens": float(np.median(tokens)), "latency_ms": lat, "n_action_steps": policy.config.n_action_steps,
-            "threads": torch.get_num_threads(), "example_cot": policy.last_cot[0]}
+    return {
+        "frames": len(rows),
+        "c1_cm": med["median_c1_cm"],
+        "c2_cm": med["median_c2_cm"],
+        "c4_cm": med["median_c4_cm"],
+        "n": {k: med[f"n_{k}"] for k in ("c1_cm", "c2_cm", "c4_cm")},
+        "parse_rate": float(np.mean(parsed_ok)) if parsed_ok else float("nan"),
+        "parse_frames": len(parsed_ok),
+        "cot_tokens": float(np.median(tokens)),
+        "latency_ms": lat,
+        "n_action_steps": policy.config.n_action_steps,
+        "threads": torch.get_num_threads(),
+        "example_cot": policy.last_cot[0],
+    }

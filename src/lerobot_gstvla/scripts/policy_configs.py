@@ -29,7 +29,10 @@ from lerobot_gstvla.configuration_gstvla import GSTVLAConfig
 OUT = Path(__file__).resolve().parents[3] / "policies_config"
 PAPER_STAGES = {1: (80_000, 32), 2: (40_000, 16), 3: (20_000, 8)}  # steps, per-GPU batch (x 8 GPUs)
 TINY_STAGES = {1: (1000, 16), 2: (500, 16), 3: (300, 16)}
-TRAIN_COMMON = {"dataset": {"repo_id": "local/gstvla_fetch", "depth_output_unit": "m"}, "trackio": {"enable": False}}
+TRAIN_COMMON = {
+    "dataset": {"repo_id": "local/gstvla_fetch", "depth_output_unit": "m"},
+    "trackio": {"enable": False},
+}
 
 
 def _policy(cfg: GSTVLAConfig) -> dict:
@@ -43,30 +46,33 @@ def ablations() -> dict[str, GSTVLAConfig]:
     """Paper-preset stage-1 configs, one per ablation row of Tables IV-VII."""
     p = GSTVLAConfig()
     rows = {
-        "pe_learned2d": dict(gst=replace(p.gst, position_encoding="learned2d")),
-        "pool_average": dict(gst=replace(p.gst, pooling="average")),
-        "alpha_one": dict(gst=replace(p.gst, learn_opacity=False)),
-        "mu_zero": dict(gst=replace(p.gst, learn_offset=False)),
-        "isotropic": dict(gst=replace(p.gst, isotropic=True)),
-        "ng_64": dict(gst=replace(p.gst, num_queries=64)),
-        "ng_256": dict(gst=replace(p.gst, num_queries=256)),
-        "tokens_dense_depth": dict(gst=replace(p.gst, token_type="dense_depth")),
-        "tokens_surface_normal": dict(gst=replace(p.gst, token_type="surface_normal")),
-        "tokens_point": dict(gst=replace(p.gst, token_type="point")),
-        "no_dacot": dict(reasoning=replace(p.reasoning, use_cot=False)),
-        "dense_ffn": dict(expert=replace(p.expert, use_moe=False)),
-        "no_action_stream": dict(expert=replace(p.expert, use_action_stream=False)),
-        "no_stage1": dict(stage=2),
+        "pe_learned2d": {"gst": replace(p.gst, position_encoding="learned2d")},
+        "pool_average": {"gst": replace(p.gst, pooling="average")},
+        "alpha_one": {"gst": replace(p.gst, learn_opacity=False)},
+        "mu_zero": {"gst": replace(p.gst, learn_offset=False)},
+        "isotropic": {"gst": replace(p.gst, isotropic=True)},
+        "ng_64": {"gst": replace(p.gst, num_queries=64)},
+        "ng_256": {"gst": replace(p.gst, num_queries=256)},
+        "tokens_dense_depth": {"gst": replace(p.gst, token_type="dense_depth")},
+        "tokens_surface_normal": {"gst": replace(p.gst, token_type="surface_normal")},
+        "tokens_point": {"gst": replace(p.gst, token_type="point")},
+        "no_dacot": {"reasoning": replace(p.reasoning, use_cot=False)},
+        "dense_ffn": {"expert": replace(p.expert, use_moe=False)},
+        "no_action_stream": {"expert": replace(p.expert, use_action_stream=False)},
+        "no_stage1": {"stage": 2},
     }
     for thought in ("c1", "c2", "c3", "c4"):
         kept = tuple(t for t in p.reasoning.thoughts if t != thought)
-        rows[f"no_{thought}"] = dict(reasoning=replace(p.reasoning, thoughts=kept))
+        rows[f"no_{thought}"] = {"reasoning": replace(p.reasoning, thoughts=kept)}
     return {name: GSTVLAConfig(**kw) for name, kw in rows.items()}
 
 
 def files() -> dict[str, dict]:
     out = {}
-    for preset, stages, make in (("paper", PAPER_STAGES, GSTVLAConfig), ("tiny", TINY_STAGES, GSTVLAConfig.tiny)):
+    for preset, stages, make in (
+        ("paper", PAPER_STAGES, GSTVLAConfig),
+        ("tiny", TINY_STAGES, GSTVLAConfig.tiny),
+    ):
         for stage, (steps, batch) in stages.items():
             train = {**TRAIN_COMMON, "steps": steps, "batch_size": batch, "save_freq": steps, "log_freq": 50}
             if stage == 1:
@@ -74,14 +80,22 @@ def files() -> dict[str, dict]:
             out[f"{preset}_stage{stage}.json"] = train
     for name, cfg in ablations().items():
         s, b = PAPER_STAGES[cfg.stage]
-        out[f"ablation_{name}.json"] = {**TRAIN_COMMON, "steps": s, "batch_size": b, "save_freq": s, "log_freq": 50,
-                                        "policy": _policy(cfg)}
+        out[f"ablation_{name}.json"] = {
+            **TRAIN_COMMON,
+            "steps": s,
+            "batch_size": b,
+            "save_freq": s,
+            "log_freq": 50,
+            "policy": _policy(cfg),
+        }
     return out
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--check", action="store_true", help="fail if the files differ from what would be written")
+    parser.add_argument(
+        "--check", action="store_true", help="fail if the files differ from what would be written"
+    )
     args = parser.parse_args()
     stale = []
     for name, content in files().items():

@@ -118,8 +118,15 @@ def dataset_features(envs: list[GstvlaFetchEnv], segmentation: bool, video: bool
     return feats
 
 
-def frame_dict(env: GstvlaFetchEnv, obs: dict, action: np.ndarray, phase: int, seed: int, segmentation: bool,
-               n_objects: int):
+def frame_dict(
+    env: GstvlaFetchEnv,
+    obs: dict,
+    action: np.ndarray,
+    phase: int,
+    seed: int,
+    segmentation: bool,
+    n_objects: int,
+):
     """One dataset frame: the observation before ``action``, the action, and the ground truth (object
     arrays padded to ``n_objects`` rows)."""
     s = env.sim_state()
@@ -155,9 +162,16 @@ def _settings(cfg: RecordConfig) -> dict:
     env = asdict(cfg.env)
     env.pop("features", None)
     env.pop("features_map", None)
-    return {"env_type": cfg.env.type, "env": env, "seed": cfg.seed, "keep_failed": cfg.keep_failed,
-            "segmentation": cfg.segmentation, "video": cfg.dataset.video, "hold_steps": cfg.hold_steps,
-            "action_noise": cfg.action_noise}
+    return {
+        "env_type": cfg.env.type,
+        "env": env,
+        "seed": cfg.seed,
+        "keep_failed": cfg.keep_failed,
+        "segmentation": cfg.segmentation,
+        "video": cfg.dataset.video,
+        "hold_steps": cfg.hold_steps,
+        "action_noise": cfg.action_noise,
+    }
 
 
 def _save_progress(root: Path, progress: dict) -> None:
@@ -180,10 +194,22 @@ def _open_dataset(cfg: RecordConfig, envs: list[GstvlaFetchEnv], root: Path | No
                 f"--dataset.root={root} exists and is not a LeRobot dataset; choose an empty or new directory"
             )
         feats = dataset_features(envs, cfg.segmentation, cfg.dataset.video)
-        ds = LeRobotDataset.create(cfg.dataset.repo_id, FPS, feats, root=root, robot_type="fetch",
-                                   use_videos=cfg.dataset.video, image_writer_threads=cfg.dataset.image_writer_threads)
-        progress = {"settings": _settings(cfg), "repo_id": cfg.dataset.repo_id, "tried_seeds": [], "kept_seeds": [],
-                    "pending_seed": None}
+        ds = LeRobotDataset.create(
+            cfg.dataset.repo_id,
+            FPS,
+            feats,
+            root=root,
+            robot_type="fetch",
+            use_videos=cfg.dataset.video,
+            image_writer_threads=cfg.dataset.image_writer_threads,
+        )
+        progress = {
+            "settings": _settings(cfg),
+            "repo_id": cfg.dataset.repo_id,
+            "tried_seeds": [],
+            "kept_seeds": [],
+            "pending_seed": None,
+        }
         _save_progress(root, progress)
         return ds, progress
     if not progress_path.exists():
@@ -192,9 +218,13 @@ def _open_dataset(cfg: RecordConfig, envs: list[GstvlaFetchEnv], root: Path | No
         )
     progress = json.loads(progress_path.read_text())
     if progress["settings"] != _settings(cfg):
-        raise ValueError(f"--dataset.root={root} was recorded with {progress['settings']}, not {_settings(cfg)}; "
-                         "pass the same settings to resume, or use a new root")
-    ds = LeRobotDataset.resume(cfg.dataset.repo_id, root=root, image_writer_threads=cfg.dataset.image_writer_threads)
+        raise ValueError(
+            f"--dataset.root={root} was recorded with {progress['settings']}, not {_settings(cfg)}; "
+            "pass the same settings to resume, or use a new root"
+        )
+    ds = LeRobotDataset.resume(
+        cfg.dataset.repo_id, root=root, image_writer_threads=cfg.dataset.image_writer_threads
+    )
     pending = progress["pending_seed"]
     if pending is not None:  # killed between save_episode and the progress write: trust the dataset
         if ds.meta.total_episodes == len(progress["kept_seeds"]) + 1:
@@ -202,13 +232,23 @@ def _open_dataset(cfg: RecordConfig, envs: list[GstvlaFetchEnv], root: Path | No
             progress["tried_seeds"].append(pending)
         progress["pending_seed"] = None
     if ds.meta.total_episodes != len(progress["kept_seeds"]):
-        raise RuntimeError(f"{root}: {ds.meta.total_episodes} episodes on disk but {PROGRESS_FILE} lists "
-                           f"{len(progress['kept_seeds'])}; the dataset was changed outside gstvla-record")
+        raise RuntimeError(
+            f"{root}: {ds.meta.total_episodes} episodes on disk but {PROGRESS_FILE} lists "
+            f"{len(progress['kept_seeds'])}; the dataset was changed outside gstvla-record"
+        )
     return ds, progress
 
 
-def run_episode(env: GstvlaFetchEnv, task: str, seed: int, segmentation: bool, stop: StopRequest, n_objects: int,
-                hold_steps: int = 0, action_noise: float = 0.0):
+def run_episode(
+    env: GstvlaFetchEnv,
+    task: str,
+    seed: int,
+    segmentation: bool,
+    stop: StopRequest,
+    n_objects: int,
+    hold_steps: int = 0,
+    action_noise: float = 0.0,
+):
     """Roll out the expert from ``reset(seed)``; returns (frames, success) or (None, False) if stopped.
 
     Each frame records the expert's action; the env executes it plus ``action_noise`` on the displacement.
@@ -254,7 +294,10 @@ def record(cfg: RecordConfig) -> Path:
         max_attempts = cfg.max_attempts or 2 * cfg.episodes + 10
         kept, tried = progress["kept_seeds"], progress["tried_seeds"]
         bar = tqdm(
-            total=cfg.episodes, initial=min(len(kept), cfg.episodes), desc=f"recording {','.join(tasks)}", unit="ep"
+            total=cfg.episodes,
+            initial=min(len(kept), cfg.episodes),
+            desc=f"recording {','.join(tasks)}",
+            unit="ep",
         )
         n_frames, t0 = 0, time.perf_counter()
         with StopRequest() as stop:
@@ -262,8 +305,16 @@ def record(cfg: RecordConfig) -> Path:
                 while len(kept) < cfg.episodes and len(tried) < max_attempts and not stop.requested:
                     seed = cfg.seed + len(tried)
                     i = len(kept) % len(tasks)  # kept episodes cycle through the tasks
-                    frames, success = run_episode(envs[i], tasks[i], seed, cfg.segmentation, stop, n_objects,
-                                                  cfg.hold_steps, cfg.action_noise)
+                    frames, success = run_episode(
+                        envs[i],
+                        tasks[i],
+                        seed,
+                        cfg.segmentation,
+                        stop,
+                        n_objects,
+                        cfg.hold_steps,
+                        cfg.action_noise,
+                    )
                     if frames is None:
                         break  # stopped mid-episode: nothing of it was written
                     if success or cfg.keep_failed:
@@ -278,22 +329,36 @@ def record(cfg: RecordConfig) -> Path:
                     tried.append(seed)
                     progress["pending_seed"] = None
                     _save_progress(root, progress)
-                    bar.set_postfix(tried=len(tried), success=f"{len(kept)}/{len(tried)}",
-                                    fps=f"{n_frames / (time.perf_counter() - t0):.1f}")
+                    bar.set_postfix(
+                        tried=len(tried),
+                        success=f"{len(kept)}/{len(tried)}",
+                        fps=f"{n_frames / (time.perf_counter() - t0):.1f}",
+                    )
             finally:
                 bar.close()
                 if ds.has_pending_frames():
                     ds.clear_episode_buffer()
                 ds.finalize()
         if stop.requested:
-            logging.warning("stopped by signal with %d/%d episodes in %s; rerun the same command to resume",
-                            len(kept), cfg.episodes, root)
+            logging.warning(
+                "stopped by signal with %d/%d episodes in %s; rerun the same command to resume",
+                len(kept),
+                cfg.episodes,
+                root,
+            )
             raise SystemExit(130)
         elif len(kept) < cfg.episodes:
-            raise RuntimeError(f"only {len(kept)} successful episodes in {len(tried)} attempts (--max_attempts); "
-                               f"the dataset in {root} is valid and can be resumed")
-        logging.info("recorded %d frames in %.1f s (%.1f frames/s) into %s",
-                     n_frames, time.perf_counter() - t0, n_frames / max(time.perf_counter() - t0, 1e-9), root)
+            raise RuntimeError(
+                f"only {len(kept)} successful episodes in {len(tried)} attempts (--max_attempts); "
+                f"the dataset in {root} is valid and can be resumed"
+            )
+        logging.info(
+            "recorded %d frames in %.1f s (%.1f frames/s) into %s",
+            n_frames,
+            time.perf_counter() - t0,
+            n_frames / max(time.perf_counter() - t0, 1e-9),
+            root,
+        )
         return root
     finally:
         for env in envs:

@@ -11,7 +11,6 @@ warm-up turned off, then warms up ``execution.warmup_calls`` times on a geometri
     gstvla-serve --config_path=server.yaml     # the YAML of lerobot-policy-server
 """
 
-
 import logging
 import signal
 
@@ -74,10 +73,17 @@ def serve(cfg) -> None:
     log = logging.getLogger("gstvla-serve")
     log.info("loading %s from %s on %s", cfg.deployment, cfg.model.repo_or_path, cfg.model.device)
     runner, identity = load_deployment(cfg)
-    worker = SessionWorker(runner, deployment=cfg.deployment, artifact_identity=identity, semantics=cfg.semantics,
-                           action_deadline_s=cfg.execution.action_deadline_s, idle_timeout_s=cfg.execution.idle_timeout_s,
-                           language_deadline_s=cfg.language.deadline_s, max_input_chars=cfg.language.max_input_chars,
-                           max_output_chars=cfg.language.max_output_chars)
+    worker = SessionWorker(
+        runner,
+        deployment=cfg.deployment,
+        artifact_identity=identity,
+        semantics=cfg.semantics,
+        action_deadline_s=cfg.execution.action_deadline_s,
+        idle_timeout_s=cfg.execution.idle_timeout_s,
+        language_deadline_s=cfg.language.deadline_s,
+        max_input_chars=cfg.language.max_input_chars,
+        max_output_chars=cfg.language.max_output_chars,
+    )
     server = PolicyServer(worker, ZenohTransport(cfg.zenoh))
     log.info("warmed up; serving %s on %s", cfg.deployment, cfg.zenoh.listen_endpoints)
     for sig in (signal.SIGTERM, signal.SIGINT):

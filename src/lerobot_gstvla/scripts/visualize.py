@@ -55,10 +55,14 @@ class VisualizeConfig:
     def validate(self) -> None:
         """Checked before anything slow runs (errors raised while draccus parses would be re-wrapped)."""
         if self.policy is None or getattr(self.policy, "pretrained_path", None) is None:
-            raise ValueError("give a checkpoint: --policy.path=<output_dir>/checkpoints/last/pretrained_model")
+            raise ValueError(
+                "give a checkpoint: --policy.path=<output_dir>/checkpoints/last/pretrained_model"
+            )
         if (self.env is None) == (self.dataset.repo_id is None):
-            raise ValueError("give exactly one source: --dataset.repo_id=... (with --dataset.root, --frame) "
-                             "or --env.type=gstvla_fetch (with --env.task, --seed)")
+            raise ValueError(
+                "give exactly one source: --dataset.repo_id=... (with --dataset.root, --frame) "
+                "or --env.type=gstvla_fetch (with --env.task, --seed)"
+            )
 
     @classmethod
     def __get_path_fields__(cls) -> list[str]:
@@ -105,12 +109,15 @@ def main_config(cfg: VisualizeConfig) -> Path:
         try:
             import rerun  # noqa: F401
         except ImportError as e:
-            raise SystemExit("--rerun=true needs the rerun SDK (pip install rerun-sdk); it is not installed") from e
+            raise SystemExit(
+                "--rerun=true needs the rerun SDK (pip install rerun-sdk); it is not installed"
+            ) from e
     frame = env_observation(cfg) if cfg.env is not None else dataset_observation(cfg, cfg.policy.depth_unit)
     path = cfg.policy.pretrained_path
     policy = GSTVLAPolicy.from_pretrained(path, config=cfg.policy).to(cfg.device).eval()
     pre, _ = make_gstvla_pre_post_processors_from_pretrained(  # registered steps only (docs/reliability.md)
-        policy.config, path, preprocessor_overrides={"device_processor": {"device": cfg.device}})
+        policy.config, path, preprocessor_overrides={"device_processor": {"device": cfg.device}}
+    )
     cam = policy.config.camera_name
     image_key = f"observation.images.{cam}"
     if image_key not in frame:
@@ -119,18 +126,23 @@ def main_config(cfg: VisualizeConfig) -> Path:
     if cfg.ee_from_state:
         state = frame["observation.state"]  # raw, not normalised
         if state.shape[-1] < 3:
-            raise ValueError(f"--ee_from_state=true needs observation.state[:3]; the state has {state.shape[-1]} "
-                             "entries (set --ee_from_state=false)")
+            raise ValueError(
+                f"--ee_from_state=true needs observation.state[:3]; the state has {state.shape[-1]} "
+                "entries (set --ee_from_state=false)"
+            )
         ee = state[:3].double().numpy()
     target = None
     if "observation.dacot" in frame:
         valid = frame.get("observation.dacot_valid")
-        target = DaCoT.from_vector(frame["observation.dacot"].numpy(), None if valid is None else valid.numpy())
+        target = DaCoT.from_vector(
+            frame["observation.dacot"].numpy(), None if valid is None else valid.numpy()
+        )
     batch = pre(single_frame_batch(frame))
     image = frame[image_key].permute(1, 2, 0).float().numpy()  # (H, W, 3) in [0, 1]
     view = capture(policy, batch, image, ee_position=ee, target=target)
-    out = save_field_figure(view, cfg.out, n_queries=cfg.queries, max_gaussians_3d=cfg.max_gaussians_3d,
-                            dpi=cfg.dpi)
+    out = save_field_figure(
+        view, cfg.out, n_queries=cfg.queries, max_gaussians_3d=cfg.max_gaussians_3d, dpi=cfg.dpi
+    )
     logging.info("wrote %s", out)
     print(f"wrote {out}\nDA-CoT: {view.cot_text!r}")
     if cfg.rerun:

@@ -1,0 +1,77 @@
+"""The data contract: every key GST-VLA reads from or writes to a dataset, a batch or an env observation.
+
+docs/design.md (Data contract) describes them; this module is the only place that spells them. Per
+camera ``<cam>``:
+
+- ``observation.images.<cam>``: RGB (3, H, W), LeRobot's image key;
+- ``observation.depth.<cam>``: metric z-depth (1, H, W) in metres, 0 = invalid;
+- ``observation.intrinsics.<cam>``: pinhole K (3, 3) in pixels of the image as stored;
+- ``sim.segmentation.<cam>``: instance ids of a simulated recording (0 background, i + 1 object i),
+  read only by the annotator.
+
+The DA-CoT targets (``observation.dacot`` and its validity mask) are written by ``gstvla-annotate`` and
+read only in training; the text processor writes their tokens under ``observation.dacot.*``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
+
+OBS_DEPTH = "observation.depth"
+OBS_INTRINSICS = "observation.intrinsics"
+SIM_SEGMENTATION = "sim.segmentation"
+OBS_DACOT = "observation.dacot"
+OBS_DACOT_VALID = "observation.dacot_valid"
+OBS_DACOT_TOKENS = f"{OBS_DACOT}.tokens"
+OBS_DACOT_MASK = f"{OBS_DACOT}.attention_mask"
+# Inputs that are mean/std-normalised (docs/design.md, Data contract): only the state is.
+NORMALIZED_OBSERVATION_KEYS = (OBS_STATE,)
+# Dataset features that only training reads (DA-CoT targets): never input features of a saved policy,
+# so lerobot-eval does not look for them in a simulator.
+TRAINING_ONLY_KEYS = (OBS_DACOT, OBS_DACOT_VALID)
+
+__all__ = [
+    "ACTION",
+    "NORMALIZED_OBSERVATION_KEYS",
+    "OBS_DACOT",
+    "OBS_DACOT_MASK",
+    "OBS_DACOT_TOKENS",
+    "OBS_DACOT_VALID",
+    "OBS_DEPTH",
+    "OBS_IMAGES",
+    "OBS_INTRINSICS",
+    "OBS_STATE",
+    "SIM_SEGMENTATION",
+    "TRAINING_ONLY_KEYS",
+    "CameraKeys",
+]
+
+
+@dataclass(frozen=True)
+class CameraKeys:
+    """The keys of one camera: ``CameraKeys("front").depth == "observation.depth.front"``."""
+
+    camera: str
+
+    @property
+    def image(self) -> str:
+        return f"{OBS_IMAGES}.{self.camera}"
+
+    @property
+    def depth(self) -> str:
+        return f"{OBS_DEPTH}.{self.camera}"
+
+    @property
+    def intrinsics(self) -> str:
+        return f"{OBS_INTRINSICS}.{self.camera}"
+
+    @property
+    def segmentation(self) -> str:
+        return f"{SIM_SEGMENTATION}.{self.camera}"
+
+    @staticmethod
+    def camera_of(key: str) -> str:
+        """The camera name of a per-camera key: ``camera_of("observation.depth.front") == "front"``."""
+        return key.rsplit(".", 1)[-1]
