@@ -50,11 +50,11 @@ demo-long: $(STAMP)
 	$(VENV)/bin/gstvla-demo --output_dir=outputs/demo_long --episodes=96 --steps='[1500,3000,1500]'
 
 bench: $(STAMP)
-	$(PY) -m lerobot_gstvla.scripts.bench --out outputs/bench.json
+	$(PY) -m lerobot_gstvla.bench --out outputs/bench.json
 
 # the paper preset in bf16 on one CUDA device (random weights, no downloads; a few minutes)
 bench-gpu: $(STAMP)
-	$(PY) -m lerobot_gstvla.scripts.bench_gpu --out outputs/bench_gpu.json
+	$(PY) -m lerobot_gstvla.bench.gpu --out outputs/bench_gpu.json
 
 clean-venv:
 	rm -rf $(VENV)

@@ -15,6 +15,7 @@ SIZE = 64
 STATE_DIM, ACTION_DIM = 8, 4  # as the gstvla_fetch env, so policies trained here can be evaluated there
 K = np.array([[80.0, 0, SIZE / 2], [0, 80.0, SIZE / 2], [0, 0, 1]], dtype=np.float32)
 TASKS = ("pick up the red cube", "push the blue block to the left")
+REPO_ID = "local/synthetic_rgbd"
 
 
 def features(with_dacot: bool = True) -> dict:
@@ -75,7 +76,7 @@ def make_dataset(
     episodes: int = 2,
     frames: int = 12,
     with_dacot: bool = True,
-    repo_id: str = "local/synthetic_rgbd",
+    repo_id: str = REPO_ID,
 ):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -102,7 +103,7 @@ def synthetic_dataset(root: Path, episodes: int = 2, frames: int = 12, chunk: in
 
     make_dataset(root, episodes=episodes, frames=frames)
     return LeRobotDataset(
-        "local/synthetic_rgbd",
+        REPO_ID,
         root=root,
         depth_output_unit="m",
         delta_timestamps={"action": [i / FPS for i in range(chunk)]},

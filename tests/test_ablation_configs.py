@@ -10,19 +10,18 @@ from __future__ import annotations
 
 import json
 from dataclasses import replace
-from pathlib import Path
 
 import draccus
 import pytest
 import torch
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.factory import make_policy, make_pre_post_processors
+from paths import REPO
 from synthetic_data import synthetic_dataset
 
 import lerobot_policy_gstvla  # noqa: F401
-from lerobot_gstvla.model.reasoning import QWEN25_05B_CONFIG
+from lerobot_gstvla.model.presets import QWEN25_05B_CONFIG
 
-REPO = Path(__file__).resolve().parents[1]
 ABLATIONS = sorted(p.name for p in (REPO / "policies_config").glob("ablation_*.json"))
 
 

@@ -18,16 +18,13 @@ from lerobot.datasets.dataset_tools import remove_feature  # noqa: E402
 from lerobot.datasets.lerobot_dataset import LeRobotDataset  # noqa: E402
 
 import lerobot_gstvla.scripts.annotate as script  # noqa: E402
+from lerobot_gstvla.dacot.episodes import DepthConfig, IntrinsicsConfig  # noqa: E402
 from lerobot_gstvla.dacot.schema import SLICES, WAYPOINTS  # noqa: E402
-from lerobot_gstvla.envs.camera import camera_from_world, intrinsics_from_fovy, quat_to_mat  # noqa: E402
-from lerobot_gstvla.envs.config import GstvlaFetchEnvConfig  # noqa: E402
+from lerobot_gstvla.envs.configs import GstvlaFetchEnvConfig  # noqa: E402
+from lerobot_gstvla.envs.poses import camera_from_world, quat_to_mat  # noqa: E402
 from lerobot_gstvla.envs.tasks import TABLE_TOP_Z  # noqa: E402
-from lerobot_gstvla.scripts.annotate import (  # noqa: E402
-    AnnotateConfig,
-    DepthConfig,
-    InputDatasetConfig,
-    IntrinsicsConfig,
-)
+from lerobot_gstvla.model.geometry import intrinsics_from_fovy  # noqa: E402
+from lerobot_gstvla.scripts.annotate import AnnotateConfig, InputDatasetConfig  # noqa: E402
 from lerobot_gstvla.scripts.record import RecordConfig, RecordDatasetConfig, record  # noqa: E402
 
 SIZE = 128
@@ -304,14 +301,14 @@ def test_killed_run_leaves_the_input_intact_and_a_rerun_completes(recorded, anno
     progress = tmp_path / ".out.partial" / script.PROGRESS_FILE
     deadline = time.time() + 120
     while proc.poll() is None and time.time() < deadline:
-        if progress.exists() and json.loads(progress.read_text())["episodes_done"] >= 1:
+        if progress.exists() and len(json.loads(progress.read_text())["episodes"]) >= 1:
             break
         time.sleep(0.01)
     proc.kill()  # SIGKILL: no handler runs, the partial build is left unfinalized
     proc.wait(timeout=60)
-    assert json.loads(progress.read_text())["episodes_done"] < 3, "the run finished before it could be killed"
+    assert len(json.loads(progress.read_text())["episodes"]) < 3, "the run finished before it could be killed"
     assert not out.exists() and _digest(recorded) == before
-    killed_at = json.loads(progress.read_text())["episodes_done"]
+    killed_at = len(json.loads(progress.read_text())["episodes"])
     partial = LeRobotDataset("local/pp", root=tmp_path / ".out.partial")  # every saved episode is on disk
     assert partial.meta.total_episodes >= killed_at >= 1
     rerun = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=180)
@@ -362,7 +359,7 @@ def test_lerobot_train_stage2_consumes_the_annotation(annotated, tmp_path):
 
 
 def test_rotation_vector_is_the_axis_angle_of_the_matrix():
-    from lerobot_gstvla.dacot.annotate import rotation_vector
+    from lerobot_gstvla.dacot.annotator import rotation_vector
 
     rng = np.random.default_rng(0)
     for angle in (0.0, 0.3, 2.0, np.pi - 1e-6, np.pi):
@@ -377,7 +374,7 @@ def test_rotation_vector_is_the_axis_angle_of_the_matrix():
 
 
 def test_stops_below_half_a_centimetre_per_second_are_phase_boundaries():
-    from lerobot_gstvla.dacot.annotate import AnnotatorConfig, find_waypoints, phase_boundaries, speeds
+    from lerobot_gstvla.dacot.annotator import AnnotatorConfig, find_waypoints, phase_boundaries, speeds
 
     # 10 Hz: move 5 mm/step, halt 3 frames (0.2 cm/s drift), move, halt 4 frames (0.1 cm/s), move; no gripper signal.
     steps = [0.005] * 5 + [0.0002] * 3 + [0.005] * 4 + [0.0001] * 4 + [0.005] * 3
@@ -394,7 +391,7 @@ def test_stops_below_half_a_centimetre_per_second_are_phase_boundaries():
 
 def test_detector_boxes_on_the_depth_map_give_the_centroid_within_1cm(annotated):
     """The detector back-end's geometry with a perfect detector: the segmentation's bounding box, 2 px loose."""
-    from lerobot_gstvla.dacot.annotate import AnnotatorConfig, Episode, annotate_episode
+    from lerobot_gstvla.dacot.annotator import AnnotatorConfig, Episode, annotate_episode
     from lerobot_gstvla.dacot.locators import backproject_depth, box_to_mask
 
     ds = LeRobotDataset("local/pp", root=annotated[0], depth_output_unit="m")
@@ -421,7 +418,7 @@ def test_detector_boxes_on_the_depth_map_give_the_centroid_within_1cm(annotated)
 
 
 def test_a_gripper_closing_during_a_halt_marks_the_halt_as_the_grasp():
-    from lerobot_gstvla.dacot.annotate import AnnotatorConfig, find_waypoints
+    from lerobot_gstvla.dacot.annotator import AnnotatorConfig, find_waypoints
 
     # 10 Hz: approach, slow to a hover, descend, halt 5 frames (closing from the 3rd), lift, halt, carry.
     steps = [0.01] * 4 + [0.0003] * 2 + [0.01] * 3 + [0.0001] * 5 + [0.01] * 3 + [0.0001] * 2 + [0.01] * 2
@@ -434,7 +431,7 @@ def test_a_gripper_closing_during_a_halt_marks_the_halt_as_the_grasp():
 
 def _cube(centre, half=0.025):
     """A measured box of a cube resting on the plane z = 0 (normal +z, camera above)."""
-    from lerobot_gstvla.dacot.annotate import ObjectBox
+    from lerobot_gstvla.dacot.annotator import ObjectBox
 
     c = np.asarray(centre, float)
     axes = np.array(
@@ -444,7 +441,7 @@ def _cube(centre, half=0.025):
 
 
 def _hidden_episode(ee, gripper=None, rot=None):
-    from lerobot_gstvla.dacot.annotate import Episode
+    from lerobot_gstvla.dacot.annotator import Episode
 
     T = len(ee)
     return Episode(
@@ -459,7 +456,7 @@ def _hidden_episode(ee, gripper=None, rot=None):
 
 
 def test_a_hidden_held_object_moves_rigidly_with_the_gripper():
-    from lerobot_gstvla.dacot.annotate import AnnotatorConfig, carry_hidden
+    from lerobot_gstvla.dacot.annotator import AnnotatorConfig, carry_hidden
     from lerobot_gstvla.dacot.locators import Plane
 
     # seen at frames 0-1, grasped at frame 1 (gripper tip 1 cm from the centre), then hidden while the
@@ -476,7 +473,7 @@ def test_a_hidden_held_object_moves_rigidly_with_the_gripper():
 
 
 def test_a_hidden_object_slides_with_a_closed_pushing_gripper_and_rests_otherwise():
-    from lerobot_gstvla.dacot.annotate import AnnotatorConfig, carry_hidden
+    from lerobot_gstvla.dacot.annotator import AnnotatorConfig, carry_hidden
     from lerobot_gstvla.dacot.locators import Plane
 
     plane, cfg = Plane(np.array([0.0, 0, 1]), 0.0), AnnotatorConfig()  # touching within 2.5 + 2 cm

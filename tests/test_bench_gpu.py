@@ -3,7 +3,7 @@ the GPU run needs; no row's time is asserted."""
 
 import json
 
-from lerobot_gstvla.scripts.bench_gpu import main
+from lerobot_gstvla.bench.gpu import main
 
 
 def test_bench_gpu_reports_latency_decoding_render_and_training_rows(tmp_path):

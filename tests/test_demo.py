@@ -6,10 +6,9 @@ import json
 import math
 import os
 import subprocess
-import sys
 from pathlib import Path
 
-BIN = Path(sys.executable).parent
+from paths import BIN
 
 
 def test_miniature_demo_runs_every_step_and_writes_the_results(tmp_path):

@@ -8,24 +8,24 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
+from paths import REPO
 
 pytest.importorskip("mujoco")
 pytest.importorskip("gymnasium_robotics")
 
-from lerobot_gstvla.envs.camera import (  # noqa: E402
-    backproject_pixel,
+from gstvla_contract_policy import save_contract_checkpoint  # noqa: E402  (tests/ is on sys.path)
+
+from lerobot_gstvla.envs.experts import make_expert  # noqa: E402
+from lerobot_gstvla.envs.fetch import GstvlaFetchEnv  # noqa: E402
+from lerobot_gstvla.envs.poses import (  # noqa: E402
     camera_from_world,
-    intrinsics_from_fovy,
     pose_camera_from_world,
     project,
     quat_to_mat,
 )
-from lerobot_gstvla.envs.experts import make_expert  # noqa: E402
-from lerobot_gstvla.envs.fetch import GstvlaFetchEnv  # noqa: E402
 from lerobot_gstvla.envs.tasks import TABLE_TOP_Z, TASKS  # noqa: E402
-
-REPO = Path(__file__).resolve().parents[1]
-from gstvla_contract_policy import save_contract_checkpoint  # noqa: E402  (tests/ is on sys.path)
+from lerobot_gstvla.model.geometry import backproject  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -44,9 +44,13 @@ def ray_box_entry(direction: np.ndarray, centre: np.ndarray, R: np.ndarray, half
     return float(t_near)
 
 
-def test_intrinsics_from_fovy_matches_hand_value():
-    K = intrinsics_from_fovy(43.3, 224, 224)  # external_camera_0: f = 112 / tan(21.65 deg)
-    np.testing.assert_allclose(K, [[282.16, 0, 112], [0, 282.16, 112], [0, 0, 1]], atol=0.01)
+def test_env_intrinsics_match_hand_value():
+    env = GstvlaFetchEnv("reach")  # external_camera_0: 43.3 deg, f = 112 / tan(21.65 deg)
+    try:
+        np.testing.assert_allclose(env.intrinsics, [[282.16, 0, 112], [0, 282.16, 112], [0, 0, 1]], atol=0.01)
+        assert env.intrinsics.dtype == np.float32
+    finally:
+        env.close()
 
 
 def test_camera_frame_is_opencv(color_env):
@@ -58,7 +62,7 @@ def test_camera_frame_is_opencv(color_env):
     table_centre = camera_from_world(np.array([1.3, 0.75, TABLE_TOP_Z]), T)
     assert table_centre[1] > 0 and table_centre[2] > 0
     # A pose whose orientation equals the camera's is the identity rotation in the camera frame.
-    from lerobot_gstvla.envs.camera import mat_to_quat
+    from lerobot_gstvla.envs.poses import mat_to_quat
 
     pose = np.concatenate([ahead, mat_to_quat(T[:3, :3])])
     np.testing.assert_allclose(pose_camera_from_world(pose, T), [0, 0, 1, 1, 0, 0, 0], atol=1e-9)
@@ -94,11 +98,15 @@ def test_table_pixel_backprojects_onto_table_plane():
     try:
         obs, _ = env.reset(seed=0)
         depth, K, T = obs["depth.front"][0], obs["intrinsics.front"], env.world_from_camera()
+        points, _ = backproject(
+            torch.from_numpy(depth.astype(np.float64))[None, None],
+            torch.from_numpy(K.astype(np.float64))[None],
+        )
         for x in (1.46, 1.50):
             for y in (0.55, 0.75, 0.95):
                 u, v = project(camera_from_world(np.array([x, y, TABLE_TOP_Z]), T), K)
                 row, col = int(v), int(u)
-                p_cam = backproject_pixel(row, col, depth[row, col], K)
+                p_cam = points[0, row, col].numpy()  # the centre of pixel (row, col) at its depth
                 p_world = T[:3, :3] @ p_cam + T[:3, 3]
                 assert abs(p_world[2] - TABLE_TOP_Z) < 0.0015, p_world
                 assert np.linalg.norm(p_world[:2] - [x, y]) < 0.01, p_world

@@ -9,12 +9,11 @@ from pathlib import Path
 import libero.libero  # noqa: E402,F401  (installed by `make setup`: requirements/libero-nodeps.txt)
 import numpy as np
 import pytest
-
-from lerobot_gstvla.envs.camera import camera_from_world, project  # noqa: E402
-from lerobot_gstvla.envs.libero import libero_intrinsics  # noqa: E402
-
-REPO = Path(__file__).resolve().parents[1]
 from gstvla_contract_policy import save_contract_checkpoint  # noqa: E402  (tests/ is on sys.path)
+from paths import REPO
+
+from lerobot_gstvla.envs.libero import libero_intrinsics  # noqa: E402
+from lerobot_gstvla.envs.poses import camera_from_world, project  # noqa: E402
 
 
 @pytest.fixture(scope="module")

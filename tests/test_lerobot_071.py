@@ -5,28 +5,21 @@ from __future__ import annotations
 
 import pytest
 import torch
-from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.envs import validate_checkpoint
 from lerobot.policies.factory import make_policy, make_pre_post_processors
 from lerobot.policies.rtc.configuration_rtc import RTCConfig
-from synthetic_data import ACTION_DIM, make_dataset
+from synthetic_data import ACTION_DIM
 
 import lerobot_policy_gstvla  # noqa: F401  (registers the plugin as LeRobot would)
-from lerobot_gstvla.configuration_gstvla import OBS_DACOT, OBS_DACOT_VALID, GSTVLAConfig
+from lerobot_gstvla.configuration_gstvla import GSTVLAConfig
+from lerobot_gstvla.keys import OBS_DACOT, OBS_DACOT_VALID
 
 CHUNK = 10
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    root = tmp_path_factory.mktemp("ds") / "synthetic"
-    make_dataset(root, episodes=2, frames=12)
-    return LeRobotDataset(
-        "local/synthetic_rgbd",
-        root=root,
-        depth_output_unit="m",
-        delta_timestamps={"action": [i / 10 for i in range(CHUNK)]},
-    )
+def dataset(synthetic_train):
+    return synthetic_train
 
 
 def build(dataset, **kw):
@@ -55,7 +48,7 @@ def test_checkpoint_passes_lerobot_evals_check_on_an_env_of_another_resolution(d
     env processor, so only its channels must match (the preprocessor resizes it)."""
     from lerobot.envs import make_env
 
-    from lerobot_gstvla.envs.config import GstvlaFetchEnvConfig
+    from lerobot_gstvla.envs.configs import GstvlaFetchEnvConfig
 
     policy, _, _ = build(dataset)
     env_cfg = GstvlaFetchEnvConfig(task="reach", observation_height=96, observation_width=96)

@@ -6,45 +6,30 @@ DDP under torchrun and the accelerate launch of the README."""
 from __future__ import annotations
 
 import json
-import os
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 from types import SimpleNamespace
 from unittest.mock import patch
 
 import pytest
 import torch
+from paths import BIN, REPO
 from safetensors.torch import load_file
-from synthetic_data import ACTION_DIM, make_dataset
+from synthetic_data import ACTION_DIM
 
 import lerobot_policy_gstvla  # noqa: F401
 from lerobot_gstvla.modeling_gstvla import GSTVLAPolicy
 
-REPO = Path(__file__).resolve().parents[1]
-BIN = Path(sys.executable).parent
-ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
 COMMON = ["--steps=2", "--batch_size=2", "--num_workers=0", "--save_freq=2", "--log_freq=1"]
 
 
-def run(cmd: list[str], timeout: int = 600) -> str:
-    proc = subprocess.run(cmd, env=ENV, cwd=REPO, capture_output=True, text=True, timeout=timeout)
-    assert proc.returncode == 0, (
-        f"{' '.join(cmd)}\n--- stdout\n{proc.stdout[-3000:]}\n--- stderr\n{proc.stderr[-6000:]}"
-    )
-    return proc.stdout + proc.stderr
+@pytest.fixture(scope="module")
+def dataset(synthetic_root) -> Path:
+    return synthetic_root
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("data") / "synthetic"
-    make_dataset(root, episodes=2, frames=12)
-    return root
-
-
-@pytest.fixture(scope="module")
-def checkpoints(dataset, tmp_path_factory) -> dict[int, Path]:
+def checkpoints(dataset, tmp_path_factory, run_cli) -> dict[int, Path]:
     out = tmp_path_factory.mktemp("runs")
     data = ["--dataset.repo_id=local/synthetic_rgbd", f"--dataset.root={dataset}"]
     ckpts = {}
@@ -57,7 +42,9 @@ def checkpoints(dataset, tmp_path_factory) -> dict[int, Path]:
                 f"--policy.path={ckpts[stage - 1]}",
                 f"--policy.stage={stage}",
             ]
-        log = run([str(BIN / "lerobot-train"), *policy, *data, *COMMON, f"--output_dir={out / f's{stage}'}"])
+        log = run_cli(
+            [str(BIN / "lerobot-train"), *policy, *data, *COMMON, f"--output_dir={out / f's{stage}'}"]
+        )
         assert "cot_loss:0.000" in log if stage == 1 else "cot_loss:0.000" not in log
         ckpts[stage] = out / f"s{stage}" / "checkpoints" / "last" / "pretrained_model"
     return ckpts
@@ -116,11 +103,11 @@ def test_reloaded_checkpoint_gives_identical_actions_for_a_fixed_noise(checkpoin
     assert torch.equal(*actions)
 
 
-def test_lerobot_eval_runs_several_tasks_at_another_image_size(checkpoints, tmp_path):
+def test_lerobot_eval_runs_several_tasks_at_another_image_size(checkpoints, tmp_path, run_cli):
     """Trained on 64 px frames, evaluated on two tasks rendered at 96 px in one call: the checkpoint's
     DA-CoT targets are not input features, and the preprocessor resizes RGB and depth and rescales K."""
     out = tmp_path / "eval"
-    run(
+    run_cli(
         [
             str(BIN / "lerobot-eval"),
             f"--policy.path={checkpoints[3]}",
@@ -204,9 +191,9 @@ def test_push_to_hub_uploads_everything_needed_to_reload(checkpoints, tmp_path):
     PolicyProcessorPipeline.from_pretrained(mirror, config_filename="policy_preprocessor.json")
 
 
-def test_two_process_ddp_trains_every_stage_with_identical_ranks(dataset, tmp_path):
+def test_two_process_ddp_trains_every_stage_with_identical_ranks(dataset, tmp_path, run_cli):
     out = tmp_path / "ddp.json"
-    run(
+    run_cli(
         [
             str(BIN / "torchrun"),
             "--nproc_per_node=2",
@@ -223,8 +210,8 @@ def test_two_process_ddp_trains_every_stage_with_identical_ranks(dataset, tmp_pa
     assert report["stages"]["1"]["cot_loss"] == 0.0 and report["stages"]["2"]["cot_loss"] > 0
 
 
-def test_lerobot_train_under_torchrun_runs_stage_two(dataset, checkpoints, tmp_path):
-    log = run(
+def test_lerobot_train_under_torchrun_runs_stage_two(dataset, checkpoints, tmp_path, run_cli):
+    log = run_cli(
         [
             str(BIN / "torchrun"),
             "--nproc_per_node=2",
@@ -242,10 +229,10 @@ def test_lerobot_train_under_torchrun_runs_stage_two(dataset, checkpoints, tmp_p
     assert (tmp_path / "ddp_s2/checkpoints/last/pretrained_model/model.safetensors").exists()
 
 
-def test_lerobot_train_under_accelerate_launch(dataset, tmp_path):
+def test_lerobot_train_under_accelerate_launch(dataset, tmp_path, run_cli):
     """The README's launcher (``accelerate launch $(which lerobot-train) ...``); this CPU machine runs it as one
     process (``--cpu``): the multi-GPU form needs GPUs, and two-process DDP is covered under torchrun above."""
-    log = run(
+    log = run_cli(
         [
             str(BIN / "accelerate"),
             "launch",

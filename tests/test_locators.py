@@ -11,7 +11,6 @@ from lerobot_gstvla.dacot.locators import (
     backproject_depth,
     box_centre_point,
     box_to_mask,
-    fetch_labels,
     fit_plane,
     parse_instruction,
 )
@@ -86,15 +85,16 @@ def test_an_occluder_inside_the_box_is_cut_off():
 
 def test_segmentation_labels_follow_the_instruction():
     instruction = "pick up the green cube and place it on the purple target"
-    assert fetch_labels(instruction) == ["red cube", "green cube", "yellow cube"]
+    reach = "move the gripper to the purple target"
+    labels = {instruction: ["red cube", "green cube", "yellow cube"], reach: []}
     seg = np.zeros((4, 4), np.uint8)
     seg[1, 1], seg[2, 2] = 1, 2
-    loc = SegmentationLocator()
+    loc = SegmentationLocator(labels)
     np.testing.assert_array_equal(np.argwhere(loc.mask(seg, "green cube", instruction)), [[2, 2]])
     assert loc.mask(seg, "yellow cube", instruction) is None  # not in view
-    assert loc.mask(seg, "gripper", "move the gripper to the purple target") is None  # reach: no object
+    assert loc.mask(seg, "gripper", reach) is None  # reach: no object
     with pytest.raises(ValueError, match="segmentation.labels"):
-        fetch_labels("stack the plates")
+        loc.mask(seg, "plate", "stack the plates")  # an instruction the dataset names no labels for
     with pytest.raises(ValueError, match="names 2 of"):
         SegmentationLocator(["cube", "cube"]).mask(seg, "cube", "lift the cube")
 

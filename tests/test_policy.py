@@ -8,7 +8,6 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import torch
-from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.policies.factory import (
     get_policy_class,
     make_policy,
@@ -17,26 +16,21 @@ from lerobot.policies.factory import (
 )
 from lerobot.processor import PolicyProcessorPipeline
 from lerobot.utils.constants import OBS_LANGUAGE_TOKENS, OBS_STATE
-from synthetic_data import ACTION_DIM, SIZE, STATE_DIM, K, make_dataset
+from synthetic_data import ACTION_DIM, SIZE, STATE_DIM, K
 
 import lerobot_policy_gstvla  # noqa: F401  (registers the plugin as LeRobot would)
-from lerobot_gstvla.configuration_gstvla import OBS_DACOT_TOKENS, GSTVLAConfig
-from lerobot_gstvla.modeling_gstvla import STAGE_ROLES, GSTVLAPolicy
+from lerobot_gstvla.configuration_gstvla import GSTVLAConfig
+from lerobot_gstvla.keys import OBS_DACOT_TOKENS
+from lerobot_gstvla.model.gstvla import STAGE_ROLES
+from lerobot_gstvla.modeling_gstvla import GSTVLAPolicy
 from lerobot_gstvla.processor_gstvla import GSTVLACameraProcessorStep
 
 CHUNK = 10
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    root = tmp_path_factory.mktemp("ds") / "synthetic"
-    make_dataset(root)
-    return LeRobotDataset(
-        "local/synthetic_rgbd",
-        root=root,
-        depth_output_unit="m",
-        delta_timestamps={"action": [i / 10 for i in range(CHUNK)]},
-    )
+def dataset(synthetic_train):
+    return synthetic_train
 
 
 def tiny(**kw) -> GSTVLAConfig:

@@ -199,7 +199,9 @@ def test_cot_loss_gradient_reaches_raw_gaussian_tokens():
 def test_lora_sits_only_on_self_attention_and_psi():
     core = _core()
     cfg = core.cfg
-    lora_modules = {n.rsplit(".lora_", 1)[0] for n in core.parameter_groups()["lora"]}
+    roles = core.parameter_roles()
+    lora = [p for n, p in core.named_parameters() if roles[n] in ("lm_lora", "projector_lora")]
+    lora_modules = {n.rsplit(".lora_", 1)[0] for n, r in roles.items() if r in ("lm_lora", "projector_lora")}
     projections = ("q_proj", "k_proj", "v_proj", "o_proj")
     lm_attn = {
         f"lm.{n}" for n, _ in core.lm.named_modules() if n.endswith(projections) and ".self_attn." in n
@@ -209,19 +211,21 @@ def test_lora_sits_only_on_self_attention_and_psi():
     assert lora_modules == lm_attn | psi
     bases = [m.base_layer for n, m in core.named_modules() if n in lora_modules]
     expected = sum(cfg.lora_r * (m.in_features + m.out_features) for m in bases)
-    assert sum(p.numel() for p in core.lora_parameters()) == expected
+    assert sum(p.numel() for p in lora) == expected
     assert not any("lora" in n for n, _ in core.named_parameters() if ".cross_attn." in n or "mlp" in n)
 
 
 def test_frozen_base_stays_bit_identical_after_an_adapter_step():
     core = _core().train()
     inputs, ci, cm = _inputs(core)
+    roles = core.parameter_roles()
+    lora = [p for n, p in core.named_parameters() if roles[n] in ("lm_lora", "projector_lora")]
     for p in core.parameters():
         p.requires_grad_(False)
-    for p in core.lora_parameters():
+    for p in lora:
         p.requires_grad_(True)
     before = {n: p.detach().clone() for n, p in core.named_parameters()}
-    opt = torch.optim.AdamW(core.lora_parameters(), lr=1e-2, weight_decay=0.1)
+    opt = torch.optim.AdamW(lora, lr=1e-2, weight_decay=0.1)
     core(**inputs, cot_ids=ci, cot_mask=cm).cot_loss.backward()
     opt.step()
     changed = {n for n, p in core.named_parameters() if not torch.equal(p, before[n])}
@@ -229,11 +233,19 @@ def test_frozen_base_stays_bit_identical_after_an_adapter_step():
     assert any("lora_B" in n for n in changed)
 
 
-def test_parameter_groups_partition_every_parameter_once():
+def test_parameter_roles_partition_every_parameter_once():
     core = _core()
-    groups = core.parameter_groups()
-    names = [n for g in groups.values() for n in g]
-    assert sorted(names) == sorted(n for n, _ in core.named_parameters())
+    roles = core.parameter_roles()
+    assert sorted(roles) == sorted(n for n, _ in core.named_parameters())
+    groups = {r: {n for n, role in roles.items() if role == r} for r in set(roles.values())}
+    assert set(groups) == {
+        "lm_lora",
+        "projector_lora",
+        "cot_cross_attention",
+        "projector_base",
+        "lm_base",
+        "embeddings",
+    }
     assert set(groups["embeddings"]) == {"action_queries", "state_proj.weight", "state_proj.bias"}
     assert "raw_proj.weight" in groups["cot_cross_attention"]
     assert all(n.startswith("projector.") for n in groups["projector_base"])
@@ -306,7 +318,7 @@ def test_state_dict_holds_each_tensor_once():
 
 def test_tiny_preset_overfits_one_chain_and_generates_it_back():
     from lerobot_gstvla.dacot.schema import DaCoT, parse, render
-    from lerobot_gstvla.model.reasoning import tiny_reasoning_config
+    from lerobot_gstvla.model.presets import tiny_reasoning_config
 
     torch.manual_seed(0)
     cfg = tiny_reasoning_config()

@@ -14,7 +14,7 @@ pytest.importorskip("mujoco")
 
 from lerobot.datasets.lerobot_dataset import LeRobotDataset  # noqa: E402
 
-from lerobot_gstvla.envs.config import GstvlaFetchEnvConfig  # noqa: E402
+from lerobot_gstvla.envs.configs import GstvlaFetchEnvConfig  # noqa: E402
 from lerobot_gstvla.envs.fetch import GstvlaFetchEnv  # noqa: E402
 from lerobot_gstvla.scripts.record import PROGRESS_FILE, RecordConfig, RecordDatasetConfig, record  # noqa: E402
 
@@ -72,6 +72,15 @@ def test_ground_truth_keys_are_not_policy_inputs(recorded):
     assert ds.meta.camera_keys == ["observation.images.front", "observation.depth.front"]
 
 
+def test_segmentation_ids_are_named_per_instruction(recorded):
+    """The annotator reads the object names from the dataset, not from the simulator's task table."""
+    _, ds = recorded
+    labels = ds.meta.features["sim.segmentation.front"]["info"]["labels"]
+    cubes = ["red cube", "green cube", "yellow cube"]
+    assert labels == {f"pick up the {c} and place it on the purple target": cubes for c in cubes}
+    assert {f["task"] for f in (ds[0], ds[len(ds) - 1])} <= set(labels)
+
+
 def test_ground_truth_is_consistent_per_frame(recorded):
     _, ds = recorded
     frames = [ds[i] for i in range(ds.meta.episodes["length"][0])]
@@ -120,7 +129,7 @@ def _start_and_wait_for_episodes(cmd, env, root, n: int, stderr) -> subprocess.P
     deadline = time.time() + 120
     while time.time() < deadline and proc.poll() is None:
         p = _progress(root)
-        if p and len(p["kept_seeds"]) >= n:
+        if p and len(p["episodes"]) >= n:
             break
         time.sleep(0.02)
     return proc
@@ -133,7 +142,7 @@ def test_interrupted_run_resumes_without_duplicates(tmp_path):
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err[-2000:]  # interrupted: finalized, but not done
-    kept_first = _progress(root)["kept_seeds"]
+    kept_first = _progress(root)["episodes"]
     assert 2 <= len(kept_first) < 6, "the run was not interrupted early enough to test resuming"
     rerun = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=180)
     assert rerun.returncode == 0, rerun.stderr[-2000:]
@@ -183,7 +192,7 @@ def _episodes(task: str, seed: int, n_objects: int, variants: list[dict]) -> lis
 def test_hold_steps_record_the_expert_holding_after_success():
     (plain, ok), (held, ok_held) = _episodes("reach", 3, 0, [{}, {"hold_steps": 4}])
     assert ok and ok_held and len(held) == len(plain) + 4
-    for a, b in zip(plain, held, strict=True):  # the same episode up to the success step
+    for a, b in zip(plain, held, strict=False):  # the same episode up to the success step
         np.testing.assert_array_equal(a["action"], b["action"])
     goal = held[-1]["sim.goal"]
     for frame in held[len(plain) :]:  # at the goal (within the 5 cm success radius), moving less and less
@@ -221,7 +230,7 @@ def test_a_killed_run_keeps_every_saved_episode_loadable_and_resumes(tmp_path):
     proc = _start_and_wait_for_episodes(cmd, env, root, 2, stderr=subprocess.DEVNULL)
     proc.kill()  # SIGKILL: no handler, no finalize
     proc.wait(timeout=60)
-    kept = _progress(root)["kept_seeds"]
+    kept = _progress(root)["episodes"]
     assert 2 <= len(kept) < 6, "the run was not killed early enough"
     ds = LeRobotDataset("local/reach", root=root, depth_output_unit="m")  # loadable as it is
     assert ds.meta.total_episodes in (len(kept), len(kept) + 1)  # + the episode saved as the kill came

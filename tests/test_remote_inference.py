@@ -7,7 +7,6 @@ from __future__ import annotations
 import os
 import socket
 import subprocess
-import sys
 import time
 import uuid
 from pathlib import Path
@@ -17,12 +16,11 @@ import pytest
 import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.policies.factory import make_policy, make_pre_post_processors
-from synthetic_data import ACTION_DIM, SIZE, STATE_DIM, TASKS, K, make_dataset
+from paths import BIN
+from synthetic_data import ACTION_DIM, REPO_ID, SIZE, STATE_DIM, TASKS, K
 
 import lerobot_policy_gstvla  # noqa: F401
-from lerobot_gstvla.configuration_gstvla import GSTVLAConfig
 
-BIN = Path(sys.executable).parent
 DEPLOYMENT, SEMANTICS = "gstvla-tiny", "gstvla-test-v1"
 
 
@@ -57,12 +55,11 @@ def features():
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory):
+def server(tmp_path_factory, synthetic_root, tiny_config):
     tmp = tmp_path_factory.mktemp("serve")
-    make_dataset(tmp / "data", episodes=2, frames=12)
-    ds = LeRobotDataset("local/synthetic_rgbd", root=tmp / "data", depth_output_unit="m")
+    ds = LeRobotDataset(REPO_ID, root=synthetic_root, depth_output_unit="m")
     torch.manual_seed(0)
-    cfg = GSTVLAConfig.tiny(device="cpu", push_to_hub=False)
+    cfg = tiny_config()
     policy = make_policy(cfg, ds_meta=ds.meta)
     pre, post = make_pre_post_processors(cfg, dataset_stats=ds.meta.stats)
     ckpt = tmp / "ckpt"

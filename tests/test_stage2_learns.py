@@ -13,18 +13,16 @@ from dataclasses import replace
 import pytest
 import torch
 from lerobot.policies.factory import make_policy, make_pre_post_processors
-from synthetic_data import synthetic_dataset
 
 import lerobot_policy_gstvla  # noqa: F401
-from lerobot_gstvla.configuration_gstvla import GSTVLAConfig
 from lerobot_gstvla.dacot.schema import DaCoT
 
 FROZEN_HEAD_FLOOR = 4.4  # nats per token, measured for the tiny preset's frozen random head
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    return synthetic_dataset(tmp_path_factory.mktemp("ds") / "synthetic", episodes=2, frames=12)
+def dataset(synthetic_train):
+    return synthetic_train
 
 
 def roles_trainable(policy) -> dict[str, bool]:
@@ -34,9 +32,9 @@ def roles_trainable(policy) -> dict[str, bool]:
     return out
 
 
-def test_random_lm_trains_its_base_in_stage_two_and_a_pretrained_one_does_not(dataset, tmp_path):
+def test_random_lm_trains_its_base_in_stage_two_and_a_pretrained_one_does_not(dataset, tmp_path, tiny_config):
     torch.manual_seed(0)
-    tiny = GSTVLAConfig.tiny(device="cpu", push_to_hub=False, stage=2)
+    tiny = tiny_config(stage=2)
     assert tiny.lm_base_trains_in_stage2  # random LM (reasoning.lm_config): base trains from stage 2
     assert roles_trainable(make_policy(tiny, ds_meta=dataset.meta))["lm_base"]
 
@@ -44,11 +42,8 @@ def test_random_lm_trains_its_base_in_stage_two_and_a_pretrained_one_does_not(da
     from lerobot_gstvla.model.reasoning import build_language_model
 
     build_language_model(tiny.reasoning).save_pretrained(tmp_path / "lm")
-    pretrained = GSTVLAConfig.tiny(
-        device="cpu",
-        push_to_hub=False,
-        stage=2,
-        reasoning=replace(tiny.reasoning, lm_name=str(tmp_path / "lm"), lm_config=None),
+    pretrained = tiny_config(
+        stage=2, reasoning=replace(tiny.reasoning, lm_name=str(tmp_path / "lm"), lm_config=None)
     )
     assert not pretrained.lm_base_trains_in_stage2
     roles = roles_trainable(make_policy(pretrained, ds_meta=dataset.meta))
@@ -57,9 +52,9 @@ def test_random_lm_trains_its_base_in_stage_two_and_a_pretrained_one_does_not(da
     assert forced.lm_base_trains_in_stage2
 
 
-def test_stage_two_trainable_set_learns_the_dacot_below_the_frozen_head_floor(dataset):
+def test_stage_two_trainable_set_learns_the_dacot_below_the_frozen_head_floor(dataset, tiny_config):
     torch.manual_seed(0)
-    cfg = GSTVLAConfig.tiny(device="cpu", push_to_hub=False, stage=2)
+    cfg = tiny_config(stage=2)
     policy = make_policy(cfg, ds_meta=dataset.meta)
     pre, _ = make_pre_post_processors(cfg, dataset_stats=dataset.meta.stats)
     optim = torch.optim.AdamW([{**g, "lr": 2e-3} for g in policy.get_optim_params()], weight_decay=0.0)

@@ -12,7 +12,7 @@ from PIL import Image
 
 import lerobot_policy_gstvla  # noqa: F401  (registers the plugin)
 from lerobot_gstvla.dacot.schema import DaCoT
-from lerobot_gstvla.visualize import (
+from lerobot_gstvla.figures import (
     FieldView,
     attention_grid,
     capture,

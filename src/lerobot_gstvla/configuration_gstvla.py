@@ -21,29 +21,11 @@ from lerobot.configs.types import FeatureType, NormalizationMode
 from lerobot.optim.optimizers import AdamWConfig
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 from lerobot.policies.rtc.configuration_rtc import RTCConfig
-from lerobot.utils.constants import OBS_STATE
 
-from .model.config import (
-    ActionExpertConfig,
-    EncoderConfig,
-    GSTConfig,
-    GSTVLAModelConfig,
-    LossConfig,
-    ReasoningConfig,
-    RenderConfig,
-)
+from .keys import ACTION, OBS_DACOT, OBS_DEPTH, OBS_STATE, TRAINING_ONLY_KEYS, CameraKeys
+from .model.config import GSTVLAModelConfig, ModelSections
+from .model.presets import TINY_POLICY, tiny_model_config
 
-OBS_DEPTH = "observation.depth"
-OBS_INTRINSICS = "observation.intrinsics"
-OBS_DACOT = "observation.dacot"
-OBS_DACOT_VALID = "observation.dacot_valid"
-OBS_DACOT_TOKENS = "observation.dacot.tokens"
-OBS_DACOT_MASK = "observation.dacot.attention_mask"
-# Inputs that are never mean/std-normalised (docs/design.md, Data contract): only the state is.
-NORMALIZED_OBSERVATION_KEYS = (OBS_STATE,)
-# Dataset features that only training reads (DA-CoT targets): never input features of a saved policy,
-# so lerobot-eval does not look for them in a simulator.
-TRAINING_ONLY_KEYS = (OBS_DACOT, OBS_DACOT_VALID)
 # Written next to model.safetensors: the settings that define what the weights compute (architecture()).
 ARCHITECTURE_FILE = "gstvla_architecture.json"
 # Settings of the model config that do not change what trained weights compute: training-only terms
@@ -66,14 +48,9 @@ NOT_ARCHITECTURE = (
 
 @PreTrainedConfig.register_subclass("gstvla")
 @dataclass
-class GSTVLAConfig(PreTrainedConfig):
-    # --- model (docs/method.md §1-7); paper numbers as defaults ---
-    encoder: EncoderConfig = field(default_factory=EncoderConfig)
-    gst: GSTConfig = field(default_factory=GSTConfig)
-    render: RenderConfig = field(default_factory=RenderConfig)
-    reasoning: ReasoningConfig = field(default_factory=ReasoningConfig)
-    expert: ActionExpertConfig = field(default_factory=ActionExpertConfig)
-    loss: LossConfig = field(default_factory=LossConfig)
+class GSTVLAConfig(PreTrainedConfig, ModelSections):
+    # The model's six sections (encoder, gst, render, reasoning, expert, loss) are inherited from
+    # ModelSections (docs/method.md §1-7; paper numbers as defaults): --policy.gst.num_queries=64.
 
     # --- training protocol (docs/method.md §7, stage table in docs/design.md) ---
     # Stage 1: GST + action expert (LM frozen, no CoT); 2: + LoRA, DA-CoT cross-attention, CoT loss;
@@ -166,29 +143,8 @@ class GSTVLAConfig(PreTrainedConfig):
 
     @classmethod
     def tiny(cls, **overrides) -> GSTVLAConfig:
-        """The offline CPU preset (see lerobot_gstvla.model.presets); keyword arguments override fields."""
-        from .model.presets import tiny_model_config  # heavy (transformers); only when asked for
-
-        m = tiny_model_config()
-        # Stage 2 trains the random LM's base as well (stage2_train_lm_base): at 2e-3 the DA-CoT template is
-        # learned in about 150 steps of batch 8-16 (tests/test_stage2_learns.py); 5e-4 learns it several times slower.
-        defaults = {
-            "encoder": m.encoder,
-            "gst": m.gst,
-            "render": m.render,
-            "reasoning": m.reasoning,
-            "expert": m.expert,
-            "loss": m.loss,
-            "n_action_steps": 5,
-            "scheduler_warmup_steps": 20,
-            "scheduler_decay_steps": 2000,
-            "stage1_lr": 1e-3,
-            "stage2_lr": 2e-3,
-            "stage3_lr": 2e-4,
-            "feature_cache_mb": 2048,
-        }
-        defaults["expert"].temporal_ensemble_coeff = None
-        return cls(**{**defaults, **overrides})
+        """The offline CPU preset (lerobot_gstvla.model.presets); keyword arguments override fields."""
+        return cls(**{**tiny_model_config().sections(), **TINY_POLICY, **overrides})
 
     # ---- what LeRobot reads ----------------------------------------------------------------------
 
@@ -247,7 +203,7 @@ class GSTVLAConfig(PreTrainedConfig):
         cams = self.rgb_camera_keys()
         if len(cams) != 1:
             raise ValueError(f"RGB cameras {cams}: set --policy.camera=<name> to pick the one GST-VLA reads")
-        return cams[0].rsplit(".", 1)[-1]
+        return CameraKeys.camera_of(cams[0])
 
     def validate_features(self) -> None:
         """Checks the inputs GST-VLA needs, and removes the training-only DA-CoT targets from the input
@@ -255,21 +211,22 @@ class GSTVLAConfig(PreTrainedConfig):
         for key in TRAINING_ONLY_KEYS:
             self.input_features.pop(key, None)
         cam = self.camera_name
-        image_key = f"observation.images.{cam}"
+        keys = CameraKeys(cam)
+        image_key = keys.image
         if image_key not in self.input_features:
             raise ValueError(
                 f"camera {cam!r}: {image_key} is not among the input features {sorted(self.input_features)}"
             )
         if OBS_STATE not in self.input_features:
             raise ValueError(f"GST-VLA needs {OBS_STATE} (proprioception); the dataset/env has none")
-        if self.encoder.depth_source == "observation" and f"{OBS_DEPTH}.{cam}" not in self.input_features:
+        if self.encoder.depth_source == "observation" and keys.depth not in self.input_features:
             raise ValueError(
-                f"encoder.depth_source='observation' but {OBS_DEPTH}.{cam} is not an input feature; record depth, "
+                f"encoder.depth_source='observation' but {keys.depth} is not an input feature; record depth, "
                 f"add it with gstvla-annotate, or set --policy.encoder.depth_source=expert"
             )
-        if f"{OBS_INTRINSICS}.{cam}" not in self.input_features and cam not in self.intrinsics:
+        if keys.intrinsics not in self.input_features and cam not in self.intrinsics:
             raise ValueError(
-                f"no intrinsics for camera {cam!r}: the data has no {OBS_INTRINSICS}.{cam} and "
+                f"no intrinsics for camera {cam!r}: the data has no {keys.intrinsics} and "
                 f"--policy.intrinsics has no entry {cam!r}; give K as --policy.intrinsics='{{{cam}: [[fx,0,cx],[0,fy,cy],[0,0,1]]}}'"
             )
 
@@ -300,14 +257,5 @@ class GSTVLAConfig(PreTrainedConfig):
 
     def model_config(self) -> GSTVLAModelConfig:
         state = self.input_features[OBS_STATE].shape[0]
-        action = self.output_features["action"].shape[0]
-        return GSTVLAModelConfig(
-            self.encoder,
-            self.gst,
-            self.render,
-            self.reasoning,
-            self.expert,
-            self.loss,
-            state_dim=state,
-            action_dim=action,
-        )
+        action = self.output_features[ACTION].shape[0]
+        return GSTVLAModelConfig(**self.sections(), state_dim=state, action_dim=action)

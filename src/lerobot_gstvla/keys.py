@@ -21,7 +21,18 @@ from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
 OBS_DEPTH = "observation.depth"
 OBS_INTRINSICS = "observation.intrinsics"
-SIM_SEGMENTATION = "sim.segmentation"
+# Simulator ground truth written by gstvla-record (world frame, metres; poses [x, y, z, qw, qx, qy, qz]).
+SIM_SEGMENTATION = "sim.segmentation"  # per camera; its feature's info["labels"] names ids 1..n per task
+SIM_CAMERA_EXTRINSICS = "sim.camera_extrinsics"  # per camera: world_from_camera (4, 4), OpenCV axes
+SIM_EE_POSE = "sim.ee_pose"
+SIM_GOAL = "sim.goal"
+SIM_GRIPPER_OPEN = "sim.gripper_open"
+SIM_TARGET_OBJECT = "sim.target_object"
+SIM_EXPERT_PHASE = "sim.expert_phase"
+SIM_SEED = "sim.seed"
+SIM_OBJECT_POSES = "sim.object_poses"
+SIM_OBJECT_HALF_EXTENTS = "sim.object_half_extents"
+SIM_OBJECT_VALID = "sim.object_valid"
 OBS_DACOT = "observation.dacot"
 OBS_DACOT_VALID = "observation.dacot_valid"
 OBS_DACOT_TOKENS = f"{OBS_DACOT}.tokens"
@@ -43,7 +54,17 @@ __all__ = [
     "OBS_IMAGES",
     "OBS_INTRINSICS",
     "OBS_STATE",
+    "SIM_CAMERA_EXTRINSICS",
+    "SIM_EE_POSE",
+    "SIM_EXPERT_PHASE",
+    "SIM_GOAL",
+    "SIM_GRIPPER_OPEN",
+    "SIM_OBJECT_HALF_EXTENTS",
+    "SIM_OBJECT_POSES",
+    "SIM_OBJECT_VALID",
+    "SIM_SEED",
     "SIM_SEGMENTATION",
+    "SIM_TARGET_OBJECT",
     "TRAINING_ONLY_KEYS",
     "CameraKeys",
 ]
@@ -70,6 +91,10 @@ class CameraKeys:
     @property
     def segmentation(self) -> str:
         return f"{SIM_SEGMENTATION}.{self.camera}"
+
+    @property
+    def extrinsics(self) -> str:
+        return f"{SIM_CAMERA_EXTRINSICS}.{self.camera}"
 
     @staticmethod
     def camera_of(key: str) -> str:

@@ -22,34 +22,13 @@ from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LAN
 from lerobot.utils.device_utils import resolve_safetensors_device
 from torch import Tensor, nn
 
-from .configuration_gstvla import (
-    ARCHITECTURE_FILE,
-    OBS_DACOT_MASK,
-    OBS_DACOT_TOKENS,
-    OBS_DEPTH,
-    OBS_INTRINSICS,
-    GSTVLAConfig,
-)
+from .configuration_gstvla import ARCHITECTURE_FILE, GSTVLAConfig
 from .dacot.schema import parse
+from .keys import OBS_DACOT_MASK, OBS_DACOT_TOKENS, OBS_DEPTH, CameraKeys
 from .model.encoders import FrozenFeatureCache
 from .model.ensembling import TemporalEnsembler
-from .model.gstvla import LOSS_KEYS, GSTVLAModel, ModelInputs
+from .model.gstvla import LOSS_KEYS, STAGE_ROLES, GSTVLAModel, ModelInputs
 
-# Which parameter roles train in each stage (docs/design.md, Stages). Encoders never train.
-STAGE_ROLES = {
-    1: {"gst", "projector_base", "expert", "embeddings"},
-    2: {"gst", "projector_lora", "lm_lora", "cot_cross_attention", "expert", "embeddings"},
-    3: {
-        "gst",
-        "projector_base",
-        "projector_lora",
-        "lm_lora",
-        "cot_cross_attention",
-        "expert",
-        "embeddings",
-        "lm_base",
-    },
-}
 # Optimizer groups (all at the stage learning rate; named so logs and checkpoints say what is what).
 OPTIM_GROUPS = {
     "lora": ("projector_lora", "lm_lora"),
@@ -84,30 +63,10 @@ class GSTVLAPolicy(PreTrainedPolicy):
     # ---- stages and optimisation -----------------------------------------------------------------
 
     def parameter_roles(self) -> dict[str, tuple[str, nn.Parameter]]:
-        """name -> (role, parameter) for every parameter; roles as in STAGE_ROLES plus 'encoder'."""
-        roles = {}
-        for name, p in self.named_parameters():
-            rel = name.removeprefix("model.")
-            if rel.startswith(("semantic_encoder.", "depth_expert.")):
-                role = "encoder"
-            elif rel.startswith("gst."):
-                role = "gst"
-            elif rel.startswith("expert."):
-                role = "expert"
-            else:
-                roles[name] = None  # reasoning core: filled from its own grouping below
-                continue
-            roles[name] = (role, p)
-        for group, params in self.model.reasoning.parameter_groups().items():
-            for sub, p in params.items():
-                role = {"lora": "projector_lora" if sub.startswith("projector.") else "lm_lora"}.get(
-                    group, group
-                )
-                roles[f"model.reasoning.{sub}"] = (role, p)
-        missing = [n for n, r in roles.items() if r is None]
-        if missing:
-            raise RuntimeError(f"parameters without a stage role: {missing[:5]}")
-        return roles
+        """name -> (role, parameter) for every parameter; the roles are the model's own
+        (:meth:`GSTVLAModel.parameter_roles`, the stage table's names plus 'encoder')."""
+        roles = self.model.parameter_roles()
+        return {f"model.{name}": (roles[name], p) for name, p in self.model.named_parameters()}
 
     def apply_stage(self) -> None:
         """requires_grad per the stage table of docs/design.md; names and shapes are the same in every stage."""
@@ -247,16 +206,16 @@ class GSTVLAPolicy(PreTrainedPolicy):
         return batch[key]
 
     def _inputs(self, batch: dict[str, Tensor], training: bool) -> ModelInputs:
-        cam = self.config.camera_name
+        keys = CameraKeys(self.config.camera_name)
         x = ModelInputs(
-            images=self._require(batch, f"observation.images.{cam}", "the RGB camera GST-VLA reads"),
-            intrinsics=self._require(batch, f"{OBS_INTRINSICS}.{cam}", "run the gstvla preprocessor"),
+            images=self._require(batch, keys.image, "the RGB camera GST-VLA reads"),
+            intrinsics=self._require(batch, keys.intrinsics, "run the gstvla preprocessor"),
             state=self._require(batch, OBS_STATE, "proprioception"),
             instruction_ids=self._require(
                 batch, OBS_LANGUAGE_TOKENS, "run the gstvla preprocessor on a batch with 'task'"
             ),
             instruction_mask=self._require(batch, OBS_LANGUAGE_ATTENTION_MASK, "run the gstvla preprocessor"),
-            depth=batch.get(f"{OBS_DEPTH}.{cam}"),
+            depth=batch.get(keys.depth),
         )
         dtype = self.config.dtype
         if dtype is not None:  # float inputs in the model's dtype; token ids and masks stay as they are

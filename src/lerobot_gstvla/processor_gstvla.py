@@ -16,7 +16,7 @@ Hub push (which uploads only json / safetensors files) carries it.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -37,15 +37,14 @@ from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TO
 from tokenizers import Tokenizer
 from transformers import PreTrainedTokenizerFast
 
-from .configuration_gstvla import (
+from .configuration_gstvla import GSTVLAConfig
+from .keys import (
     NORMALIZED_OBSERVATION_KEYS,
     OBS_DACOT,
     OBS_DACOT_MASK,
     OBS_DACOT_TOKENS,
     OBS_DACOT_VALID,
-    OBS_DEPTH,
-    OBS_INTRINSICS,
-    GSTVLAConfig,
+    CameraKeys,
 )
 from .model.config import ReasoningConfig
 from .model.geometry import resize_intrinsics, valid_depth_mask
@@ -109,7 +108,7 @@ class GSTVLAObservationCheckStep(ObservationProcessorStep):
     state_dim: int | None = None
 
     def observation(self, obs: dict[str, Any]) -> dict[str, Any]:
-        key = f"observation.images.{self.camera}"
+        key = CameraKeys(self.camera).image
         if key in obs:
             obs[key] = self.check_rgb(obs[key], key)
         if OBS_STATE in obs:
@@ -190,11 +189,8 @@ class GSTVLACameraProcessorStep(ObservationProcessorStep):
 
     def observation(self, obs: dict[str, Any]) -> dict[str, Any]:
         cam = self.camera
-        key_img, key_depth, key_k = (
-            f"observation.images.{cam}",
-            f"{OBS_DEPTH}.{cam}",
-            f"{OBS_INTRINSICS}.{cam}",
-        )
+        keys = CameraKeys(cam)
+        key_img, key_depth, key_k = keys.image, keys.depth, keys.intrinsics
         if key_img not in obs:
             raise KeyError(f"{key_img} missing from the observation (keys: {sorted(obs)})")
         img = obs[key_img]  # (B, 3, H, W) in [0, 1]
@@ -283,14 +279,11 @@ class GSTVLACameraProcessorStep(ObservationProcessorStep):
 
     def transform_features(self, features):
         obs = features[PipelineFeatureType.OBSERVATION]
-        s = self.image_size
-        for key, shape in (
-            (f"observation.images.{self.camera}", (3, s, s)),
-            (f"{OBS_DEPTH}.{self.camera}", (1, s, s)),
-        ):
+        s, keys = self.image_size, CameraKeys(self.camera)
+        for key, shape in ((keys.image, (3, s, s)), (keys.depth, (1, s, s))):
             if key in obs:
                 obs[key] = PolicyFeature(obs[key].type, shape)
-        obs[f"{OBS_INTRINSICS}.{self.camera}"] = PolicyFeature(FeatureType.STATE, (3, 3))
+        obs[keys.intrinsics] = PolicyFeature(FeatureType.STATE, (3, 3))
         return features
 
 
@@ -302,19 +295,20 @@ class GSTVLATextProcessorStep(ObservationProcessorStep):
     ``observation.dacot`` / ``observation.dacot_valid`` vectors are rendered to the paper-style text
     (invalid and ablated thoughts left out) and tokenised with EOS (a frame with no valid thought gets
     an all-False mask: no CoT supervision); tokens go to
-    ``observation.language.*`` and ``observation.dacot.*``.
+    ``observation.language.*`` and ``observation.dacot.*``. The token budgets, the kept thoughts and the
+    text format are those of the policy's ``reasoning`` config, saved with the step.
     """
 
     tokenizer_json: str = ""
     pad_token: str = "<pad>"
     eos_token: str = "<eos>"
-    max_instruction_tokens: int = 48
-    max_cot_tokens: int = 160
-    thoughts: list[str] = field(default_factory=lambda: ["c1", "c2", "c3", "c4"])
-    cot_decimals: int = 2
-    use_cot: bool = True
+    reasoning: ReasoningConfig = field(default_factory=ReasoningConfig)
 
     def __post_init__(self):
+        if isinstance(self.reasoning, dict):  # as read back from policy_preprocessor.json
+            saved = dict(self.reasoning)
+            saved["thoughts"] = tuple(saved.get("thoughts", ReasoningConfig.thoughts))
+            self.reasoning = ReasoningConfig(**saved)
         if not self.tokenizer_json:
             raise ValueError(
                 "GSTVLATextProcessorStep needs tokenizer_json (build it with make_gstvla_pre_post_processors)"
@@ -361,9 +355,9 @@ class GSTVLATextProcessorStep(ObservationProcessorStep):
             raise ValueError(
                 f"'task' is empty (or not a string) for frames {empty}; GST-VLA needs an instruction"
             )
-        ids, mask = encode_instructions(self.tokenizer, texts, self.max_instruction_tokens)
+        ids, mask = encode_instructions(self.tokenizer, texts, self.reasoning.max_instruction_tokens)
         obs[OBS_LANGUAGE_TOKENS], obs[OBS_LANGUAGE_ATTENTION_MASK] = ids, mask
-        if self.use_cot and OBS_DACOT in obs:
+        if self.reasoning.use_cot and OBS_DACOT in obs:
             if OBS_DACOT_VALID not in obs:
                 raise KeyError(f"{OBS_DACOT} is present without {OBS_DACOT_VALID}")
             vec = np.atleast_2d(
@@ -378,12 +372,9 @@ class GSTVLATextProcessorStep(ObservationProcessorStep):
                     f"(metres, unit vectors) in rows {rows} of the batch (e.g. {vec[bad][:3].tolist()}): "
                     f"a corrupt annotation; re-run gstvla-annotate or mark them invalid"
                 )
-            text_cfg = ReasoningConfig(
-                thoughts=tuple(self.thoughts),
-                cot_decimals=self.cot_decimals,
-                max_cot_tokens=self.max_cot_tokens,
+            obs[OBS_DACOT_TOKENS], obs[OBS_DACOT_MASK] = encode_dacot(
+                self.tokenizer, vec, valid, self.reasoning
             )
-            obs[OBS_DACOT_TOKENS], obs[OBS_DACOT_MASK] = encode_dacot(self.tokenizer, vec, valid, text_cfg)
         return obs
 
     @staticmethod
@@ -398,17 +389,17 @@ class GSTVLATextProcessorStep(ObservationProcessorStep):
             "tokenizer_json": self.tokenizer_json,
             "pad_token": self.pad_token,
             "eos_token": self.eos_token,
-            "max_instruction_tokens": self.max_instruction_tokens,
-            "max_cot_tokens": self.max_cot_tokens,
-            "thoughts": list(self.thoughts),
-            "cot_decimals": self.cot_decimals,
-            "use_cot": self.use_cot,
+            "reasoning": json.loads(json.dumps(asdict(self.reasoning))),
         }
 
     def transform_features(self, features):
         obs = features[PipelineFeatureType.OBSERVATION]
-        obs[OBS_LANGUAGE_TOKENS] = PolicyFeature(FeatureType.LANGUAGE, (self.max_instruction_tokens,))
-        obs[OBS_LANGUAGE_ATTENTION_MASK] = PolicyFeature(FeatureType.LANGUAGE, (self.max_instruction_tokens,))
+        obs[OBS_LANGUAGE_TOKENS] = PolicyFeature(
+            FeatureType.LANGUAGE, (self.reasoning.max_instruction_tokens,)
+        )
+        obs[OBS_LANGUAGE_ATTENTION_MASK] = PolicyFeature(
+            FeatureType.LANGUAGE, (self.reasoning.max_instruction_tokens,)
+        )
         return features
 
 
@@ -424,7 +415,6 @@ def make_gstvla_pre_post_processors(
     cam = config.camera_name
     steps = make_default_policy_processor_steps(config, dataset_stats)
     steps.normalize.normalize_observation_keys = set(NORMALIZED_OBSERVATION_KEYS)
-    r = config.reasoning
     check_step = GSTVLAObservationCheckStep(
         camera=cam,
         state_dim=config.input_features[OBS_STATE].shape[0] if OBS_STATE in config.input_features else None,
@@ -437,12 +427,7 @@ def make_gstvla_pre_post_processors(
         require_depth=config.encoder.depth_source == "observation",
     )
     text_step = GSTVLATextProcessorStep.from_tokenizer(
-        tokenizer if tokenizer is not None else build_tokenizer(r),
-        max_instruction_tokens=r.max_instruction_tokens,
-        max_cot_tokens=r.max_cot_tokens,
-        thoughts=list(r.thoughts),
-        cot_decimals=r.cot_decimals,
-        use_cot=r.use_cot,
+        tokenizer if tokenizer is not None else build_tokenizer(config.reasoning), reasoning=config.reasoning
     )
     input_steps = [
         steps.rename_observations,

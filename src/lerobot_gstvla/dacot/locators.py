@@ -1,7 +1,7 @@
 """Object localisation for DA-CoT annotation (docs/method.md §5): which pixels are the task object.
 
 A locator turns one frame and a phrase of the instruction ("red cube") into a boolean pixel mask, from
-which :mod:`lerobot_gstvla.dacot.annotate` back-projects the object's points with the depth map and K.
+which :mod:`lerobot_gstvla.dacot.annotator` back-projects the object's points with the depth map and K.
 
 - :class:`SegmentationLocator`: the simulator's instance segmentation stored by ``gstvla-record``
   (``sim.segmentation.<cam>``, id i + 1 for object i); the phrase is matched against the object labels.
@@ -20,6 +20,9 @@ import re
 from dataclasses import dataclass
 
 import numpy as np
+import torch
+
+from lerobot_gstvla.model.geometry import backproject
 
 # Words that end the noun phrase of an object in an instruction ("the red cube *and* move it *to* ...").
 _STOP_WORDS = r"and|to|on|onto|in|into|of|at|from|with|near|inside|then|,|\."
@@ -61,31 +64,15 @@ def _phrase(words: list[str], start: int) -> tuple[str, int]:
     return " ".join(words[start:end]), end
 
 
-def fetch_labels(instruction: str) -> list[str]:
-    """Labels of segmentation ids 1..n of a Fetch RGB-D recording, from the task whose instruction matches."""
-    from lerobot_gstvla.envs.tasks import TASKS
-
-    for spec in TASKS.values():
-        pattern = re.escape(spec.instruction).replace(re.escape("{color}"), r"\w+")
-        if re.fullmatch(pattern, instruction.strip().lower()):
-            return [f"{color} cube" for color in spec.scene.colors]
-    raise ValueError(
-        f"instruction {instruction!r} matches no Fetch task of lerobot_gstvla.envs.tasks.TASKS; "
-        "give the object names of the segmentation ids as --segmentation.labels='[\"red cube\", ...]'"
-    )
-
-
 # ---- geometry ---------------------------------------------------------------------------------------
 
 
 def backproject_depth(depth: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Depth (H, W) metres (0 / non-finite = invalid), K (3, 3) -> points (H, W, 3), valid (H, W)."""
-    h, w = depth.shape
-    v, u = np.meshgrid(np.arange(h) + 0.5, np.arange(w) + 0.5, indexing="ij")
-    pix = np.stack([u, v, np.ones_like(u)], axis=-1)  # (H, W, 3)
-    rays = pix @ np.linalg.inv(np.asarray(K, np.float64)).T  # (H, W, 3), z = 1
-    valid = np.isfinite(depth) & (depth > 0)
-    return rays * np.where(valid, depth, 0.0)[..., None], valid
+    """Depth (H, W) metres (0 / non-finite = invalid), K (3, 3) -> points (H, W, 3), valid (H, W):
+    :func:`lerobot_gstvla.model.geometry.backproject` on one image, in float64 NumPy."""
+    d = torch.as_tensor(np.asarray(depth, np.float64))[None, None]
+    points, valid = backproject(d, torch.as_tensor(np.asarray(K, np.float64))[None])
+    return points[0].numpy(), valid[0].numpy()
 
 
 @dataclass(frozen=True)
@@ -225,11 +212,23 @@ def box_centre_point(
 class SegmentationLocator:
     """Masks from the simulator's instance segmentation (id i + 1 = object i), the phrase matched to labels."""
 
-    def __init__(self, labels: list[str] | None = None):
-        self.labels = labels  # names of ids 1..n; None: from the Fetch task table by the instruction
+    def __init__(self, labels: list[str] | dict[str, list[str]]):
+        # names of ids 1..n: one list for every frame, or one list per instruction (as gstvla-record
+        # stores them in the segmentation feature's info["labels"])
+        self.labels = labels
 
-    def object_index(self, phrase: str, instruction: str) -> int:
-        labels = self.labels if self.labels is not None else fetch_labels(instruction)
+    def labels_for(self, instruction: str) -> list[str]:
+        if not isinstance(self.labels, dict):
+            return list(self.labels)
+        if instruction not in self.labels:
+            raise ValueError(
+                f"instruction {instruction!r} has no segmentation labels (the dataset names those of "
+                f"{sorted(self.labels)}); give the names of ids 1..n as --segmentation.labels='[\"red cube\", ...]'"
+            )
+        return self.labels[instruction]
+
+    def object_index(self, phrase: str, instruction: str) -> int | None:
+        labels = self.labels_for(instruction)
         matches = [i for i, name in enumerate(labels) if name.lower() == phrase.lower()]
         if len(matches) > 1:
             raise ValueError(

@@ -3,7 +3,7 @@
 
 import gymnasium as gym
 
-from lerobot_gstvla.envs.config import GstvlaFetchEnvConfig, GstvlaLiberoEnvConfig, gym_id
+from lerobot_gstvla.envs.configs import GstvlaFetchEnvConfig, GstvlaLiberoEnvConfig, gym_id
 from lerobot_gstvla.envs.tasks import TASKS
 
 for _task in TASKS:

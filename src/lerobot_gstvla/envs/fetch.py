@@ -17,9 +17,10 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from lerobot_gstvla.envs.camera import camera_from_world, intrinsics_from_fovy, world_from_mujoco_camera
 from lerobot_gstvla.envs.fetch_scene import CAMERA as MJ_CAMERA, FetchScene
+from lerobot_gstvla.envs.poses import camera_from_world, world_from_mujoco_camera
 from lerobot_gstvla.envs.tasks import CUBE_HALF, FPS, task_spec
+from lerobot_gstvla.model.geometry import intrinsics_from_fovy
 
 CAMERA = "front"
 STATE_NAMES = ("ee_x", "ee_y", "ee_z", "ee_vx", "ee_vy", "ee_vz", "gripper_width", "gripper_width_vel")
@@ -58,7 +59,7 @@ class GstvlaFetchEnv(gym.Env):
             spaces[f"depth.{CAMERA}"] = gym.spaces.Box(0.0, np.inf, shape=(1, *hw), dtype=np.float32)
             spaces[f"intrinsics.{CAMERA}"] = gym.spaces.Box(-np.inf, np.inf, shape=(3, 3), dtype=np.float32)
         self.observation_space = gym.spaces.Dict(spaces)
-        self.intrinsics = intrinsics_from_fovy(self.scene.camera_fovy(), self.height, self.width)
+        self.intrinsics = intrinsics_from_fovy(self.scene.camera_fovy(), self.height, self.width).numpy()
         self.task_description = self._instruction()
         self._renderer = None  # created on first use: the GL context must live in the process that renders
         self._frame = None
@@ -161,6 +162,13 @@ class GstvlaFetchEnv(gym.Env):
             lut[gid] = i + 1
         is_geom = seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM)
         return np.where(is_geom, lut[np.clip(seg[..., 0], 0, None)], 0).astype(np.int32)
+
+    def segmentation_labels(self) -> dict[str, list[str]]:
+        """Instruction -> names of the segmentation ids 1..n (:meth:`render_segmentation`), for every
+        instruction this task gives: what the annotator matches the instruction's phrases against."""
+        colors = self.spec_task.scene.colors
+        labels = [f"{c} cube" for c in colors]
+        return {self.spec_task.instruction.format(color=c): labels for c in (colors or ("",))}
 
     # --- helpers ---------------------------------------------------------------------------------
     def _instruction(self) -> str:

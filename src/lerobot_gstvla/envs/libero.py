@@ -23,7 +23,8 @@ from gymnasium import spaces
 from lerobot.sim.integrations.libero import LiberoEnv
 from libero.libero.envs import OffScreenRenderEnv
 
-from lerobot_gstvla.envs.camera import intrinsics_from_fovy, world_from_mujoco_camera
+from lerobot_gstvla.envs.poses import world_from_mujoco_camera
+from lerobot_gstvla.model.geometry import intrinsics_from_fovy
 
 CAMERA = "image"  # LeRobot's LIBERO datasets call the agentview camera "image"
 WRIST_CAMERA = "image2"  # ... and the wrist camera "image2" (RGB only here)
@@ -34,7 +35,7 @@ ORIENTATIONS = ("lerobot", "upright")
 
 def libero_intrinsics(fovy_deg: float, height: int, width: int, orientation: str) -> np.ndarray:
     """K of the agentview image in the given orientation (see the module docstring)."""
-    K = intrinsics_from_fovy(fovy_deg, height, width)
+    K = intrinsics_from_fovy(fovy_deg, height, width).numpy()
     if orientation == "lerobot":  # u' = W - u: a left-right mirror of the upright view
         K[0, 0] = -K[0, 0]
         K[0, 2] = width - K[0, 2]

@@ -1,9 +1,10 @@
 """Configuration of every GST-VLA component (docs/method.md §1-7), as plain dataclasses.
 
 These are the only source of sizes in :mod:`lerobot_gstvla.model`: no module hard-codes a width,
-a count or a loss weight. The defaults are the paper's numbers (the ``paper`` preset); ``tiny()``
-returns the small offline preset. :class:`lerobot_gstvla.configuration_gstvla.GSTVLAConfig` nests
-these dataclasses, so every field is also a LeRobot CLI flag (``--policy.gst.num_queries=64``).
+a count or a loss weight. The defaults are the paper's numbers (the ``paper`` preset); the other
+presets are in :mod:`lerobot_gstvla.model.presets`. :class:`ModelSections` groups the six
+sections; :class:`lerobot_gstvla.configuration_gstvla.GSTVLAConfig` inherits it, so every field is also a
+LeRobot CLI flag (``--policy.gst.num_queries=64``).
 
 Every field is JSON/draccus encodable (no tensors, no callables), because LeRobot serialises the
 policy config to ``config.json``.
@@ -11,7 +12,7 @@ policy config to ``config.json``.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 # Architecture of google/siglip-so400m-patch14-224's vision tower (its config.json), for config-built copies.
 SIGLIP_SO400M_14_224 = {
@@ -214,8 +215,10 @@ class LossConfig:
 
 
 @dataclass
-class GSTVLAModelConfig:
-    """The whole model; ``state_dim`` and ``action_dim`` come from the dataset."""
+class ModelSections:
+    """The six sections of the model, each field declared once: :class:`GSTVLAModelConfig` adds the
+    dataset's dimensions, and the LeRobot policy config (``GSTVLAConfig``) inherits them, so every field
+    is also a CLI flag (``--policy.gst.num_queries=64``)."""
 
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
     gst: GSTConfig = field(default_factory=GSTConfig)
@@ -223,5 +226,15 @@ class GSTVLAModelConfig:
     reasoning: ReasoningConfig = field(default_factory=ReasoningConfig)
     expert: ActionExpertConfig = field(default_factory=ActionExpertConfig)
     loss: LossConfig = field(default_factory=LossConfig)
+
+    def sections(self) -> dict:
+        """{section name: section config} of the six sections."""
+        return {f.name: getattr(self, f.name) for f in fields(ModelSections)}
+
+
+@dataclass
+class GSTVLAModelConfig(ModelSections):
+    """The whole model; ``state_dim`` and ``action_dim`` come from the dataset."""
+
     state_dim: int = 7
     action_dim: int = 7

@@ -26,6 +26,25 @@ from .reasoning import ReasoningCore, ReasoningOutput
 from .render import depth_render_loss
 
 LOSS_KEYS = ("loss", "flow_loss", "cot_loss", "depth_loss", "load_balance")
+# Parameter roles that train in each stage (the stage table of docs/design.md); "encoder" never trains.
+# Options on top (GSTVLAConfig): stage2_train_lm_base adds lm_base to stage 2, stage3_lm_lora_only removes
+# it from stage 3.
+STAGE_ROLES = {
+    1: frozenset({"gst", "projector_base", "expert", "embeddings"}),
+    2: frozenset({"gst", "projector_lora", "lm_lora", "cot_cross_attention", "expert", "embeddings"}),
+    3: frozenset(
+        {
+            "gst",
+            "projector_base",
+            "projector_lora",
+            "lm_lora",
+            "cot_cross_attention",
+            "expert",
+            "embeddings",
+            "lm_base",
+        }
+    ),
+}
 
 
 @dataclass
@@ -81,8 +100,21 @@ class GSTVLAModel(nn.Module):
     def tokenizer(self):
         return self.reasoning.tokenizer
 
-    def frozen_modules(self) -> list[nn.Module]:
-        return [m for m in (self.semantic_encoder, self.depth_expert) if m is not None]
+    def parameter_roles(self) -> dict[str, str]:
+        """Role of every parameter (name relative to this module): ``encoder`` (the frozen encoders),
+        ``gst``, ``expert``, and the reasoning core's roles (:meth:`ReasoningCore.parameter_roles`)."""
+        roles = {f"reasoning.{name}": role for name, role in self.reasoning.parameter_roles().items()}
+        for prefix, role in (
+            ("semantic_encoder.", "encoder"),
+            ("depth_expert.", "encoder"),
+            ("gst.", "gst"),
+            ("expert.", "expert"),
+        ):
+            roles |= {name: role for name, _ in self.named_parameters() if name.startswith(prefix)}
+        missing = [name for name, _ in self.named_parameters() if name not in roles]
+        if missing:
+            raise RuntimeError(f"parameters without a stage role: {missing[:5]}")
+        return roles
 
     # ---- perception --------------------------------------------------------------------------------
 

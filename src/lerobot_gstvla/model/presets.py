@@ -15,10 +15,74 @@ from __future__ import annotations
 
 from dataclasses import replace
 
-from .config import ActionExpertConfig, EncoderConfig, GSTConfig, GSTVLAModelConfig, RenderConfig
-from .reasoning import QWEN25_05B_CONFIG, tiny_reasoning_config
+from .config import (
+    ActionExpertConfig,
+    EncoderConfig,
+    GSTConfig,
+    GSTVLAModelConfig,
+    ReasoningConfig,
+    RenderConfig,
+)
 
 PRESETS = ("paper", "tiny")
+
+# Policy settings (GSTVLAConfig fields outside the model sections) of the tiny preset. Stage 2 trains the
+# random LM's base as well (GSTVLAConfig.stage2_train_lm_base): at 2e-3 the DA-CoT template is learned in
+# about 150 steps of batch 8-16 (tests/test_stage2_learns.py); 5e-4 learns it several times slower.
+TINY_POLICY = {
+    "n_action_steps": 5,
+    "scheduler_warmup_steps": 20,
+    "scheduler_decay_steps": 2000,
+    "stage1_lr": 1e-3,
+    "stage2_lr": 2e-3,
+    "stage3_lr": 2e-4,
+    "feature_cache_mb": 2048,
+}
+# (optimizer steps, batch per process) of each stage's ready lerobot-train file (policies_config/). The
+# paper's 256 / 128 / 64 on 8 GPUs are 32 / 16 / 8 per GPU (LeRobot has no gradient accumulation).
+STAGE_SCHEDULES = {
+    "paper": {1: (80_000, 32), 2: (40_000, 16), 3: (20_000, 8)},
+    "tiny": {1: (1000, 16), 2: (500, 16), 3: (300, 16)},
+}
+
+
+def tiny_reasoning_config() -> ReasoningConfig:
+    """Offline preset: a 2-block Qwen2 of width 128 with random weights and the dacot_bpe tokenizer."""
+    return ReasoningConfig(
+        lm_name=None,
+        lm_config={
+            "model_type": "qwen2",
+            "hidden_size": 128,
+            "intermediate_size": 256,
+            "num_hidden_layers": 2,
+            "num_attention_heads": 4,
+            "num_key_value_heads": 2,
+            "vocab_size": 1024,
+            "max_position_embeddings": 1024,
+            "tie_word_embeddings": True,
+        },
+        tokenizer="dacot_bpe",
+        bpe_vocab_size=1024,
+        projector_heads=4,
+        cot_cross_attn_heads=4,
+        num_action_queries=8,
+        max_cot_tokens=96,
+    )
+
+
+QWEN25_05B_CONFIG = {
+    "model_type": "qwen2",
+    "hidden_size": 896,
+    "intermediate_size": 4864,
+    "num_hidden_layers": 24,
+    "num_attention_heads": 14,
+    "num_key_value_heads": 2,
+    "vocab_size": 151936,
+    "max_position_embeddings": 32768,
+    "rope_theta": 1000000.0,
+    "rms_norm_eps": 1e-6,
+    "tie_word_embeddings": True,
+}  # Qwen/Qwen2.5-0.5B's architecture, for random-weight paper-size checks without the Hub
 
 
 def paper_model_config(
@@ -41,15 +105,15 @@ def tiny_model_config(state_dim: int = 7, action_dim: int = 7) -> GSTVLAModelCon
         # ~rho^4 / (4 t^2), so every Gaussian covers nearly every ray and L_depth barely localises them.
         render=RenderConfig(num_rays=1024, distance="perpendicular"),
         reasoning=tiny_reasoning_config(),
-        expert=ActionExpertConfig(width=128, num_layers=2, num_heads=4, num_experts=4, expert_hidden=256),
+        # chunks executed open loop (TINY_POLICY's n_action_steps), not temporally ensembled
+        expert=ActionExpertConfig(
+            width=128,
+            num_layers=2,
+            num_heads=4,
+            num_experts=4,
+            expert_hidden=256,
+            temporal_ensemble_coeff=None,
+        ),
         state_dim=state_dim,
         action_dim=action_dim,
     )
-
-
-def model_config_for(preset: str, state_dim: int, action_dim: int) -> GSTVLAModelConfig:
-    if preset == "paper":
-        return paper_model_config(state_dim, action_dim)
-    if preset == "tiny":
-        return tiny_model_config(state_dim, action_dim)
-    raise ValueError(f"unknown preset {preset!r}; expected one of {PRESETS}")

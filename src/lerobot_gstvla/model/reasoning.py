@@ -7,7 +7,7 @@
   the LM computes exactly what it computed before. The raw Gaussian tokens reach every block as the
   ``dacot_context`` keyword, which transformers passes through to the decoder layers.
 - LoRA (peft) on every self-attention projection of the LM and on every linear map of Psi, present from
-  construction (B = 0, so no effect until trained); stage logic switches groups via ``parameter_groups``.
+  construction (B = 0, so no effect until trained); stage logic switches roles via ``parameter_roles``.
 - Sequence X = [Z_tilde (N_g); instruction (Li, right-padded); e_s (1); DA-CoT (Lc, right-padded, ends
   with EOS); action queries (N_a)]. Padding is masked as keys, positions count valid tokens only, so a
   padded row computes what the unpadded sample computes alone.
@@ -213,42 +213,25 @@ class ReasoningCore(nn.Module):
             )
             inject_adapter_in_model(lora, module)
 
-    def parameter_groups(self) -> dict[str, dict[str, nn.Parameter]]:
-        """Every parameter exactly once, by role (the stage table of docs/design.md):
-        ``lora`` (LM and Psi adapters), ``cot_cross_attention`` (per-block sublayers, gates, W_raw),
-        ``projector_base`` (Psi without adapters), ``lm_base`` (LM weights without adapters),
-        ``embeddings`` (state projection e_s, action queries)."""
-        groups: dict[str, dict[str, nn.Parameter]] = {
-            k: {} for k in ("lora", "cot_cross_attention", "projector_base", "lm_base", "embeddings")
-        }
-        for name, p in self.named_parameters():
+    def parameter_roles(self) -> dict[str, str]:
+        """Role of every parameter (name relative to this module), as the stage table of docs/design.md
+        names them: ``lm_lora`` / ``projector_lora`` (the adapters), ``cot_cross_attention`` (per-block
+        sublayers, gates, W_raw), ``projector_base`` (Psi without adapters), ``lm_base`` (LM weights
+        without adapters), ``embeddings`` (state projection e_s, action queries)."""
+        roles = {}
+        for name, _ in self.named_parameters():
             if "lora_" in name:
-                key = "lora"
+                role = "projector_lora" if name.startswith("projector.") else "lm_lora"
             elif name.startswith("projector."):
-                key = "projector_base"
+                role = "projector_base"
             elif name.startswith("raw_proj.") or ".cross_attn." in name or name.endswith(".gate"):
-                key = "cot_cross_attention"
+                role = "cot_cross_attention"
             elif name.startswith("lm."):
-                key = "lm_base"
+                role = "lm_base"
             else:
-                key = "embeddings"
-            groups[key][name] = p
-        return groups
-
-    def lora_parameters(self) -> list[nn.Parameter]:
-        return list(self.parameter_groups()["lora"].values())
-
-    def cot_cross_attention_parameters(self) -> list[nn.Parameter]:
-        return list(self.parameter_groups()["cot_cross_attention"].values())
-
-    def projector_base_parameters(self) -> list[nn.Parameter]:
-        return list(self.parameter_groups()["projector_base"].values())
-
-    def lm_base_parameters(self) -> list[nn.Parameter]:
-        return list(self.parameter_groups()["lm_base"].values())
-
-    def embedding_parameters(self) -> list[nn.Parameter]:
-        return list(self.parameter_groups()["embeddings"].values())
+                role = "embeddings"
+            roles[name] = role
+        return roles
 
     # ---- pieces of the sequence -----------------------------------------------------------------------
 
@@ -396,42 +379,3 @@ class ReasoningCore(nn.Module):
             cot_mask,
             decode_cot(self.tokenizer, cot_ids, cot_mask),
         )
-
-
-def tiny_reasoning_config() -> ReasoningConfig:
-    """Offline preset: a 2-block Qwen2 of width 128 with random weights and the dacot_bpe tokenizer."""
-    return ReasoningConfig(
-        lm_name=None,
-        lm_config={
-            "model_type": "qwen2",
-            "hidden_size": 128,
-            "intermediate_size": 256,
-            "num_hidden_layers": 2,
-            "num_attention_heads": 4,
-            "num_key_value_heads": 2,
-            "vocab_size": 1024,
-            "max_position_embeddings": 1024,
-            "tie_word_embeddings": True,
-        },
-        tokenizer="dacot_bpe",
-        bpe_vocab_size=1024,
-        projector_heads=4,
-        cot_cross_attn_heads=4,
-        num_action_queries=8,
-        max_cot_tokens=96,
-    )
-
-
-QWEN25_05B_CONFIG = {
-    "model_type": "qwen2",
-    "hidden_size": 896,
-    "intermediate_size": 4864,
-    "num_hidden_layers": 24,
-    "num_attention_heads": 14,
-    "num_key_value_heads": 2,
-    "vocab_size": 151936,
-    "max_position_embeddings": 32768,
-    "rope_theta": 1000000.0,
-    "rms_norm_eps": 1e-6,
-    "tie_word_embeddings": True,
-}  # Qwen/Qwen2.5-0.5B's architecture, for random-weight paper-size checks without the Hub

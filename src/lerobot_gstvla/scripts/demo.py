@@ -29,6 +29,8 @@ from pathlib import Path
 
 import draccus
 
+from lerobot_gstvla.keys import OBS_DACOT, OBS_DACOT_VALID, SIM_SEGMENTATION, CameraKeys
+
 REPO_CONFIGS = Path(__file__).resolve().parents[3] / "policies_config"
 DEMO_SEED, HELDOUT_SEED, EVAL_SEED = 0, 50_000, 100_000  # disjoint seed ranges: train / held-out / eval
 
@@ -144,7 +146,7 @@ class Demo:
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
         ds = LeRobotDataset(repo_id, root=src)
-        masks = [k for k in ds.meta.features if k.startswith("sim.segmentation.")]
+        masks = [k for k in ds.meta.features if k.startswith(f"{SIM_SEGMENTATION}.")]
         remove_feature(ds, masks, output_dir=dst, repo_id=repo_id)
 
     def train_gstvla(self, tag: str, extra: list[str] = ()) -> Path:
@@ -182,12 +184,10 @@ class Demo:
             from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
             ds = LeRobotDataset("local/train", root=self.out / "data" / "train")
-            drop = [
-                "observation.depth.front",
-                "observation.intrinsics.front",
-                "observation.dacot",
-                "observation.dacot_valid",
-            ]
+            from lerobot_gstvla.envs.configs import CAMERA
+
+            keys = CameraKeys(CAMERA)
+            drop = [keys.depth, keys.intrinsics, OBS_DACOT, OBS_DACOT_VALID]
             remove_feature(
                 ds, [k for k in drop if k in ds.meta.features], output_dir=rgb, repo_id="local/train_rgb"
             )

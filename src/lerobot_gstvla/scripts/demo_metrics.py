@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from lerobot_gstvla.dacot.schema import FIELDS, DaCoT, median_errors, parse, thought_errors
+from lerobot_gstvla.keys import OBS_DACOT, OBS_DACOT_VALID
 
 THOUGHT_OF = {f.name: f.thought for f in FIELDS}
 
@@ -51,9 +52,7 @@ def cot_accuracy_and_latency(ckpt: Path, root: Path, repo_id: str, n_frames: int
             phases[k].append(timings[k])
         text = policy.last_cot[0]
         tokens.append(len(policy.model.tokenizer(text, add_special_tokens=False)["input_ids"]) + 1)
-        truth = DaCoT.from_vector(
-            frame["observation.dacot"].numpy(), frame["observation.dacot_valid"].numpy()
-        )
+        truth = DaCoT.from_vector(frame[OBS_DACOT].numpy(), frame[OBS_DACOT_VALID].numpy())
         result = parse(text)
         rows.append(thought_errors(result.record, truth))
         expected = [f for f, v in vars(truth).items() if v is not None and THOUGHT_OF[f] in thoughts]

@@ -25,10 +25,10 @@ import draccus
 from lerobot.configs.policies import PreTrainedConfig
 
 from lerobot_gstvla.configuration_gstvla import GSTVLAConfig
+from lerobot_gstvla.model.presets import STAGE_SCHEDULES
 
 OUT = Path(__file__).resolve().parents[3] / "policies_config"
-PAPER_STAGES = {1: (80_000, 32), 2: (40_000, 16), 3: (20_000, 8)}  # steps, per-GPU batch (x 8 GPUs)
-TINY_STAGES = {1: (1000, 16), 2: (500, 16), 3: (300, 16)}
+PAPER_STAGES, TINY_STAGES = STAGE_SCHEDULES["paper"], STAGE_SCHEDULES["tiny"]  # steps, batch per process
 TRAIN_COMMON = {
     "dataset": {"repo_id": "local/gstvla_fetch", "depth_output_unit": "m"},
     "trackio": {"enable": False},

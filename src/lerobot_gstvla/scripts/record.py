@@ -15,8 +15,8 @@ Episode ``k`` of a run is the env reset with seed ``--seed + k``. Only successfu
 unless ``--keep_failed=true``. Restarting with the same root resumes: the seeds already tried are
 skipped (``meta/gstvla_record.json``), so episodes are neither duplicated nor lost; Ctrl-C (SIGINT) or
 SIGTERM drops only the episode in progress, finalizes the dataset and exits with status 130. Each saved
-episode is durable (:mod:`lerobot_gstvla.scripts.durable`): after a hard kill the dataset loads with
-every episode saved before it, and the same command resumes.
+episode is durable (:mod:`lerobot_gstvla.writer`): after a hard kill the dataset loads with every
+episode saved before it, and the same command resumes.
 
 Two settings make the demonstrations cover what a learned policy meets (both off by default):
 
@@ -31,9 +31,7 @@ Two settings make the demonstrations cover what a learned policy meets (both off
   the noise of episode ``k`` is seeded by its env seed, so a recording is reproducible.
 """
 
-import json
 import logging
-import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -44,16 +42,31 @@ from lerobot.envs.configs import EnvConfig
 from tqdm import tqdm
 
 import lerobot_gstvla  # noqa: F401  (registers --env.type=gstvla_fetch)
-from lerobot_gstvla.envs.config import GstvlaFetchEnvConfig
+from lerobot_gstvla.envs.configs import GstvlaFetchEnvConfig
 from lerobot_gstvla.envs.experts import make_expert
 from lerobot_gstvla.envs.fetch import CAMERA, STATE_NAMES, GstvlaFetchEnv
 from lerobot_gstvla.envs.tasks import FPS
-from lerobot_gstvla.scripts.durable import commit_episode
+from lerobot_gstvla.keys import (
+    ACTION,
+    OBS_STATE,
+    SIM_EE_POSE,
+    SIM_EXPERT_PHASE,
+    SIM_GOAL,
+    SIM_GRIPPER_OPEN,
+    SIM_OBJECT_HALF_EXTENTS,
+    SIM_OBJECT_POSES,
+    SIM_OBJECT_VALID,
+    SIM_SEED,
+    SIM_TARGET_OBJECT,
+    CameraKeys,
+)
 from lerobot_gstvla.scripts.interrupt import StopRequest
+from lerobot_gstvla.writer import EpisodeWriter
 
 PROGRESS_FILE = "meta/gstvla_record.json"
 MAX_GRIPPER_WIDTH = 0.1  # two Fetch fingers of 0.05 m travel each
 ACTION_NAMES = ["dx_world", "dy_world", "dz_world", "gripper"]
+KEYS = CameraKeys(CAMERA)
 
 
 @dataclass
@@ -87,34 +100,41 @@ def dataset_features(envs: list[GstvlaFetchEnv], segmentation: bool, video: bool
     """LeRobot feature spec of a recording of ``envs`` (one per task, same camera)."""
     h, w, n = envs[0].height, envs[0].width, max(e.scene.n_objects for e in envs)
     feats = {
-        f"observation.images.{CAMERA}": {
+        KEYS.image: {
             "dtype": "video" if video else "image",
             "shape": (h, w, 3),
             "names": ["height", "width", "channels"],
         },
-        f"observation.depth.{CAMERA}": {
+        KEYS.depth: {
             "dtype": "image",
             "shape": (h, w, 1),
             "names": ["height", "width", "channels"],
             "info": {"is_depth_map": True},
         },
-        f"observation.intrinsics.{CAMERA}": {"dtype": "float32", "shape": (3, 3), "names": None},
-        "observation.state": {"dtype": "float32", "shape": (len(STATE_NAMES),), "names": list(STATE_NAMES)},
-        "action": {"dtype": "float32", "shape": (4,), "names": ACTION_NAMES},
-        "sim.ee_pose": {"dtype": "float32", "shape": (7,), "names": ["x", "y", "z", "qw", "qx", "qy", "qz"]},
-        f"sim.camera_extrinsics.{CAMERA}": {"dtype": "float32", "shape": (4, 4), "names": None},
-        "sim.target_object": {"dtype": "int64", "shape": (1,), "names": None},
-        "sim.goal": {"dtype": "float32", "shape": (3,), "names": ["x", "y", "z"]},
-        "sim.gripper_open": {"dtype": "float32", "shape": (1,), "names": None},
-        "sim.expert_phase": {"dtype": "int64", "shape": (1,), "names": None},
-        "sim.seed": {"dtype": "int64", "shape": (1,), "names": None},
+        KEYS.intrinsics: {"dtype": "float32", "shape": (3, 3), "names": None},
+        OBS_STATE: {"dtype": "float32", "shape": (len(STATE_NAMES),), "names": list(STATE_NAMES)},
+        ACTION: {"dtype": "float32", "shape": (4,), "names": ACTION_NAMES},
+        SIM_EE_POSE: {"dtype": "float32", "shape": (7,), "names": ["x", "y", "z", "qw", "qx", "qy", "qz"]},
+        KEYS.extrinsics: {"dtype": "float32", "shape": (4, 4), "names": None},
+        SIM_TARGET_OBJECT: {"dtype": "int64", "shape": (1,), "names": None},
+        SIM_GOAL: {"dtype": "float32", "shape": (3,), "names": ["x", "y", "z"]},
+        SIM_GRIPPER_OPEN: {"dtype": "float32", "shape": (1,), "names": None},
+        SIM_EXPERT_PHASE: {"dtype": "int64", "shape": (1,), "names": None},
+        SIM_SEED: {"dtype": "int64", "shape": (1,), "names": None},
     }
     if n > 0:
-        feats["sim.object_poses"] = {"dtype": "float32", "shape": (n, 7), "names": None}
-        feats["sim.object_half_extents"] = {"dtype": "float32", "shape": (n, 3), "names": None}
-        feats["sim.object_valid"] = {"dtype": "bool", "shape": (n,), "names": None}
+        feats[SIM_OBJECT_POSES] = {"dtype": "float32", "shape": (n, 7), "names": None}
+        feats[SIM_OBJECT_HALF_EXTENTS] = {"dtype": "float32", "shape": (n, 3), "names": None}
+        feats[SIM_OBJECT_VALID] = {"dtype": "bool", "shape": (n,), "names": None}
     if segmentation:
-        feats[f"sim.segmentation.{CAMERA}"] = {"dtype": "uint8", "shape": (h, w), "names": None}
+        # the names of ids 1..n per instruction, read by gstvla-annotate (--locator=segmentation)
+        labels = {text: names for e in envs for text, names in e.segmentation_labels().items()}
+        feats[KEYS.segmentation] = {
+            "dtype": "uint8",
+            "shape": (h, w),
+            "names": None,
+            "info": {"labels": labels},
+        }
     return feats
 
 
@@ -131,18 +151,18 @@ def frame_dict(
     arrays padded to ``n_objects`` rows)."""
     s = env.sim_state()
     frame = {
-        f"observation.images.{CAMERA}": obs["pixels"][CAMERA],
-        f"observation.depth.{CAMERA}": obs[f"depth.{CAMERA}"].transpose(1, 2, 0),  # (H, W, 1) metres
-        f"observation.intrinsics.{CAMERA}": obs[f"intrinsics.{CAMERA}"],
-        "observation.state": obs["agent_pos"],
-        "action": action.astype(np.float32),
-        "sim.ee_pose": np.concatenate([s["ee_pos"], s["ee_quat"]]).astype(np.float32),
-        f"sim.camera_extrinsics.{CAMERA}": s["world_from_camera"].astype(np.float32),
-        "sim.target_object": np.array([s["target_object"]], dtype=np.int64),
-        "sim.goal": s["goal"].astype(np.float32),
-        "sim.gripper_open": np.array([s["gripper_width"] / MAX_GRIPPER_WIDTH], dtype=np.float32),
-        "sim.expert_phase": np.array([phase], dtype=np.int64),
-        "sim.seed": np.array([seed], dtype=np.int64),
+        KEYS.image: obs["pixels"][CAMERA],
+        KEYS.depth: obs[f"depth.{CAMERA}"].transpose(1, 2, 0),  # (H, W, 1) metres
+        KEYS.intrinsics: obs[f"intrinsics.{CAMERA}"],
+        OBS_STATE: obs["agent_pos"],
+        ACTION: action.astype(np.float32),
+        SIM_EE_POSE: np.concatenate([s["ee_pos"], s["ee_quat"]]).astype(np.float32),
+        KEYS.extrinsics: s["world_from_camera"].astype(np.float32),
+        SIM_TARGET_OBJECT: np.array([s["target_object"]], dtype=np.int64),
+        SIM_GOAL: s["goal"].astype(np.float32),
+        SIM_GRIPPER_OPEN: np.array([s["gripper_width"] / MAX_GRIPPER_WIDTH], dtype=np.float32),
+        SIM_EXPERT_PHASE: np.array([phase], dtype=np.int64),
+        SIM_SEED: np.array([seed], dtype=np.int64),
         "task": env.task_description,
     }
     if n_objects > 0:
@@ -150,10 +170,10 @@ def frame_dict(
         poses, half = np.zeros((n_objects, 7), np.float32), np.zeros((n_objects, 3), np.float32)
         if k:
             poses[:k], half[:k] = s["object_poses"], s["object_half_extents"]
-        frame["sim.object_poses"], frame["sim.object_half_extents"] = poses, half
-        frame["sim.object_valid"] = np.arange(n_objects) < k
+        frame[SIM_OBJECT_POSES], frame[SIM_OBJECT_HALF_EXTENTS] = poses, half
+        frame[SIM_OBJECT_VALID] = np.arange(n_objects) < k
     if segmentation:
-        frame[f"sim.segmentation.{CAMERA}"] = env.render_segmentation().astype(np.uint8)
+        frame[KEYS.segmentation] = env.render_segmentation().astype(np.uint8)
     return frame
 
 
@@ -174,69 +194,35 @@ def _settings(cfg: RecordConfig) -> dict:
     }
 
 
-def _save_progress(root: Path, progress: dict) -> None:
-    path = root / PROGRESS_FILE
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(progress, indent=2))
-    os.replace(tmp, path)
-
-
-def _open_dataset(cfg: RecordConfig, envs: list[GstvlaFetchEnv], root: Path | None):
-    """Create the dataset, or resume it (checking the settings match); returns (dataset, progress)."""
+def _open_dataset(cfg: RecordConfig, envs: list[GstvlaFetchEnv], root: Path | None) -> EpisodeWriter:
+    """Create the dataset, or resume it (the settings must match); the writer's entries are the kept seeds."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.utils.constants import HF_LEROBOT_HOME
 
-    root = Path(root) if root else HF_LEROBOT_HOME / cfg.dataset.repo_id
-    progress_path = root / PROGRESS_FILE
-    if not (root / "meta" / "info.json").exists():
-        if root.exists() and any(root.iterdir()):
-            raise FileExistsError(
-                f"--dataset.root={root} exists and is not a LeRobot dataset; choose an empty or new directory"
-            )
-        feats = dataset_features(envs, cfg.segmentation, cfg.dataset.video)
-        ds = LeRobotDataset.create(
+    def create(root: Path):
+        return LeRobotDataset.create(
             cfg.dataset.repo_id,
             FPS,
-            feats,
+            dataset_features(envs, cfg.segmentation, cfg.dataset.video),
             root=root,
             robot_type="fetch",
             use_videos=cfg.dataset.video,
             image_writer_threads=cfg.dataset.image_writer_threads,
         )
-        progress = {
-            "settings": _settings(cfg),
-            "repo_id": cfg.dataset.repo_id,
-            "tried_seeds": [],
-            "kept_seeds": [],
-            "pending_seed": None,
-        }
-        _save_progress(root, progress)
-        return ds, progress
-    if not progress_path.exists():
-        raise FileNotFoundError(
-            f"{progress_path} is missing: {root} was not written by gstvla-record; use a new --dataset.root"
-        )
-    progress = json.loads(progress_path.read_text())
-    if progress["settings"] != _settings(cfg):
-        raise ValueError(
-            f"--dataset.root={root} was recorded with {progress['settings']}, not {_settings(cfg)}; "
-            "pass the same settings to resume, or use a new root"
-        )
-    ds = LeRobotDataset.resume(
-        cfg.dataset.repo_id, root=root, image_writer_threads=cfg.dataset.image_writer_threads
+
+    writer = EpisodeWriter.open(
+        Path(root) if root else HF_LEROBOT_HOME / cfg.dataset.repo_id,
+        cfg.dataset.repo_id,
+        PROGRESS_FILE,
+        _settings(cfg),
+        create,
+        tool="gstvla-record",
+        extra={"tried_seeds": []},
+        image_writer_threads=cfg.dataset.image_writer_threads,
     )
-    pending = progress["pending_seed"]
-    if pending is not None:  # killed between save_episode and the progress write: trust the dataset
-        if ds.meta.total_episodes == len(progress["kept_seeds"]) + 1:
-            progress["kept_seeds"].append(pending)
-            progress["tried_seeds"].append(pending)
-        progress["pending_seed"] = None
-    if ds.meta.total_episodes != len(progress["kept_seeds"]):
-        raise RuntimeError(
-            f"{root}: {ds.meta.total_episodes} episodes on disk but {PROGRESS_FILE} lists "
-            f"{len(progress['kept_seeds'])}; the dataset was changed outside gstvla-record"
-        )
-    return ds, progress
+    tried = writer.progress["tried_seeds"]
+    tried += [seed for seed in writer.episodes if seed not in tried]  # killed before the attempt was noted
+    return writer
 
 
 def run_episode(
@@ -289,10 +275,10 @@ def record(cfg: RecordConfig) -> Path:
     envs = [GstvlaFetchEnv(t, **cfg.env.gym_kwargs) for t in tasks]
     n_objects = max(e.scene.n_objects for e in envs)
     try:
-        ds, progress = _open_dataset(cfg, envs, cfg.dataset.root)
-        root = Path(ds.root)
+        writer = _open_dataset(cfg, envs, cfg.dataset.root)
+        root = Path(writer.ds.root)
         max_attempts = cfg.max_attempts or 2 * cfg.episodes + 10
-        kept, tried = progress["kept_seeds"], progress["tried_seeds"]
+        kept, tried = writer.episodes, writer.progress["tried_seeds"]
         bar = tqdm(
             total=cfg.episodes,
             initial=min(len(kept), cfg.episodes),
@@ -318,17 +304,11 @@ def record(cfg: RecordConfig) -> Path:
                     if frames is None:
                         break  # stopped mid-episode: nothing of it was written
                     if success or cfg.keep_failed:
-                        for frame in frames:
-                            ds.add_frame(frame)
-                        progress["pending_seed"] = seed
-                        _save_progress(root, progress)
-                        ds = commit_episode(ds, image_writer_threads=cfg.dataset.image_writer_threads)
-                        kept.append(seed)
+                        writer.write_episode(frames, seed)
                         bar.update(1)
                         n_frames += len(frames)
                     tried.append(seed)
-                    progress["pending_seed"] = None
-                    _save_progress(root, progress)
+                    writer.save_progress()
                     bar.set_postfix(
                         tried=len(tried),
                         success=f"{len(kept)}/{len(tried)}",
@@ -336,9 +316,7 @@ def record(cfg: RecordConfig) -> Path:
                     )
             finally:
                 bar.close()
-                if ds.has_pending_frames():
-                    ds.clear_episode_buffer()
-                ds.finalize()
+                writer.close()
         if stop.requested:
             logging.warning(
                 "stopped by signal with %d/%d episodes in %s; rerun the same command to resume",

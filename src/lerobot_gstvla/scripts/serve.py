@@ -16,6 +16,8 @@ import signal
 
 import numpy as np
 
+from lerobot_gstvla.keys import OBS_DEPTH, OBS_INTRINSICS, CameraKeys
+
 WARMUP_DEPTH_M = 1.0  # the warm-up plane's distance
 
 
@@ -25,17 +27,17 @@ def warmup_values(features) -> dict[str, np.ndarray]:
     sizes = {}
     for f in features:  # the camera name is the last dotted part, e.g. observation.images.front -> front
         if f.kind == "rgb":
-            sizes[f.name.rsplit(".", 1)[-1]] = f.shape[:2]
-        elif f.name.startswith("observation.depth.") and len(f.shape) == 3:
-            sizes.setdefault(f.name.rsplit(".", 1)[-1], f.shape[1:])
+            sizes[CameraKeys.camera_of(f.name)] = f.shape[:2]
+        elif f.name.startswith(f"{OBS_DEPTH}.") and len(f.shape) == 3:
+            sizes.setdefault(CameraKeys.camera_of(f.name), f.shape[1:])
     values = {}
     for f in features:
-        cam = f.name.rsplit(".", 1)[-1]
+        cam = CameraKeys.camera_of(f.name)
         if f.kind == "rgb":
             values[f.name] = np.full(f.shape, 128, dtype=np.uint8)
-        elif f.name.startswith("observation.depth."):
+        elif f.name.startswith(f"{OBS_DEPTH}."):
             values[f.name] = np.full(f.shape, WARMUP_DEPTH_M, dtype=f.dtype)
-        elif f.name.startswith("observation.intrinsics.") and cam in sizes:
+        elif f.name.startswith(f"{OBS_INTRINSICS}.") and cam in sizes:
             h, w = sizes[cam]
             values[f.name] = np.array([[w, 0, w / 2], [0, w, h / 2], [0, 0, 1]], dtype=f.dtype)
         else:

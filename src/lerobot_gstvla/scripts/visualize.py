@@ -21,6 +21,7 @@ from lerobot.configs.policies import PreTrainedConfig
 from lerobot.envs.configs import EnvConfig
 
 import lerobot_gstvla  # noqa: F401  (registers the policy config and the env types)
+from lerobot_gstvla.keys import OBS_DACOT, OBS_DACOT_VALID, OBS_STATE, CameraKeys
 
 
 @dataclass
@@ -100,9 +101,9 @@ def env_observation(cfg: VisualizeConfig) -> dict:
 
 def main_config(cfg: VisualizeConfig) -> Path:
     from lerobot_gstvla.dacot.schema import DaCoT
+    from lerobot_gstvla.figures import capture, log_rerun, save_field_figure, single_frame_batch
     from lerobot_gstvla.modeling_gstvla import GSTVLAPolicy
     from lerobot_gstvla.processor_gstvla import make_gstvla_pre_post_processors_from_pretrained
-    from lerobot_gstvla.visualize import capture, log_rerun, save_field_figure, single_frame_batch
 
     cfg.validate()
     if cfg.rerun:  # fail before the slow part
@@ -118,13 +119,12 @@ def main_config(cfg: VisualizeConfig) -> Path:
     pre, _ = make_gstvla_pre_post_processors_from_pretrained(  # registered steps only (docs/reliability.md)
         policy.config, path, preprocessor_overrides={"device_processor": {"device": cfg.device}}
     )
-    cam = policy.config.camera_name
-    image_key = f"observation.images.{cam}"
+    image_key = CameraKeys(policy.config.camera_name).image
     if image_key not in frame:
         raise KeyError(f"{image_key} (the policy's camera) is not in the observation; keys: {sorted(frame)}")
     ee = None
     if cfg.ee_from_state:
-        state = frame["observation.state"]  # raw, not normalised
+        state = frame[OBS_STATE]  # raw, not normalised
         if state.shape[-1] < 3:
             raise ValueError(
                 f"--ee_from_state=true needs observation.state[:3]; the state has {state.shape[-1]} "
@@ -132,11 +132,9 @@ def main_config(cfg: VisualizeConfig) -> Path:
             )
         ee = state[:3].double().numpy()
     target = None
-    if "observation.dacot" in frame:
-        valid = frame.get("observation.dacot_valid")
-        target = DaCoT.from_vector(
-            frame["observation.dacot"].numpy(), None if valid is None else valid.numpy()
-        )
+    if OBS_DACOT in frame:
+        valid = frame.get(OBS_DACOT_VALID)
+        target = DaCoT.from_vector(frame[OBS_DACOT].numpy(), None if valid is None else valid.numpy())
     batch = pre(single_frame_batch(frame))
     image = frame[image_key].permute(1, 2, 0).float().numpy()  # (H, W, 3) in [0, 1]
     view = capture(policy, batch, image, ee_position=ee, target=target)

@@ -1,5 +1,5 @@
 """Offline DA-CoT annotation of one demonstration (docs/method.md §5): c1-c4 per frame from depth, K,
-object masks and the end-effector trajectory. Pure NumPy; the dataset side is ``scripts/annotate.py``.
+object masks and the end-effector trajectory. Pure NumPy; reading an episode from a dataset is ``dacot/episodes.py``, the command ``scripts/annotate.py``.
 
 Everything is in the camera frame (OpenCV axes, metres, radians); layout in :mod:`lerobot_gstvla.dacot.schema`.
 

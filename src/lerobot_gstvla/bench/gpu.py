@@ -12,67 +12,29 @@ default) on ``--device`` and prints:
 - the render loss (L_depth, 224 x 224 rays x 256 Gaussians) forward + backward, and one full training
   step (every trainable part of stage 3, AdamW) at the paper's per-GPU batch, each with its peak memory.
 
-    make bench-gpu            # = python -m lerobot_gstvla.scripts.bench_gpu
-    python -m lerobot_gstvla.scripts.bench_gpu --device=cpu --preset=tiny --repeats=2   # a smoke run
+    make bench-gpu            # = python -m lerobot_gstvla.bench.gpu
+    python -m lerobot_gstvla.bench.gpu --device=cpu --preset=tiny --repeats=2   # a smoke run
 
-Timings are medians over ``--repeats`` after one warm-up; CUDA work is synchronised before every clock
-read. Nothing here asserts a time.
+Timings are medians over ``--repeats`` after one warm-up (``bench.timing.time_ms``); CUDA work is
+synchronised before every clock read. Nothing here asserts a time.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import statistics
-import time
 from pathlib import Path
 
 import torch
 
+from lerobot_gstvla.bench.latency import PHASES, _inputs, measure_latency
+from lerobot_gstvla.bench.table import format_table
+from lerobot_gstvla.bench.timing import memory_bandwidth_gbs, peak_memory_mb, time_ms
 from lerobot_gstvla.model.gstvla import GSTVLAModel, ModelInputs
 from lerobot_gstvla.model.presets import paper_model_config, tiny_model_config
 from lerobot_gstvla.model.render import depth_render_loss
-from lerobot_gstvla.scripts.bench import format_table
-from lerobot_gstvla.scripts.bench_latency import PHASES, _inputs, measure_latency
 
 PAPER_BATCH = 32  # stage 1 per-GPU batch of the paper's protocol (docs/method.md §7)
-
-
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
-def _timed(fn, device: torch.device, repeats: int) -> float:
-    """Median milliseconds of ``fn()`` after one warm-up call."""
-    fn()
-    times = []
-    for _ in range(repeats):
-        _sync(device)
-        t0 = time.perf_counter()
-        fn()
-        _sync(device)
-        times.append(1e3 * (time.perf_counter() - t0))
-    return statistics.median(times)
-
-
-def _peak_mb(device: torch.device, fn) -> float | None:
-    if device.type != "cuda":
-        fn()
-        return None
-    torch.cuda.reset_peak_memory_stats(device)
-    fn()
-    _sync(device)
-    return torch.cuda.max_memory_allocated(device) / 2**20
-
-
-def memory_bandwidth_gbs(device: torch.device, mb: int = 1024, repeats: int = 5) -> float:
-    """Achieved bytes per second of a large copy (read + write) on the device, in GB/s."""
-    n = mb * 2**20 // 4
-    a = torch.empty(n, dtype=torch.float32, device=device)
-    b = torch.empty_like(a)
-    ms = _timed(lambda: b.copy_(a), device, repeats)
-    return 2 * a.numel() * 4 / (ms / 1e3) / 1e9
 
 
 def _to(x: ModelInputs, device: torch.device, dtype: torch.dtype) -> ModelInputs:
@@ -112,7 +74,7 @@ def run(device: str, dtype: str, preset: str, cot_tokens: int, batch: int, repea
 
     # latency of one inference, batch 1
     x = _to(_inputs(model), dev, dt)
-    med, total, tokens = measure_latency(model, x, repeats, sync=lambda: _sync(dev))
+    med, total, tokens = measure_latency(model, x, repeats, device=dev)
     rows += [{"name": f"latency {p}", "ms": med[p]} for p in PHASES]
     rows.append(
         {
@@ -129,12 +91,8 @@ def run(device: str, dtype: str, preset: str, cot_tokens: int, batch: int, repea
     bw = memory_bandwidth_gbs(dev, mb=256 if dev.type == "cpu" else 1024)
     bound = bw * 1e9 / lm_bytes
     # decode time per token: the DA-CoT phase minus a zero-token pass (prefix + action queries)
-    prefix_only = []
-    for _ in range(repeats):
-        t: dict[str, float] = {}
-        model.sample_actions(x, generate_cot=False, timings=t)
-        prefix_only.append(t["cot"])
-    per_token = max(med["cot"] - statistics.median(prefix_only), 1e-6) / max(tokens, 1)
+    prefix_only, _, _ = measure_latency(model, x, repeats, device=dev, generate_cot=False)
+    per_token = max(med["cot"] - prefix_only["cot"], 1e-6) / max(tokens, 1)
     rows.append(
         {
             "name": "DA-CoT decoding",
@@ -160,7 +118,7 @@ def run(device: str, dtype: str, preset: str, cot_tokens: int, batch: int, repea
         loss, _ = depth_render_loss(f, depth, xb.intrinsics, cfg.render)
         loss.backward()
 
-    ms = _timed(render_step, dev, repeats)
+    ms = time_ms(render_step, repeats, device=dev).median_ms
     n_gauss = int(field.valid.shape[1])
     pairs = (
         batch * depth.shape[-1] * depth.shape[-2] * n_gauss
@@ -172,7 +130,7 @@ def run(device: str, dtype: str, preset: str, cot_tokens: int, batch: int, repea
             "name": f"render loss fwd+bwd (batch {batch}, {n_gauss} Gaussians)",
             "ms": ms,
             "ray_gaussian_pairs_per_s": pairs / (ms / 1e3),
-            "peak_mb": _peak_mb(dev, render_step),
+            "peak_mb": peak_memory_mb(render_step, dev),
         }
     )
 
@@ -186,13 +144,13 @@ def run(device: str, dtype: str, preset: str, cot_tokens: int, batch: int, repea
         opt.step()
         opt.zero_grad(set_to_none=True)
 
-    ms = _timed(train_step, dev, repeats)
+    ms = time_ms(train_step, repeats, device=dev).median_ms
     rows.append(
         {
             "name": f"training step (batch {batch}, {sum(p.numel() for p in params) / 1e6:.0f} M trainable)",
             "ms": ms,
             "samples_per_s": batch / (ms / 1e3),
-            "peak_mb": _peak_mb(dev, train_step),
+            "peak_mb": peak_memory_mb(train_step, dev),
         }
     )
     for r in rows:
@@ -219,7 +177,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     rows = run(args.device, args.dtype, args.preset, args.cot_tokens, args.batch, args.repeats)
     name = torch.cuda.get_device_name(args.device) if args.device.startswith("cuda") else "cpu"
     print(f"device: {name}; torch {torch.__version__}; preset {args.preset} in {args.dtype}")
-    print(format_table(rows, peak=0.0))
+    print(format_table(rows))
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"device": name, "rows": rows}, indent=2, default=str) + "\n")

@@ -1,6 +1,8 @@
-"""Camera geometry of the simulated tasks, in NumPy: intrinsics, OpenCV camera poses, frame changes.
+"""Rigid poses of the simulated tasks, in NumPy: OpenCV camera poses, frame changes, quaternions, projection.
 
-Conventions (shared with :mod:`lerobot_gstvla.model.geometry` and the annotator):
+The camera model itself (K from a field of view, back-projection, resizing) lives in one place,
+:mod:`lerobot_gstvla.model.geometry`; this module adds the extrinsics the simulators and the annotator
+need. Conventions (those of :mod:`lerobot_gstvla.model.geometry`):
 - OpenCV camera axes: x right, y down, z forward; metres.
 - Pixel coordinates are continuous, the image spans [0, W] x [0, H]; the centre of pixel (row i,
   column j) is at (u, v) = (j + 0.5, i + 0.5), so a centred camera has (cx, cy) = (W / 2, H / 2).
@@ -14,12 +16,6 @@ import numpy as np
 
 # MuJoCo (and OpenGL) cameras look along -z with y up; OpenCV looks along +z with y down.
 MUJOCO_TO_OPENCV = np.diag([1.0, -1.0, -1.0])
-
-
-def intrinsics_from_fovy(fovy_deg: float, height: int, width: int) -> np.ndarray:
-    """Pinhole K (3, 3) float32 of a camera with vertical field of view ``fovy_deg`` and square pixels."""
-    f = 0.5 * height / np.tan(np.deg2rad(fovy_deg) / 2.0)
-    return np.array([[f, 0.0, width / 2.0], [0.0, f, height / 2.0], [0.0, 0.0, 1.0]], dtype=np.float32)
 
 
 def world_from_mujoco_camera(cam_xpos: np.ndarray, cam_xmat: np.ndarray) -> np.ndarray:
@@ -94,9 +90,3 @@ def project(points_cam: np.ndarray, K: np.ndarray) -> np.ndarray:
     p = np.asarray(points_cam, dtype=np.float64)
     uvw = p @ np.asarray(K, dtype=np.float64).T
     return uvw[..., :2] / uvw[..., 2:3]
-
-
-def backproject_pixel(row: int, col: int, depth_m: float, K: np.ndarray) -> np.ndarray:
-    """Camera-frame point (3,) seen at the centre of pixel (row, col) with z-depth ``depth_m``."""
-    u, v = col + 0.5, row + 0.5
-    return depth_m * np.linalg.solve(np.asarray(K, dtype=np.float64), np.array([u, v, 1.0]))

@@ -6,20 +6,19 @@ action-query pass. ``prefill`` rows time the same call with one new token; the m
 is (ms(n) - ms(1)) / (n - 1). Weights are random (the paper-size LM is Qwen2.5-0.5B's architecture
 built from its config), which changes nothing about speed.
 
-    python -m lerobot_gstvla.scripts.bench_reasoning [--quick]
+    python -m lerobot_gstvla.bench.decoding [--quick]
 """
 
 from __future__ import annotations
 
-import argparse
-import os
-import time
-
 import torch
 
 from ..model.config import ReasoningConfig
-from ..model.reasoning import QWEN25_05B_CONFIG, ReasoningCore, tiny_reasoning_config
+from ..model.presets import QWEN25_05B_CONFIG, tiny_reasoning_config
+from ..model.reasoning import ReasoningCore
 from ..model.text import build_tokenizer, encode_instructions
+from .cli import section_main
+from .timing import time_ms
 
 INSTRUCTION = "pick up the red cube and place it in the bowl"
 
@@ -53,15 +52,6 @@ def _presets(quick: bool) -> list[dict]:
     ]
 
 
-def _time(fn, repeats: int) -> tuple[float, object]:
-    best, out = float("inf"), None
-    for _ in range(repeats):
-        start = time.perf_counter()
-        out = fn()
-        best = min(best, time.perf_counter() - start)
-    return best * 1000.0, out
-
-
 def run(quick: bool) -> list[dict]:
     rows = []
     for p in _presets(quick):
@@ -82,18 +72,19 @@ def run(quick: bool) -> list[dict]:
         n = p["tokens"]
         prompt = p["n_g"] + ids.shape[1] + 1
         core.generate(**inputs, max_new_tokens=2)  # warm-up
-        prefill_ms, _ = _time(
-            lambda core=core, inputs=inputs: core.generate(**inputs, max_new_tokens=1), p["repeats"]
-        )
+        prefill_ms = time_ms(
+            lambda core=core, inputs=inputs: core.generate(**inputs, max_new_tokens=1), p["repeats"], warmup=0
+        ).min_ms
         results = {}
         for cache in (True, False):
-            ms, out = _time(
+            t = time_ms(
                 lambda c=cache, core=core, inputs=inputs, n=n: core.generate(
                     **inputs, max_new_tokens=n, use_cache=c
                 ),
                 p["repeats"],
+                warmup=0,
             )
-            results[cache] = (ms, out.cot_ids)
+            results[cache] = (t.min_ms, t.result.cot_ids)
         if not torch.equal(results[True][1], results[False][1]):
             raise RuntimeError(f"{p['preset']}: cached and uncached generation disagree")
         generated = int(results[True][1].shape[1])
@@ -119,32 +110,18 @@ def run(quick: bool) -> list[dict]:
     return rows
 
 
-def _print(rows: list[dict]) -> None:
-    keys = [
-        "name",
-        "preset",
-        "kv_cache",
-        "prompt_tokens",
-        "new_tokens",
-        "ms",
-        "tokens_per_s",
-        "ms_per_token",
-        "speedup",
-        "threads",
-    ]
-    print("| " + " | ".join(keys) + " |")
-    print("|" + "---|" * len(keys))
-    for r in rows:
-        print("| " + " | ".join(str(r.get(k, "")) for k in keys) + " |")
-
-
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="fewer repeats and fewer paper-size tokens")
-    args = parser.parse_args()
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {os.cpu_count()} CPUs")
-    _print(run(args.quick))
-
+COLUMNS = (
+    "name",
+    "preset",
+    "kv_cache",
+    "prompt_tokens",
+    "new_tokens",
+    "ms",
+    "tokens_per_s",
+    "ms_per_token",
+    "speedup",
+    "threads",
+)
 
 if __name__ == "__main__":
-    main()
+    section_main("reasoning", columns={k: k for k in COLUMNS})

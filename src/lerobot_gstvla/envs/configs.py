@@ -24,10 +24,9 @@ from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.configs.types import PipelineFeatureType
 from lerobot.envs.configs import EnvConfig
 from lerobot.processor import ObservationProcessorStep, PolicyProcessorPipeline, ProcessorStepRegistry
-from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
-from lerobot_gstvla.configuration_gstvla import OBS_DEPTH
 from lerobot_gstvla.envs.tasks import FPS, TASKS
+from lerobot_gstvla.keys import ACTION, OBS_DEPTH, OBS_STATE, CameraKeys
 
 ENVHUB_FILE = Path(__file__).with_name("env.py")  # the EnvHub entry LeRobot loads (make_env)
 
@@ -36,12 +35,13 @@ CAMERA = "front"
 
 def rgbd_features_map(camera: str) -> dict[str, str]:
     """Raw env keys of an RGB-D camera env -> the policy keys LeRobot gives them."""
+    keys = CameraKeys(camera)
     return {
         ACTION: ACTION,
         "agent_pos": OBS_STATE,
-        f"pixels/{camera}": f"{OBS_IMAGES}.{camera}",
-        f"depth.{camera}": f"observation.depth.{camera}",
-        f"intrinsics.{camera}": f"observation.intrinsics.{camera}",
+        f"pixels/{camera}": keys.image,
+        f"depth.{camera}": keys.depth,
+        f"intrinsics.{camera}": keys.intrinsics,
     }
 
 
@@ -49,10 +49,11 @@ def rgbd_sim_features(
     camera: str, height: int, width: int, state_dim: int, action_dim: int
 ) -> dict[str, list[int]]:
     """The env's observation and action shapes in LeRobot keys (SimSettings.features)."""
+    keys = CameraKeys(camera)
     return {
-        f"{OBS_IMAGES}.{camera}": [height, width, 3],  # uint8 HWC, as LeRobot's sims give RGB
-        f"observation.depth.{camera}": [1, height, width],  # float32 metres, 0 = invalid
-        f"observation.intrinsics.{camera}": [3, 3],
+        keys.image: [height, width, 3],  # uint8 HWC, as LeRobot's sims give RGB
+        keys.depth: [1, height, width],  # float32 metres, 0 = invalid
+        keys.intrinsics: [3, 3],
         OBS_STATE: [state_dim],
         ACTION: [action_dim],
     }
@@ -224,7 +225,7 @@ class GstvlaLiberoEnvConfig(EnvConfig):
         self.features[f"intrinsics.{LIBERO_CAMERA}"] = PolicyFeature(type=FeatureType.STATE, shape=(3, 3))
         if self.wrist_camera:
             self.features["pixels/image2"] = PolicyFeature(type=FeatureType.VISUAL, shape=(*hw, 3))
-            self.features_map["pixels/image2"] = f"{OBS_IMAGES}.image2"
+            self.features_map["pixels/image2"] = CameraKeys("image2").image
 
     @property
     def suites(self) -> list[str]:
@@ -243,7 +244,7 @@ class GstvlaLiberoEnvConfig(EnvConfig):
     def sim_settings(self) -> dict[str, Any]:
         features = rgbd_sim_features(LIBERO_CAMERA, self.observation_height, self.observation_width, 8, 7)
         if self.wrist_camera:
-            features[f"{OBS_IMAGES}.image2"] = [self.observation_height, self.observation_width, 3]
+            features[CameraKeys("image2").image] = [self.observation_height, self.observation_width, 3]
         kwargs = {
             "suites": self.suites,
             "task_ids": self.task_ids,

@@ -5,20 +5,20 @@ Paper sizes: 16 x 16 patches of width 1152 (SigLIP So400m/14 at 224 px), d_g = 7
 its peak resident memory (``ru_maxrss``) is its own. FLOPs are counted by torch's FlopCounterMode
 (matrix products only; elementwise work is not counted, so the fraction of peak is a lower bound).
 
-    python -m lerobot_gstvla.scripts.bench_gst [--quick]
+    python -m lerobot_gstvla.bench.perception [--quick]
 """
 
 from __future__ import annotations
 
-import argparse
 import multiprocessing as mp
 import resource
-import time
 from dataclasses import replace
 
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
+from lerobot_gstvla.bench.cli import section_main
+from lerobot_gstvla.bench.timing import time_ms
 from lerobot_gstvla.model.config import GSTConfig, RenderConfig
 from lerobot_gstvla.model.gst import GaussianSpatialTokenizer
 from lerobot_gstvla.model.render import depth_render_loss
@@ -35,15 +35,10 @@ def _inputs(batch: int):
 
 
 def _timed(fn, repeats: int) -> tuple[float, float]:
-    """Median seconds over ``repeats`` calls after one warm-up, and the FLOPs of one call."""
+    """Median milliseconds over ``repeats`` calls after one warm-up that counts the FLOPs of one call."""
     with FlopCounterMode(display=False) as counter:
         fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return sorted(times)[len(times) // 2], float(counter.get_total_flops())
+    return time_ms(fn, repeats, warmup=0).median_ms, float(counter.get_total_flops())
 
 
 def _gst_forward(batch: int, repeats: int) -> dict:
@@ -51,8 +46,8 @@ def _gst_forward(batch: int, repeats: int) -> dict:
     gst = GaussianSpatialTokenizer(GSTConfig(), PAPER_C, PAPER_GRID, PAPER_PATCH).eval()
     feats, depth, K = _inputs(batch)
     with torch.no_grad():
-        sec, flops = _timed(lambda: gst(feats, depth, K), repeats)
-    return {"name": f"GST forward, batch {batch}", "ms": 1e3 * sec, "flops": flops}
+        ms, flops = _timed(lambda: gst(feats, depth, K), repeats)
+    return {"name": f"GST forward, batch {batch}", "ms": ms, "flops": flops}
 
 
 def _render_loss(batch: int, num_rays: int | None, repeats: int) -> dict:
@@ -68,9 +63,9 @@ def _render_loss(batch: int, num_rays: int | None, repeats: int) -> dict:
         loss, _ = depth_render_loss(type(field)(*leaves, field.valid), depth, K, cfg)
         loss.backward()
 
-    sec, flops = _timed(step, repeats)
+    ms, flops = _timed(step, repeats)
     rays = "all 224x224 rays" if num_rays is None else f"{num_rays} rays/image"
-    return {"name": f"render loss fwd+bwd, batch {batch}, {rays}", "ms": 1e3 * sec, "flops": flops}
+    return {"name": f"render loss fwd+bwd, batch {batch}, {rays}", "ms": ms, "flops": flops}
 
 
 def _child(queue, fn, args):
@@ -104,8 +99,4 @@ def run(quick: bool = False) -> list[dict]:
 
 
 if __name__ == "__main__":
-    from lerobot_gstvla.scripts.bench import main
-
-    parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--quick", action="store_true")
-    main(["--sections", "gst"] + (["--quick"] if parser.parse_args().quick else []))
+    section_main("gst")

@@ -25,7 +25,7 @@ import numpy as np  # noqa: E402
 from matplotlib.patches import Ellipse  # noqa: E402
 
 from .dacot.schema import WAYPOINTS, DaCoT, parse, render  # noqa: E402
-from .envs.camera import project  # noqa: E402
+from .envs.poses import project  # noqa: E402
 
 MIN_DEPTH_M = 1e-3  # Gaussians closer than this (or behind the camera) are not projected
 OPACITY_CMAP = "viridis"
@@ -137,15 +137,15 @@ def capture(
     resolution of the same camera: K is rescaled to it)."""
     import torch
 
-    from .configuration_gstvla import OBS_DEPTH, OBS_INTRINSICS
+    from .keys import CameraKeys
     from .model.geometry import resize_intrinsics
 
-    cam = policy.config.camera_name
-    images, K = batch[f"observation.images.{cam}"], batch[f"{OBS_INTRINSICS}.{cam}"]
+    keys = CameraKeys(policy.config.camera_name)
+    images, K = batch[keys.image], batch[keys.intrinsics]
     if images.shape[0] != 1:
         raise ValueError(f"capture draws one observation; the batch holds {images.shape[0]}")
     with torch.no_grad():
-        perception = policy.model.perceive(images, K, batch.get(f"{OBS_DEPTH}.{cam}"))
+        perception = policy.model.perceive(images, K, batch.get(keys.depth))
     g = perception.gst
     if g.field is None:
         raise ValueError(

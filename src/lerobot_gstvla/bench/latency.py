@@ -7,17 +7,17 @@ separate measurements and the table shows both. Batch 1, medians over the repeat
 preset is built from configs with random weights (SigLIP So400m/14, Qwen2.5-0.5B architecture), so
 it needs no download; its untrained LM may stop before ``COT_TOKENS`` (the row says how many it made).
 
-    python -m lerobot_gstvla.scripts.bench_latency [--quick]
+    python -m lerobot_gstvla.bench.latency [--quick]
 """
 
 from __future__ import annotations
 
-import argparse
 import statistics
-import time
 
 import torch
 
+from lerobot_gstvla.bench.cli import section_main
+from lerobot_gstvla.bench.timing import time_ms
 from lerobot_gstvla.model.gstvla import GSTVLAModel, ModelInputs
 from lerobot_gstvla.model.presets import paper_model_config, tiny_model_config
 from lerobot_gstvla.model.text import encode_instructions
@@ -46,23 +46,20 @@ def _inputs(model: GSTVLAModel) -> ModelInputs:
     )
 
 
-def measure_latency(model: GSTVLAModel, x: ModelInputs, repeats: int, sync=lambda: None):
-    """Medians of the phases (ms), the median total timed around the call (ms) and the CoT tokens made;
-    ``sync`` waits for queued device work before each clock read (CUDA)."""
-    model.sample_actions(x)  # warm-up
-    parts = {p: [] for p in PHASES}
-    totals, tokens = [], 0
-    for _ in range(repeats):
-        timings: dict[str, float] = {}
-        sync()
-        t0 = time.perf_counter()
-        out = model.sample_actions(x, timings=timings)
-        sync()
-        totals.append(1e3 * (time.perf_counter() - t0))
-        for p in PHASES:
-            parts[p].append(timings[p])
-        tokens = int(out.reasoning.cot_mask.sum())
-    return {p: statistics.median(v) for p, v in parts.items()}, statistics.median(totals), tokens
+def measure_latency(model: GSTVLAModel, x: ModelInputs, repeats: int, device=None, **sample_kwargs):
+    """Medians of the phases (ms), the median total timed around the call (ms) and the CoT tokens made,
+    over ``repeats`` calls of ``model.sample_actions(x, **sample_kwargs)`` after one warm-up; with a
+    CUDA ``device``, its queued work is waited for before each clock read."""
+    model.sample_actions(x, **sample_kwargs)  # warm-up
+    phases: list[dict[str, float]] = []
+
+    def call():
+        phases.append({})
+        return model.sample_actions(x, timings=phases[-1], **sample_kwargs)
+
+    total = time_ms(call, repeats, warmup=0, device=device)
+    med = {p: statistics.median(t[p] for t in phases) for p in PHASES}
+    return med, total.median_ms, int(total.result.reasoning.cot_mask.sum())
 
 
 def latency_rows(preset: str, repeats: int) -> list[dict]:
@@ -91,8 +88,4 @@ def run(quick: bool = False) -> list[dict]:
 
 
 if __name__ == "__main__":
-    from lerobot_gstvla.scripts.bench import main
-
-    parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--quick", action="store_true")
-    main(["--sections", "latency"] + (["--quick"] if parser.parse_args().quick else []))
+    section_main("latency")

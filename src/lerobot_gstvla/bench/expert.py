@@ -7,33 +7,21 @@
 - Encoders at 224 px: EfficientNet-Lite0 with the wheel's ImageNet weights, and SigLIP So400m/14-224
   built from its config with random weights (same compute as the real one; full mode only).
 
-    python -m lerobot_gstvla.scripts.bench_expert [--quick]
+    python -m lerobot_gstvla.bench.expert [--quick]   # columns: component | ms | params (M)
 """
 
 from __future__ import annotations
 
-import argparse
-import time
-
 import torch
 
+from lerobot_gstvla.bench.cli import section_main
+from lerobot_gstvla.bench.timing import time_ms
 from lerobot_gstvla.model.action_expert import FlowMatchingActionExpert
 from lerobot_gstvla.model.config import ActionExpertConfig, EncoderConfig
 from lerobot_gstvla.model.encoders import build_semantic_encoder
 
 STATE, ACTION, PAPER_VLM, PAPER_CONTEXT, ACTION_QUERIES = 7, 7, 896, 337, 16
 TINY = ActionExpertConfig(width=64, num_layers=2, num_heads=4, num_experts=4, expert_hidden=128)
-
-
-def timed_ms(fn, repeats: int) -> float:
-    """Median wall milliseconds of ``repeats`` calls after one warm-up call."""
-    fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return 1e3 * sorted(times)[len(times) // 2]
 
 
 def params_m(module: torch.nn.Module) -> float:
@@ -56,7 +44,7 @@ def flow_ode_row(
     torch.manual_seed(0)
     expert = FlowMatchingActionExpert(cfg, ACTION, STATE, context_dim).eval()
     inputs = expert_inputs(1, context_dim, context_len)
-    ms = timed_ms(lambda: expert.sample(*inputs), repeats)
+    ms = time_ms(lambda: expert.sample(*inputs), repeats).median_ms
     return {
         "name": f"flow ODE ({cfg.num_inference_steps} Euler steps, chunk {cfg.chunk_size}), {name}",
         "ms": ms,
@@ -78,7 +66,7 @@ def train_step_row(batch: int, repeats: int) -> dict:
 
     return {
         "name": f"flow loss fwd+bwd, paper expert, batch {batch}",
-        "ms": timed_ms(step, repeats),
+        "ms": time_ms(step, repeats).median_ms,
         "params_m": params_m(expert),
     }
 
@@ -87,7 +75,7 @@ def encoder_row(name: str, cfg: EncoderConfig, repeats: int) -> dict:
     torch.manual_seed(0)
     encoder = build_semantic_encoder(cfg)
     images = torch.rand(1, 3, cfg.image_size, cfg.image_size)
-    ms = timed_ms(lambda: encoder(images), repeats)
+    ms = time_ms(lambda: encoder(images), repeats).median_ms
     gh, gw = encoder.grid_size(cfg.image_size, cfg.image_size)
     return {
         "name": f"encoder {name} at {cfg.image_size} px -> {gh}x{gw}x{encoder.feature_dim}",
@@ -121,19 +109,5 @@ def run(quick: bool = False) -> list[dict]:
     return rows
 
 
-def print_table(rows: list[dict]) -> None:
-    width = max(len(r["name"]) for r in rows)
-    print(f"{'component':<{width}} | {'ms':>9} | params (M)")
-    print(f"{'-' * width}-|-{'-' * 9}-|-{'-' * 10}")
-    for r in rows:
-        print(f"{r['name']:<{width}} | {r['ms']:9.1f} | {r['params_m']:10.2f}")
-
-
 if __name__ == "__main__":
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument(
-        "--quick", action="store_true", help="fewer repeats, skip SigLIP and the training step"
-    )
-    args = parser.parse_args()
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
-    print_table(run(args.quick))
+    section_main("expert", columns={"name": "component", "ms": "ms", "params_m": "params (M)"})

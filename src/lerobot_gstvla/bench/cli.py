@@ -5,6 +5,8 @@ may carry ``flops`` (then the achieved GFLOP/s and its fraction of this machine'
 peak are shown), ``peak_rss_mb`` and section-specific columns (tokens/s, speed-ups, ...).
 
     gstvla-bench [--sections gst reasoning expert latency] [--quick] [--out bench.json]
+    python -m lerobot_gstvla.bench [...]            # the same
+    python -m lerobot_gstvla.bench.<section> [--quick] [--out ...]   # one section
 """
 
 from __future__ import annotations
@@ -13,56 +15,24 @@ import argparse
 import importlib
 import json
 import platform
-import time
+import sys
 from pathlib import Path
 
 import torch
 
+from lerobot_gstvla.bench.table import format_table
+from lerobot_gstvla.bench.timing import matmul_peak_gflops
+
 SECTIONS = {
-    "gst": "lerobot_gstvla.scripts.bench_gst",
-    "reasoning": "lerobot_gstvla.scripts.bench_reasoning",
-    "expert": "lerobot_gstvla.scripts.bench_expert",
-    "latency": "lerobot_gstvla.scripts.bench_latency",
+    "gst": "lerobot_gstvla.bench.perception",
+    "reasoning": "lerobot_gstvla.bench.decoding",
+    "expert": "lerobot_gstvla.bench.expert",
+    "latency": "lerobot_gstvla.bench.latency",
 }
 
 
-def matmul_peak_gflops(n: int = 2048, repeats: int = 5) -> float:
-    """This machine's achieved float32 peak: the best of ``repeats`` n x n matrix products."""
-    a, b = torch.randn(n, n), torch.randn(n, n)
-    a @ b
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        a @ b
-        best = min(best, time.perf_counter() - t0)
-    return 2 * n**3 / best / 1e9
-
-
-def format_table(rows: list[dict], peak: float) -> str:
-    fixed = ["section", "name", "ms", "GFLOP/s", "% peak", "peak_rss_mb"]
-    extra = sorted({k for r in rows for k in r} - set(fixed) - {"flops"})
-    header = fixed + extra
-    lines = []
-    for r in rows:
-        cells = dict(r)
-        if r.get("flops"):
-            gflops = r["flops"] / (r["ms"] / 1e3) / 1e9
-            cells["GFLOP/s"], cells["% peak"] = gflops, 100 * gflops / peak
-        lines.append([_fmt(cells.get(k, "")) for k in header])
-    widths = [max(len(h), *(len(line[i]) for line in lines)) for i, h in enumerate(header)]
-    out = [" | ".join(h.ljust(w) for h, w in zip(header, widths, strict=True))]
-    out.append("-|-".join("-" * w for w in widths))
-    out += [" | ".join(c.ljust(w) for c, w in zip(line, widths, strict=True)) for line in lines]
-    return "\n".join(out)
-
-
-def _fmt(v) -> str:
-    if isinstance(v, float):
-        return f"{v:.1f}" if abs(v) >= 10 else f"{v:.3g}"
-    return str(v)
-
-
-def main(argv: list[str] | None = None) -> None:
+def main(argv: list[str] | None = None, columns: dict[str, str] | None = None) -> None:
+    """Runs the sections and prints one table (``columns``: see ``format_table``)."""
     parser = argparse.ArgumentParser(description="GST-VLA benchmarks")
     parser.add_argument("--sections", nargs="+", default=list(SECTIONS), choices=list(SECTIONS))
     parser.add_argument("--quick", action="store_true", help="fewer repeats and sizes (smoke run)")
@@ -82,11 +52,16 @@ def main(argv: list[str] | None = None) -> None:
     for name in args.sections:
         print(f"running section {name} ...", flush=True)
         rows += importlib.import_module(SECTIONS[name]).run(args.quick)
-    print(format_table(rows, peak))
+    print(format_table(rows, peak, columns))
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps({"machine": machine, "rows": rows}, indent=2))
         print(f"wrote {args.out}")
+
+
+def section_main(section: str, columns: dict[str, str] | None = None) -> None:
+    """``python -m lerobot_gstvla.bench.<section> [--quick] [--out ...]``: the driver on one section."""
+    main(["--sections", section, *sys.argv[1:]], columns)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,251 @@
+"""Reading one demonstration of a LeRobotDataset for DA-CoT annotation (docs/annotation.md).
+
+:class:`EpisodeBuilder` turns the dataset frames of an episode into the :class:`Episode` that
+:func:`lerobot_gstvla.dacot.annotator.annotate_episode` annotates: depth (from the data, or the frozen
+metric depth expert), K (from the data, or a constant one), the object masks of the instruction's target
+(the simulator's segmentation, or an open-vocabulary detector), the place target, and the end-effector
+trajectory in the camera frame. :class:`EpisodeSourceConfig` holds the settings, which ``gstvla-annotate``
+takes as CLI flags (``--camera``, ``--locator``, ``--segmentation.*``, ``--detector.*``, ``--depth.*``,
+``--intrinsics.*``, ``--demo.*``).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from lerobot_gstvla.dacot.annotator import Episode
+from lerobot_gstvla.dacot.locators import (
+    DetectorLocator,
+    SegmentationLocator,
+    backproject_depth,
+    box_centre_point,
+    parse_instruction,
+)
+from lerobot_gstvla.keys import SIM_EE_POSE, SIM_GOAL, SIM_GRIPPER_OPEN, CameraKeys
+
+
+@dataclass
+class DepthConfig:
+    name: str | None = (
+        None  # metric depth model (Hub id or folder) for datasets without depth; None = required in data
+    )
+    input_size: int = 518  # shorter image side fed to it (Depth Anything V2: 518)
+    batch_size: int = 8  # frames per forward pass
+    device: str = "cpu"
+
+
+@dataclass
+class IntrinsicsConfig:
+    fovy: float | None = None  # vertical field of view (deg) of the camera, square pixels, centred
+    matrix: list[list[float]] | None = None  # or K itself, in pixels of the stored image
+
+
+@dataclass
+class DetectorConfig:
+    name: str = "google/owlv2-base-patch16-ensemble"  # open-vocabulary detector (Hub id or folder)
+    threshold: float = 0.1  # minimum box score; below it the object counts as not found
+    ring_fraction: float = 0.05  # support-plane ring around the box, fraction of the shorter image side
+    min_height_m: float = 0.01  # box pixels at least this far above the support plane are the object
+    device: str = "cpu"
+
+
+@dataclass
+class SegmentationConfig:
+    key: str | None = None  # instance segmentation key; None = sim.segmentation.<camera>
+    # names of ids 1..n; None = those the dataset records per instruction (the segmentation feature's
+    # info["labels"], written by gstvla-record)
+    labels: list[str] | None = None
+
+
+@dataclass
+class TrajectoryKeysConfig:
+    """Where the demonstration's end effector, gripper and place target are in the dataset (``--demo.*``)."""
+
+    ee_key: str = SIM_EE_POSE  # end-effector pose per frame: [x, y, z, qw, qx, qy, qz]
+    ee_frame: str = "world"  # "world" (mapped with extrinsics_key) or "camera"
+    extrinsics_key: str | None = None  # world_from_camera (4, 4); None = sim.camera_extrinsics.<camera>
+    gripper_key: str | None = SIM_GRIPPER_OPEN  # gripper opening (larger = more open); None = no events
+    gripper_index: int = 0  # entry of that feature
+    place_key: str | None = SIM_GOAL  # world place target (3,) used with --locator=segmentation
+
+
+@dataclass
+class EpisodeSourceConfig:
+    """Where an episode's inputs are and how the missing ones are made."""
+
+    camera: str = "front"  # the camera whose depth, K and masks are used
+    locator: str = "segmentation"  # "segmentation" (simulator masks) or "detector" (open-vocabulary)
+    segmentation: SegmentationConfig = field(default_factory=SegmentationConfig)
+    detector: DetectorConfig = field(default_factory=DetectorConfig)
+    depth: DepthConfig = field(default_factory=DepthConfig)
+    intrinsics: IntrinsicsConfig = field(default_factory=IntrinsicsConfig)
+    demo: TrajectoryKeysConfig = field(default_factory=TrajectoryKeysConfig)
+
+
+def constant_intrinsics(cfg: IntrinsicsConfig, height: int, width: int) -> np.ndarray:
+    if cfg.matrix is not None and cfg.fovy is not None:
+        raise ValueError("give either --intrinsics.fovy or --intrinsics.matrix, not both")
+    if cfg.matrix is not None:
+        K = np.asarray(cfg.matrix, np.float32)
+        if K.shape != (3, 3):
+            raise ValueError(f"--intrinsics.matrix must be 3 x 3, got shape {K.shape}")
+        return K
+    from lerobot_gstvla.model.geometry import intrinsics_from_fovy
+
+    return intrinsics_from_fovy(cfg.fovy, height, width).numpy()
+
+
+class EpisodeBuilder:
+    """Dataset frames of one episode -> :class:`Episode` (plus added depth and K written into the frames)."""
+
+    def __init__(self, cfg: EpisodeSourceConfig, meta, add_depth: bool, add_k: bool):
+        self.cfg, self.meta, self.fps = cfg, meta, meta.fps
+        keys = CameraKeys(cfg.camera)
+        self.image_key, self.depth_key, self.k_key = keys.image, keys.depth, keys.intrinsics
+        self.seg_key = cfg.segmentation.key or keys.segmentation
+        self.ext_key = cfg.demo.extrinsics_key or keys.extrinsics
+        self.expert = None
+        if add_depth:
+            from lerobot_gstvla.model.config import EncoderConfig
+            from lerobot_gstvla.model.encoders import build_depth_expert
+
+            enc = EncoderConfig(
+                depth_source="expert", depth_name=cfg.depth.name, depth_input_size=cfg.depth.input_size
+            )
+            self.expert = build_depth_expert(enc).to(cfg.depth.device)
+        shape = meta.features[self.image_key]["shape"]
+        self.K = constant_intrinsics(cfg.intrinsics, shape[0], shape[1]) if add_k else None
+        self.locator, self.warnings = self._locator(), []
+        self.tick = lambda stage: None  # progress of the slow per-frame steps (set by the run to the bar)
+
+    def _locator(self):
+        cfg, feats = self.cfg, self.meta.features
+        if cfg.locator == "segmentation":
+            if self.seg_key not in feats:
+                logging.warning(
+                    "no %s in the dataset and no detector (--locator=detector): c1, c2 and c3 are marked "
+                    "invalid on every frame; only c4 (waypoints) is annotated",
+                    self.seg_key,
+                )
+                return None
+            labels = cfg.segmentation.labels
+            if labels is None:
+                labels = (feats[self.seg_key].get("info") or {}).get("labels")
+            if labels is None:
+                raise ValueError(
+                    f"{self.seg_key} has no object names (its feature info has no 'labels'): give the names "
+                    f"of ids 1..n as --segmentation.labels='[\"red cube\", ...]'"
+                )
+            return SegmentationLocator(labels)
+        if cfg.locator == "detector":
+            d = cfg.detector
+            return DetectorLocator(d.name, d.threshold, d.ring_fraction, d.min_height_m, d.device)
+        raise ValueError(f"--locator={cfg.locator!r}: expected 'segmentation' or 'detector'")
+
+    def add_depth_and_k(self, frames: list[dict]) -> None:
+        if self.expert is not None:
+            bs = self.cfg.depth.batch_size
+            for i in range(0, len(frames), bs):
+                rgb = (
+                    torch.stack([f[self.image_key] for f in frames[i : i + bs]])
+                    .float()
+                    .to(self.cfg.depth.device)
+                )
+                depth = self.expert(rgb).cpu()  # (b, 1, H, W) metres
+                for f, d in zip(frames[i : i + bs], depth, strict=True):
+                    f[self.depth_key] = d
+                self.tick(f"depth {min(i + bs, len(frames))}/{len(frames)}")
+        if self.K is not None:
+            for f in frames:
+                f[self.k_key] = torch.from_numpy(self.K)
+
+    def episode(self, frames: list[dict]) -> Episode:
+        depth = np.stack([f[self.depth_key][0].numpy() for f in frames]).astype(np.float64)  # (T, H, W) m
+        K = np.stack([f[self.k_key].numpy() for f in frames]).astype(np.float64)  # (T, 3, 3)
+        instruction = frames[0]["task"]
+        target, place_phrase = parse_instruction(instruction)
+        masks, place, target_is_place = [None] * len(frames), None, False
+        if self.locator is not None and target is not None:
+            if isinstance(self.locator, SegmentationLocator):
+                masks = [self.locator.mask(f[self.seg_key].numpy(), target, instruction) for f in frames]
+                place = self._world_points(frames, self.cfg.demo.place_key)
+                # "move the gripper to the purple target": no segmented object, the place is the target
+                target_is_place = (
+                    self.locator.object_index(target, instruction) is None and place_phrase is not None
+                )
+            else:
+                masks, place = self._detect(frames, depth, K, target, place_phrase)
+        ee_pos, ee_rot = self._ee(frames)
+        gripper = None
+        if self.cfg.demo.gripper_key and self.cfg.demo.gripper_key in frames[0]:
+            gripper = np.array(
+                [
+                    np.asarray(f[self.cfg.demo.gripper_key]).reshape(-1)[self.cfg.demo.gripper_index]
+                    for f in frames
+                ],
+                np.float64,
+            )
+        return Episode(depth, K, masks, self.fps, ee_pos, ee_rot, gripper, place, target_is_place)
+
+    def _detect(self, frames, depth, K, target, place_phrase):
+        masks, place = [], np.full((len(frames), 3), np.nan)
+        phrases = [target] + ([place_phrase] if place_phrase else [])
+        for t, f in enumerate(frames):
+            rgb = np.round(f[self.image_key].numpy().transpose(1, 2, 0) * 255).astype(np.uint8)  # (H, W, 3)
+            points, ok = backproject_depth(depth[t], K[t])
+            found = self.locator.detect(rgb, phrases)
+            masks.append(None if found[0] is None else self.locator.box_mask(found[0][0], points, ok))
+            if len(found) > 1 and found[1] is not None:
+                place[t] = box_centre_point(found[1][0], points, ok)
+            self.tick(f"detecting {t + 1}/{len(frames)}")
+        return masks, place
+
+    def _world_from_camera(self, frames) -> np.ndarray | None:
+        if self.ext_key not in frames[0]:
+            return None
+        return np.stack([f[self.ext_key].numpy() for f in frames]).astype(np.float64)  # (T, 4, 4)
+
+    def _world_points(self, frames, key: str | None) -> np.ndarray | None:
+        T = self._world_from_camera(frames)
+        if not key or key not in frames[0] or T is None:
+            self._warn(f"no {key} with {self.ext_key} in the dataset: object_to_target (c3) is invalid")
+            return None
+        p = np.stack([f[key].numpy() for f in frames]).astype(np.float64)  # (T, 3) world
+        return np.einsum("tji,tj->ti", T[:, :3, :3], p - T[:, :3, 3])  # R^T (p - t)
+
+    def _ee(self, frames):
+        from lerobot_gstvla.envs.poses import quat_to_mat
+
+        key = self.cfg.demo.ee_key
+        if key not in frames[0]:
+            self._warn(
+                f"no {key} in the dataset: c2 and c4 (need the demonstration's end-effector) are invalid"
+            )
+            return None, None
+        pose = np.stack([np.asarray(f[key]).reshape(-1) for f in frames]).astype(np.float64)
+        if pose.shape[1] != 7:
+            raise ValueError(
+                f"--demo.ee_key={key} must hold [x, y, z, qw, qx, qy, qz], got {pose.shape[1]} values"
+            )
+        rot = np.stack([quat_to_mat(q) for q in pose[:, 3:]])
+        if self.cfg.demo.ee_frame == "camera":
+            return pose[:, :3], rot
+        if self.cfg.demo.ee_frame != "world":
+            raise ValueError(f"--demo.ee_frame={self.cfg.demo.ee_frame!r}: expected 'world' or 'camera'")
+        T = self._world_from_camera(frames)
+        if T is None:
+            raise KeyError(
+                f"--demo.ee_frame=world needs the camera pose {self.ext_key} (world_from_camera, 4 x 4); "
+                "set --demo.extrinsics_key or --demo.ee_frame=camera"
+            )
+        R = T[:, :3, :3]
+        return np.einsum("tji,tj->ti", R, pose[:, :3] - T[:, :3, 3]), np.einsum("tji,tjk->tik", R, rot)
+
+    def _warn(self, message: str) -> None:
+        if message not in self.warnings:
+            self.warnings.append(message)
+            logging.warning(message)
