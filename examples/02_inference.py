@@ -16,7 +16,7 @@ from lerobot.policies.factory import make_policy, make_pre_post_processors
 import lerobot_policy_gstvla  # noqa: F401  (registers the plugin)
 from lerobot_gstvla.configuration_gstvla import GSTVLAConfig
 from lerobot_gstvla.dacot.schema import render_text
-from lerobot_gstvla.visualize import single_frame_batch
+from lerobot_gstvla.figures import single_frame_batch
 
 parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
 parser.add_argument("--root", default="/tmp/gstvla_example_data", help="where the example dataset is written")

@@ -4,7 +4,7 @@ Each section module exposes ``run(quick) -> list[dict]``; a row has at least ``n
 may carry ``flops`` (then the achieved GFLOP/s and its fraction of this machine's measured matmul
 peak are shown), ``peak_rss_mb`` and section-specific columns (tokens/s, speed-ups, ...).
 
-    gstvla-bench [--sections gst reasoning expert latency] [--quick] [--out bench.json]
+    gstvla-bench [--sections gst reasoning expert latency policies] [--quick] [--out bench.json]
     python -m lerobot_gstvla.bench [...]            # the same
     python -m lerobot_gstvla.bench.<section> [--quick] [--out ...]   # one section
 """
@@ -28,6 +28,7 @@ SECTIONS = {
     "reasoning": "lerobot_gstvla.bench.decoding",
     "expert": "lerobot_gstvla.bench.expert",
     "latency": "lerobot_gstvla.bench.latency",
+    "policies": "lerobot_gstvla.bench.policies",
 }
 
 
