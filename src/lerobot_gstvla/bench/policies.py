@@ -13,8 +13,8 @@ alone. Rows per policy:
 - ``train step``: forward, backward and an AdamW step at batch 8 (GST-VLA: stage 2, all three losses).
 
 ACT is configured as the demo's baseline (chunk 10, 5 actions per inference, as the GST-VLA tiny preset);
-Diffusion Policy keeps LeRobot's defaults (horizon 16, 8 actions per inference, 100 DDPM steps),
-with the 84 px random crop of its default config.
+Diffusion Policy keeps LeRobot 0.7's defaults (2 observation steps, horizon 64, 32 actions per inference,
+100 DDPM steps, no crop).
 
     python -m lerobot_gstvla.bench.policies [--quick]
 """
