@@ -62,6 +62,29 @@ def test_an_import_path_step_is_refused_before_it_runs(checkpoint, tmp_path, tru
     assert not marker.exists()
 
 
+def test_the_text_step_reads_the_reasoning_config_and_old_text_fields_are_named(checkpoint, tmp_path):
+    cfg, path = checkpoint
+    spec = json.loads((path / "policy_preprocessor.json").read_text())
+    (text,) = [s for s in spec["steps"] if s.get("registry_name") == "gstvla_text_processor"]
+    assert set(text["config"]) == {"tokenizer_json", "pad_token", "eos_token", "reasoning"}
+    assert text["config"]["reasoning"]["max_cot_tokens"] == cfg.reasoning.max_cot_tokens == 96
+    assert text["config"]["reasoning"]["thoughts"] == ["c1", "c2", "c3", "c4"]
+    old = tmp_path / "old"
+    old.mkdir()
+    for f in path.iterdir():
+        (old / f.name).write_bytes(f.read_bytes())
+    saved = text["config"].pop("reasoning")  # the layout of checkpoints saved before 2026-12-16
+    text["config"] |= {
+        k: saved[k]
+        for k in ("max_instruction_tokens", "max_cot_tokens", "thoughts", "cot_decimals", "use_cot")
+    }
+    (old / "policy_preprocessor.json").write_text(json.dumps(spec))
+    with pytest.raises(
+        ValueError, match=r"policy_preprocessor.json: step \d+ 'gstvla_text_processor' holds \['cot_decimals'"
+    ):
+        make_pre_post_processors(cfg, pretrained_path=str(old))
+
+
 def test_an_unknown_step_name_and_a_broken_file_name_the_file(checkpoint, tmp_path):
     cfg, path = checkpoint
     bad = tmp_path / "bad"

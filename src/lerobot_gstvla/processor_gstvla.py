@@ -58,6 +58,8 @@ MIN_VALID_DEPTH_FRACTION = 0.05
 # ... and a median within this factor of the median depth of the data the policy was trained on:
 # a depth stream in the wrong scale (x10, x0.1) is caught although its median is a plausible distance.
 DEPTH_SCALE_TOLERANCE = 4.0
+# Fields of the text step's saved config before it stored the whole reasoning config.
+LEGACY_TEXT_FIELDS = ("max_instruction_tokens", "max_cot_tokens", "thoughts", "cot_decimals", "use_cot")
 # DA-CoT target values are metres and unit vectors; anything larger is a corrupt annotation.
 DACOT_MAX_ABS = 10.0
 
@@ -472,6 +474,18 @@ def check_processor_file(path: Path) -> None:
             raise ValueError(
                 f"{path}: step {i} {name!r} is registered by {cls.__module__}, neither LeRobot nor "
                 f"GST-VLA; refusing it"
+            )
+        legacy = (
+            sorted(set(entry.get("config", {})) & set(LEGACY_TEXT_FIELDS))
+            if name == "gstvla_text_processor"
+            else []
+        )
+        if legacy:
+            raise ValueError(
+                f"{path}: step {i} {name!r} holds {legacy}, the text settings of GST-VLA checkpoints saved "
+                f"before the step stored the policy's reasoning config; replace them by "
+                f'"reasoning": <the "reasoning" section of config.json> (its max_cot_tokens and '
+                f"thoughts are what the step used), or save the processors again"
             )
 
 

@@ -1,0 +1,170 @@
+"""``gstvla-analyze``: where a checkpoint's Gaussian tokens put their pooling attention, and their opacities.
+
+    gstvla-analyze --policy.path=<run>/checkpoints/last/pretrained_model \\
+        --dataset.repo_id=local/fetch --dataset.root=DIR [--frames=64] [--out=outputs/analysis]
+
+The dataset needs the simulator's segmentation of the policy's camera (``sim.segmentation.<cam>``, as
+``gstvla-record`` writes it) and the names of its ids (recorded in that feature, or ``--labels``). Frames
+are taken evenly over the dataset; those whose instruction names no segmented object (reach) are
+skipped. Writes ``analysis.json``, ``analysis.md`` and ``analysis.png`` (the measured shares beside the
+paper's ranges, opacity histograms) to ``--out``; the method is in :mod:`lerobot_gstvla.analysis`.
+"""
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from lerobot.configs import parser
+from lerobot.configs.policies import PreTrainedConfig
+from tqdm import tqdm
+
+import lerobot_gstvla  # noqa: F401  (registers the policy config)
+from lerobot_gstvla.analysis import NULL_OPACITY, AttentionStats, patch_surfaces, shares_figure
+from lerobot_gstvla.bench.table import format_table
+from lerobot_gstvla.dacot.locators import SegmentationLocator, parse_instruction
+from lerobot_gstvla.keys import CameraKeys
+
+
+@dataclass
+class AnalyzeDatasetConfig:
+    repo_id: str = "local/gstvla_fetch"
+    root: str | None = None  # None = $HF_LEROBOT_HOME/<repo_id>
+
+
+@dataclass
+class AnalyzeConfig:
+    policy: PreTrainedConfig | None = None  # --policy.path=<ckpt>/pretrained_model
+    dataset: AnalyzeDatasetConfig = field(default_factory=AnalyzeDatasetConfig)
+    frames: int = 64  # frames analysed, evenly spaced over the dataset
+    labels: list[str] | None = None  # names of segmentation ids 1..n; None = those recorded in the dataset
+    out: str = "outputs/analysis"
+    device: str = "cpu"
+
+    def __post_init__(self):
+        path = parser.get_path_arg("policy")
+        if path:
+            overrides = parser.get_cli_overrides("policy") or []
+            self.policy = PreTrainedConfig.from_pretrained(path, cli_overrides=overrides)
+            self.policy.pretrained_path = Path(path)
+
+    def validate(self) -> None:
+        if self.policy is None or getattr(self.policy, "pretrained_path", None) is None:
+            raise ValueError(
+                "give a checkpoint: --policy.path=<output_dir>/checkpoints/last/pretrained_model"
+            )
+        if self.frames < 1:
+            raise ValueError(f"--frames={self.frames} must be >= 1")
+
+    @classmethod
+    def __get_path_fields__(cls) -> list[str]:
+        return ["policy"]
+
+
+def analyze(cfg: AnalyzeConfig) -> tuple[list[dict], Path]:
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    cfg.validate()
+    from lerobot_gstvla.modeling_gstvla import GSTVLAPolicy
+    from lerobot_gstvla.processor_gstvla import GSTVLACameraProcessorStep
+
+    policy = GSTVLAPolicy.from_pretrained(cfg.policy.pretrained_path, config=cfg.policy).to(cfg.device).eval()
+    pc = policy.config
+    keys = CameraKeys(pc.camera_name)
+    ds = LeRobotDataset(cfg.dataset.repo_id, root=cfg.dataset.root, depth_output_unit="m")
+    if keys.segmentation not in ds.meta.features:
+        raise KeyError(
+            f"{keys.segmentation} is not in the dataset: record it with gstvla-record --segmentation=true"
+        )
+    labels = cfg.labels or (ds.meta.features[keys.segmentation].get("info") or {}).get("labels")
+    if labels is None:
+        raise ValueError(
+            f"{keys.segmentation} has no recorded object names: give --labels='[\"red cube\", ...]'"
+        )
+    locator = SegmentationLocator(labels)
+    # The camera step of the policy's preprocessor: RGB, depth and K at the model's resolution.
+    camera = GSTVLACameraProcessorStep(
+        camera=pc.camera_name,
+        image_size=pc.encoder.image_size,
+        depth_unit="m",
+        intrinsics=pc.intrinsics.get(pc.camera_name),
+        require_depth=pc.encoder.depth_source == "observation",
+    )
+    size, patch = pc.encoder.image_size, policy.model.semantic_encoder.patch_size
+    stats, skipped = AttentionStats(), 0
+    for i in tqdm(
+        np.linspace(0, len(ds) - 1, cfg.frames).round().astype(int), desc="gstvla-analyze", unit="frame"
+    ):
+        frame = ds[int(i)]
+        target, _ = parse_instruction(frame["task"])
+        index = None if target is None else locator.object_index(target, frame["task"])
+        if index is None:
+            skipped += 1
+            continue
+        obs = {k: frame[k][None] for k in (keys.image, keys.depth, keys.intrinsics) if k in frame}
+        obs = camera.observation(obs)
+        depth = obs.get(keys.depth)
+        with torch.no_grad():
+            p = policy.model.perceive(
+                obs[keys.image].to(cfg.device),
+                obs[keys.intrinsics].to(cfg.device),
+                None if depth is None else depth.to(cfg.device),
+            )
+        g = p.gst
+        if g.pool_attention is None or g.field is None:
+            raise ValueError(
+                "the checkpoint has no attention pooling over Gaussians (an ablation): nothing to analyse"
+            )
+        surface = patch_surfaces(frame[keys.segmentation], index + 1, size, patch)
+        stats.add(
+            g.pool_attention[0].cpu(),
+            g.field.opacities[0].cpu(),
+            (g.field.valid[0] & g.raw_mask[0]).cpu(),
+            surface,
+        )
+    if not stats.object_patches:
+        raise ValueError(f"none of the {cfg.frames} frames names a segmented object: nothing to analyse")
+    rows = stats.table()
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "analysis.json").write_text(
+        json.dumps(
+            {
+                "rows": rows,
+                "frames": len(stats.object_patches),
+                "skipped_frames": skipped,
+                "checkpoint": str(cfg.policy.pretrained_path),
+                "dataset": cfg.dataset.root or cfg.dataset.repo_id,
+            },
+            indent=2,
+        )
+    )
+    table = format_table(
+        rows,
+        columns={k: k for k in ("quantity", "mean", "std", "median", f"below {NULL_OPACITY}", "paper", "n")},
+    )
+    (out / "analysis.md").write_text(table + "\n")
+    shares_figure(stats, out / "analysis.png")
+    print(table)
+    print(
+        f"{len(stats.object_patches)} frames ({skipped} without a segmented target skipped); "
+        f"median object patches per frame {int(np.median(stats.object_patches))}; wrote {out}"
+    )
+    return rows, out
+
+
+@parser.wrap()
+def main_config(cfg: AnalyzeConfig):
+    return analyze(cfg)
+
+
+def main():
+    from lerobot.utils.utils import init_logging
+
+    init_logging()
+    main_config()
+
+
+if __name__ == "__main__":
+    main()
