@@ -52,6 +52,16 @@ class EncoderConfig:
     depth_input_size: int = 518
     # Side of the square image the encoders see (docs/method.md §0: H = W = 224).
     image_size: int = 224
+    # efficientnet_lite0 only: the stride of the fine stage whose grid the patches are, 16 (112 channels)
+    # or 8 (40 channels, four times the patches: for objects smaller than a 16 px patch). SigLIP's patch
+    # is its own (14 for So400m/14).
+    feature_stride: int = 16
+
+    def __post_init__(self):
+        if self.feature_stride not in (8, 16):
+            raise ValueError(f"encoder.feature_stride={self.feature_stride}; expected 16 or 8")
+        if self.semantic != "efficientnet_lite0" and self.feature_stride != 16:
+            raise ValueError("encoder.feature_stride applies to encoder.semantic=efficientnet_lite0 only")
 
 
 @dataclass

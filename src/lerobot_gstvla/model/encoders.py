@@ -16,7 +16,9 @@ Semantic encoders return dense patch features (B, N_p, C) in row-major grid orde
   stride-16 stage (112 channels, texture and parts) concatenated with the final 1280-channel head
   features (stride 32, the layer the ImageNet classifier reads, bilinearly upsampled 2x): C = 1392,
   patch 16, a 14 x 14 grid at 224 px. Stride 32 alone would give a 7 x 7 grid, too coarse for a
-  Gaussian per patch; the stride-16 stage alone carries little semantic content.
+  Gaussian per patch; the stride-16 stage alone carries little semantic content. ``feature_stride=8``
+  takes the stride-8 stage instead (40 channels, head upsampled 4x: C = 1320, patch 8, four times the
+  patches), for objects smaller than a 16 px patch.
 
 The depth expert is Depth Anything V2 *metric* through ``AutoModelForDepthEstimation``: ImageNet
 normalisation, the image resized (bicubic) to ``depth_input_size`` on its shorter side rounded to the
@@ -135,18 +137,17 @@ def efficientnet_lite0_weights() -> dict[str, Tensor]:
 
 
 class EfficientNetLite0Encoder(SemanticEncoder):
-    """timm efficientnet_lite0 with ImageNet weights: [stride-16 stage ; upsampled head] -> (B, N_p, C)."""
+    """timm efficientnet_lite0 with ImageNet weights: [fine stage ; upsampled head] -> (B, N_p, C)."""
 
-    stride = 16  # the patch grid of the stride-16 stage (module docstring)
-
-    def __init__(self):
+    def __init__(self, stride: int = 16):
         super().__init__()
         import timm
 
+        self.stride = stride  # the patch grid is the fine stage's (module docstring)
         self.model = timm.create_model("efficientnet_lite0", pretrained=False)
         self.load_wheel_weights()
         stage = next(f for f in self.model.feature_info if f["reduction"] == self.stride)
-        self.split = int(stage["module"].split(".")[1]) + 1  # blocks[:split] reach stride 16
+        self.split = int(stage["module"].split(".")[1]) + 1  # blocks[:split] reach the fine stage
         self.feature_dim = stage["num_chs"] + self.model.num_features
         self.patch_size = self.stride
         self.freeze()
@@ -175,8 +176,8 @@ class EfficientNetLite0Encoder(SemanticEncoder):
         m = self.model
         x = m.bn1(m.conv_stem(images * 2 - 1))  # [-1, 1] inputs
         x = m.blocks[: self.split](x)
-        fine = x  # (B, 112, gh, gw) stride 16
-        coarse = m.bn2(m.conv_head(m.blocks[self.split :](x)))  # (B, 1280, gh/2, gw/2) stride 32
+        fine = x  # (B, 112, gh, gw) at stride 16, (B, 40, gh, gw) at stride 8
+        coarse = m.bn2(m.conv_head(m.blocks[self.split :](x)))  # (B, 1280, H/32, W/32) stride 32
         coarse = F.interpolate(coarse, size=(gh, gw), mode="bilinear", align_corners=False)
         return torch.cat([fine, coarse], dim=1).flatten(2).transpose(1, 2)  # (B, gh*gw, C)
 
@@ -264,7 +265,7 @@ def build_semantic_encoder(cfg: EncoderConfig) -> SemanticEncoder:
     if cfg.semantic == "siglip":
         return SiglipEncoder.from_config(cfg)
     if cfg.semantic == "efficientnet_lite0":
-        return EfficientNetLite0Encoder()
+        return EfficientNetLite0Encoder(cfg.feature_stride)
     raise ValueError(f"EncoderConfig.semantic={cfg.semantic!r}: expected 'siglip' or 'efficientnet_lite0'")
 
 

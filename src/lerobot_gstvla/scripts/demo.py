@@ -57,6 +57,9 @@ class DemoConfig:
     episode_length: int | None = None  # None: each task's own time limit
     cot_frames: int = 40  # held-out frames for DA-CoT accuracy and latency
     baseline: bool = False  # also ACT and the no-DA-CoT / dense-depth ablations
+    # extra lerobot-train flags of GST-VLA's stage 1 (later stages inherit them through --policy.path),
+    # e.g. '["--policy.encoder.feature_stride=8"]'
+    policy_overrides: list[str] = field(default_factory=list)
     resume: bool = True  # reuse finished steps found in output_dir
 
 
@@ -270,11 +273,14 @@ class Demo:
     def main(self) -> dict:
         c = self.cfg
         self.record()
-        ckpts = {"GST-VLA": self.train_gstvla("gstvla")}
+        ckpts = {"GST-VLA": self.train_gstvla("gstvla", self.cfg.policy_overrides)}
         if c.baseline:
-            ckpts["no DA-CoT (L_CoT = 0)"] = self.train_gstvla("no_cot", ["--policy.reasoning.use_cot=false"])
+            extra = c.policy_overrides
+            ckpts["no DA-CoT (L_CoT = 0)"] = self.train_gstvla(
+                "no_cot", [*extra, "--policy.reasoning.use_cot=false"]
+            )
             ckpts["dense depth tokens"] = self.train_gstvla(
-                "dense_depth", ["--policy.gst.token_type=dense_depth"]
+                "dense_depth", [*extra, "--policy.gst.token_type=dense_depth"]
             )
             ckpts["ACT (RGB + state)"] = self.train_act()
         evals = {name: self.evaluate(_slug(name), path) for name, path in ckpts.items()}
