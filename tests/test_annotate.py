@@ -16,6 +16,7 @@ pytest.importorskip("mujoco")
 
 from lerobot.datasets.dataset_tools import remove_feature  # noqa: E402
 from lerobot.datasets.lerobot_dataset import LeRobotDataset  # noqa: E402
+from tiny_models import TINY_DEPTH  # noqa: E402
 
 import lerobot_gstvla.scripts.annotate as script  # noqa: E402
 from lerobot_gstvla.dacot.episodes import DepthConfig, IntrinsicsConfig  # noqa: E402
@@ -28,25 +29,6 @@ from lerobot_gstvla.scripts.annotate import AnnotateConfig, InputDatasetConfig  
 from lerobot_gstvla.scripts.record import RecordConfig, RecordDatasetConfig, record  # noqa: E402
 
 SIZE = 128
-TINY_DEPTH = {
-    "backbone_config": {
-        "model_type": "dinov2",
-        "hidden_size": 32,
-        "num_hidden_layers": 4,
-        "num_attention_heads": 2,
-        "intermediate_size": 64,
-        "patch_size": 14,
-        "image_size": 56,
-        "out_indices": [1, 2, 3, 4],
-        "reshape_hidden_states": False,
-    },
-    "reassemble_hidden_size": 32,
-    "neck_hidden_sizes": [8, 16, 32, 32],
-    "fusion_hidden_size": 16,
-    "head_hidden_size": 8,
-    "depth_estimation_type": "metric",
-    "max_depth": 20,
-}
 
 
 def _cfg(root, out, **kw) -> AnnotateConfig:

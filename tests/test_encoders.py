@@ -7,6 +7,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 from PIL import Image
+from tiny_models import TINY_DEPTH, TINY_SIGLIP
 from transformers import AutoModelForDepthEstimation, DepthAnythingConfig, SiglipConfig, SiglipModel
 
 from lerobot_gstvla.model.config import SIGLIP_SO400M_14_224, EncoderConfig
@@ -16,34 +17,6 @@ from lerobot_gstvla.model.encoders import (
     build_semantic_encoder,
     efficientnet_lite0_weights,
 )
-
-TINY_SIGLIP = {
-    "hidden_size": 32,
-    "intermediate_size": 64,
-    "num_hidden_layers": 2,
-    "num_attention_heads": 2,
-    "patch_size": 14,
-    "image_size": 56,
-}
-TINY_DEPTH = {
-    "backbone_config": {
-        "model_type": "dinov2",
-        "hidden_size": 32,
-        "num_hidden_layers": 4,
-        "num_attention_heads": 2,
-        "intermediate_size": 64,
-        "patch_size": 14,
-        "image_size": 56,
-        "out_indices": [1, 2, 3, 4],
-        "reshape_hidden_states": False,
-    },
-    "reassemble_hidden_size": 32,
-    "neck_hidden_sizes": [8, 16, 32, 32],
-    "fusion_hidden_size": 16,
-    "head_hidden_size": 8,
-    "depth_estimation_type": "metric",
-    "max_depth": 20,
-}
 
 
 def assert_frozen(encoder):

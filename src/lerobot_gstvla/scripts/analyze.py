@@ -17,7 +17,6 @@ from pathlib import Path
 import numpy as np
 import torch
 from lerobot.configs import parser
-from lerobot.configs.policies import PreTrainedConfig
 from tqdm import tqdm
 
 import lerobot_gstvla  # noqa: F401  (registers the policy config)
@@ -25,6 +24,7 @@ from lerobot_gstvla.analysis import NULL_OPACITY, AttentionStats, patch_surfaces
 from lerobot_gstvla.bench.table import format_table
 from lerobot_gstvla.dacot.locators import SegmentationLocator, parse_instruction
 from lerobot_gstvla.keys import CameraKeys
+from lerobot_gstvla.scripts.checkpoint_arg import CheckpointArg
 
 
 @dataclass
@@ -34,32 +34,17 @@ class AnalyzeDatasetConfig:
 
 
 @dataclass
-class AnalyzeConfig:
-    policy: PreTrainedConfig | None = None  # --policy.path=<ckpt>/pretrained_model
+class AnalyzeConfig(CheckpointArg):
     dataset: AnalyzeDatasetConfig = field(default_factory=AnalyzeDatasetConfig)
     frames: int = 64  # frames analysed, evenly spaced over the dataset
     labels: list[str] | None = None  # names of segmentation ids 1..n; None = those recorded in the dataset
     out: str = "outputs/analysis"
     device: str = "cpu"
 
-    def __post_init__(self):
-        path = parser.get_path_arg("policy")
-        if path:
-            overrides = parser.get_cli_overrides("policy") or []
-            self.policy = PreTrainedConfig.from_pretrained(path, cli_overrides=overrides)
-            self.policy.pretrained_path = Path(path)
-
     def validate(self) -> None:
-        if self.policy is None or getattr(self.policy, "pretrained_path", None) is None:
-            raise ValueError(
-                "give a checkpoint: --policy.path=<output_dir>/checkpoints/last/pretrained_model"
-            )
+        self.require_checkpoint()
         if self.frames < 1:
             raise ValueError(f"--frames={self.frames} must be >= 1")
-
-    @classmethod
-    def __get_path_fields__(cls) -> list[str]:
-        return ["policy"]
 
 
 def analyze(cfg: AnalyzeConfig) -> tuple[list[dict], Path]:

@@ -17,11 +17,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from lerobot.configs import parser
-from lerobot.configs.policies import PreTrainedConfig
 from lerobot.envs.configs import EnvConfig
 
 import lerobot_gstvla  # noqa: F401  (registers the policy config and the env types)
 from lerobot_gstvla.keys import OBS_DACOT, OBS_DACOT_VALID, OBS_STATE, CameraKeys
+from lerobot_gstvla.scripts.checkpoint_arg import CheckpointArg
 
 
 @dataclass
@@ -32,8 +32,7 @@ class VisualizeDatasetConfig:
 
 
 @dataclass
-class VisualizeConfig:
-    policy: PreTrainedConfig | None = None  # --policy.path=<ckpt>/pretrained_model
+class VisualizeConfig(CheckpointArg):
     dataset: VisualizeDatasetConfig = field(default_factory=VisualizeDatasetConfig)
     env: EnvConfig | None = None  # --env.type=gstvla_fetch --env.task=... for a live observation
     frame: int = 0  # global frame index in the dataset
@@ -46,28 +45,14 @@ class VisualizeConfig:
     dpi: int = 100  # the PNG is 16 x 10 inches at this dpi
     device: str = "cpu"  # where the policy runs
 
-    def __post_init__(self):
-        path = parser.get_path_arg("policy")
-        if path:
-            overrides = parser.get_cli_overrides("policy") or []
-            self.policy = PreTrainedConfig.from_pretrained(path, cli_overrides=overrides)
-            self.policy.pretrained_path = Path(path)
-
     def validate(self) -> None:
         """Checked before anything slow runs (errors raised while draccus parses would be re-wrapped)."""
-        if self.policy is None or getattr(self.policy, "pretrained_path", None) is None:
-            raise ValueError(
-                "give a checkpoint: --policy.path=<output_dir>/checkpoints/last/pretrained_model"
-            )
+        self.require_checkpoint()
         if (self.env is None) == (self.dataset.repo_id is None):
             raise ValueError(
                 "give exactly one source: --dataset.repo_id=... (with --dataset.root, --frame) "
                 "or --env.type=gstvla_fetch (with --env.task, --seed)"
             )
-
-    @classmethod
-    def __get_path_fields__(cls) -> list[str]:
-        return ["policy"]
 
 
 def dataset_observation(cfg: VisualizeConfig, depth_unit: str) -> dict:

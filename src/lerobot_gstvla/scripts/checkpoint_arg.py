@@ -1,0 +1,31 @@
+"""The ``--policy.path=<checkpoint>`` argument of the plugin's commands that read a trained policy
+(``gstvla-visualize``, ``gstvla-analyze``): the saved config is loaded with the CLI's ``--policy.*``
+overrides, as ``lerobot-eval`` does."""
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from lerobot.configs import parser
+from lerobot.configs.policies import PreTrainedConfig
+
+
+@dataclass
+class CheckpointArg:
+    policy: PreTrainedConfig | None = None  # --policy.path=<ckpt>/pretrained_model
+
+    def __post_init__(self):
+        path = parser.get_path_arg("policy")
+        if path:
+            overrides = parser.get_cli_overrides("policy") or []
+            self.policy = PreTrainedConfig.from_pretrained(path, cli_overrides=overrides)
+            self.policy.pretrained_path = Path(path)
+
+    def require_checkpoint(self) -> None:
+        if self.policy is None or getattr(self.policy, "pretrained_path", None) is None:
+            raise ValueError(
+                "give a checkpoint: --policy.path=<output_dir>/checkpoints/last/pretrained_model"
+            )
+
+    @classmethod
+    def __get_path_fields__(cls) -> list[str]:
+        return ["policy"]
