@@ -20,7 +20,6 @@ from lerobot_gstvla.envs.experts import make_expert  # noqa: E402
 from lerobot_gstvla.envs.fetch import GstvlaFetchEnv  # noqa: E402
 from lerobot_gstvla.envs.poses import (  # noqa: E402
     camera_from_world,
-    pose_camera_from_world,
     project,
     quat_to_mat,
 )
@@ -61,11 +60,6 @@ def test_camera_frame_is_opencv(color_env):
     # The table top is below the camera's centre line in the image: +y (down) in the camera frame.
     table_centre = camera_from_world(np.array([1.3, 0.75, TABLE_TOP_Z]), T)
     assert table_centre[1] > 0 and table_centre[2] > 0
-    # A pose whose orientation equals the camera's is the identity rotation in the camera frame.
-    from lerobot_gstvla.envs.poses import mat_to_quat
-
-    pose = np.concatenate([ahead, mat_to_quat(T[:3, :3])])
-    np.testing.assert_allclose(pose_camera_from_world(pose, T), [0, 0, 1, 1, 0, 0, 0], atol=1e-9)
 
 
 def test_depth_at_projected_cube_centre_is_the_cube_surface(color_env):

@@ -6,11 +6,7 @@ import torch
 
 from lerobot_gstvla.model.geometry import (
     backproject,
-    crop_intrinsics,
     intrinsics_from_fovy,
-    opengl_to_opencv_points,
-    opengl_to_opencv_pose,
-    pad_intrinsics,
     patch_anchors,
     patch_normals,
     resize_intrinsics,
@@ -42,32 +38,6 @@ def test_resize_intrinsics_round_trips_pixel_coordinates():
     assert torch.allclose(uv2, uv * torch.tensor([3.5, 2.0]), atol=1e-5)
     back = resize_intrinsics(K2, (96, 224), (48, 64))
     assert torch.allclose(back, K, atol=1e-6)
-
-
-def test_crop_and_pad_shift_the_principal_point():
-    K = K_of()
-    p = torch.tensor([0.1, 0.05, 2.0])
-    uv = project(K, p)
-    assert torch.allclose(
-        project(crop_intrinsics(K, top=4, left=10), p), uv - torch.tensor([10.0, 4.0]), atol=1e-5
-    )
-    assert torch.allclose(
-        project(pad_intrinsics(K, top=3, left=7), p), uv + torch.tensor([7.0, 3.0]), atol=1e-5
-    )
-
-
-def test_opengl_to_opencv_flips_y_and_z():
-    # A point 2 m in front of an OpenGL camera (which looks down -z) and 0.5 m above it.
-    p_gl = torch.tensor([0.3, 0.5, -2.0])
-    assert torch.equal(opengl_to_opencv_points(p_gl), torch.tensor([0.3, -0.5, 2.0]))
-    # The camera's OpenCV z axis in world coordinates is minus its OpenGL z axis.
-    pose_gl = torch.eye(4)
-    pose_gl[:3, :3] = torch.tensor([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])  # arbitrary rotation
-    pose_cv = opengl_to_opencv_pose(pose_gl)
-    assert torch.equal(pose_cv[:3, 2], -pose_gl[:3, 2]) and torch.equal(pose_cv[:3, 1], -pose_gl[:3, 1])
-    # The same world point expressed through both poses agrees.
-    world = pose_gl[:3, :3] @ p_gl
-    assert torch.allclose(pose_cv[:3, :3].T @ world, torch.tensor([0.3, -0.5, 2.0]))
 
 
 def test_backprojected_fronto_parallel_plane_has_constant_z():

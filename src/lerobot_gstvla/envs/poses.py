@@ -73,18 +73,6 @@ def mat_to_quat(R: np.ndarray) -> np.ndarray:
     return q if q[0] >= 0 else -q
 
 
-def pose_camera_from_world(pose_world: np.ndarray, world_from_camera: np.ndarray) -> np.ndarray:
-    """Poses (..., 7) ``[xyz, wxyz]`` in the world -> the same poses in the OpenCV camera frame."""
-    pose_world = np.asarray(pose_world, dtype=np.float64)
-    flat = pose_world.reshape(-1, 7)
-    cam_from_world = invert_pose(world_from_camera)
-    out = np.empty_like(flat)
-    out[:, :3] = camera_from_world(flat[:, :3], world_from_camera)
-    for n, q in enumerate(flat[:, 3:]):
-        out[n, 3:] = mat_to_quat(cam_from_world[:3, :3] @ quat_to_mat(q))
-    return out.reshape(pose_world.shape)
-
-
 def project(points_cam: np.ndarray, K: np.ndarray) -> np.ndarray:
     """Camera-frame points (..., 3) -> continuous pixel coordinates (..., 2) as (u, v)."""
     p = np.asarray(points_cam, dtype=np.float64)

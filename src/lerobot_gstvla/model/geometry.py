@@ -14,9 +14,6 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-# Axis flip from an OpenGL camera (looks down -z, +y up; MuJoCo, robosuite) to OpenCV axes.
-OPENGL_TO_OPENCV = torch.diag(torch.tensor([1.0, -1.0, -1.0], dtype=torch.float64))
-
 
 def intrinsics_from_fovy(fovy_deg: float, height: int, width: int) -> torch.Tensor:
     """Pinhole K of a camera with a vertical field of view and square pixels (MuJoCo's model)."""
@@ -31,31 +28,6 @@ def resize_intrinsics(K: torch.Tensor, old_hw: tuple[int, int], new_hw: tuple[in
     sy, sx = new_hw[0] / old_hw[0], new_hw[1] / old_hw[1]
     scale = torch.tensor([sx, sy, 1.0], dtype=K.dtype, device=K.device)
     return K * scale[:, None]  # rows 0 and 1 scaled: fx, cx by sx; fy, cy by sy
-
-
-def crop_intrinsics(K: torch.Tensor, top: int, left: int) -> torch.Tensor:
-    """K for the crop whose top-left corner is pixel (top, left) of the original image."""
-    K = K.clone()
-    K[..., 0, 2] -= left
-    K[..., 1, 2] -= top
-    return K
-
-
-def pad_intrinsics(K: torch.Tensor, top: int, left: int) -> torch.Tensor:
-    """K for an image padded with ``top`` rows above and ``left`` columns to the left."""
-    return crop_intrinsics(K, -top, -left)
-
-
-def opengl_to_opencv_pose(world_from_cam_gl: torch.Tensor) -> torch.Tensor:
-    """4x4 world-from-camera pose of an OpenGL-axes camera, re-expressed with OpenCV camera axes."""
-    flip = torch.eye(4, dtype=world_from_cam_gl.dtype, device=world_from_cam_gl.device)
-    flip[:3, :3] = OPENGL_TO_OPENCV.to(world_from_cam_gl)
-    return world_from_cam_gl @ flip
-
-
-def opengl_to_opencv_points(points_gl: torch.Tensor) -> torch.Tensor:
-    """Points (..., 3) in an OpenGL camera frame, in the OpenCV camera frame of the same camera."""
-    return points_gl * OPENGL_TO_OPENCV.diagonal().to(points_gl)
 
 
 def pixel_grid(height: int, width: int, device=None, dtype=torch.float32) -> torch.Tensor:
