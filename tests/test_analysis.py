@@ -55,7 +55,8 @@ def test_analyze_command_on_a_recorded_episode(tmp_path, tiny_config):
     from lerobot.policies.factory import make_policy
 
     from lerobot_gstvla.envs.configs import GstvlaFetchEnvConfig
-    from lerobot_gstvla.scripts.analyze import AnalyzeConfig, AnalyzeDatasetConfig, analyze
+    from lerobot_gstvla.scripts.analyze import AnalyzeConfig, analyze
+    from lerobot_gstvla.scripts.cli_args import LocalDatasetArg
     from lerobot_gstvla.scripts.record import RecordConfig, RecordDatasetConfig, record
 
     root = tmp_path / "fetch"
@@ -75,7 +76,7 @@ def test_analyze_command_on_a_recorded_episode(tmp_path, tiny_config):
     out = tmp_path / "analysis"
     rows, _ = analyze(
         AnalyzeConfig(
-            policy=cfg, dataset=AnalyzeDatasetConfig("local/fetch_pp", str(root)), frames=4, out=str(out)
+            policy=cfg, dataset=LocalDatasetArg("local/fetch_pp", str(root)), frames=4, out=str(out)
         )
     )
     saved = json.loads((out / "analysis.json").read_text())

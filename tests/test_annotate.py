@@ -25,7 +25,8 @@ from lerobot_gstvla.envs.configs import GstvlaFetchEnvConfig  # noqa: E402
 from lerobot_gstvla.envs.poses import camera_from_world, quat_to_mat  # noqa: E402
 from lerobot_gstvla.envs.tasks import TABLE_TOP_Z  # noqa: E402
 from lerobot_gstvla.model.geometry import intrinsics_from_fovy  # noqa: E402
-from lerobot_gstvla.scripts.annotate import AnnotateConfig, InputDatasetConfig  # noqa: E402
+from lerobot_gstvla.scripts.annotate import AnnotateConfig  # noqa: E402
+from lerobot_gstvla.scripts.cli_args import LocalDatasetArg  # noqa: E402
 from lerobot_gstvla.scripts.record import RecordConfig, RecordDatasetConfig, record  # noqa: E402
 
 SIZE = 128
@@ -33,7 +34,7 @@ SIZE = 128
 
 def _cfg(root, out, **kw) -> AnnotateConfig:
     return AnnotateConfig(
-        dataset=InputDatasetConfig(repo_id="local/pp", root=str(root)), output_root=str(out), **kw
+        dataset=LocalDatasetArg(repo_id="local/pp", root=str(root)), output_root=str(out), **kw
     )
 
 
@@ -308,7 +309,7 @@ def test_in_place_keeps_a_backup(recorded, tmp_path):
     shutil.copytree(recorded, root)
     before = _digest(root)
     script.annotate(
-        AnnotateConfig(dataset=InputDatasetConfig(repo_id="local/pp", root=str(root)), in_place=True)
+        AnnotateConfig(dataset=LocalDatasetArg(repo_id="local/pp", root=str(root)), in_place=True)
     )
     assert _digest(tmp_path / "pp.bak") == before
     assert "observation.dacot" in LeRobotDataset("local/pp", root=root).meta.features
@@ -506,7 +507,7 @@ def test_bad_inputs_are_refused_before_anything_is_created(recorded, tmp_path):
     with pytest.raises(FileNotFoundError, match="is not a LeRobot dataset"):
         script.annotate(_cfg(tmp_path / "empty", out))
     wrong = AnnotateConfig(
-        dataset=InputDatasetConfig(repo_id="local/other", root=str(recorded)), output_root=str(out)
+        dataset=LocalDatasetArg(repo_id="local/other", root=str(recorded)), output_root=str(out)
     )
     with pytest.raises(ValueError, match="--dataset.repo_id=local/other but .* was recorded as local/pp"):
         script.annotate(wrong)

@@ -405,6 +405,19 @@ class GSTVLATextProcessorStep(ObservationProcessorStep):
         return features
 
 
+def camera_step(config: GSTVLAConfig, depth_unit: str | None = None) -> GSTVLACameraProcessorStep:
+    """The policy's camera step: its camera, resolution, constant K and depth unit (``depth_unit``
+    overrides the config's, for depth already read in another unit)."""
+    cam = config.camera_name
+    return GSTVLACameraProcessorStep(
+        camera=cam,
+        image_size=config.encoder.image_size,
+        depth_unit=depth_unit or config.depth_unit,
+        intrinsics=config.intrinsics.get(cam),
+        require_depth=config.encoder.depth_source == "observation",
+    )
+
+
 def make_gstvla_pre_post_processors(
     config: GSTVLAConfig,
     dataset_stats: dict[str, dict[str, torch.Tensor]] | None = None,
@@ -421,13 +434,6 @@ def make_gstvla_pre_post_processors(
         camera=cam,
         state_dim=config.input_features[OBS_STATE].shape[0] if OBS_STATE in config.input_features else None,
     )
-    camera_step = GSTVLACameraProcessorStep(
-        camera=cam,
-        image_size=config.encoder.image_size,
-        depth_unit=config.depth_unit,
-        intrinsics=config.intrinsics.get(cam),
-        require_depth=config.encoder.depth_source == "observation",
-    )
     text_step = GSTVLATextProcessorStep.from_tokenizer(
         tokenizer if tokenizer is not None else build_tokenizer(config.reasoning), reasoning=config.reasoning
     )
@@ -435,7 +441,7 @@ def make_gstvla_pre_post_processors(
         steps.rename_observations,
         steps.add_batch_dim,
         check_step,
-        camera_step,
+        camera_step(config),
         text_step,
         steps.to_device,
         steps.normalize,

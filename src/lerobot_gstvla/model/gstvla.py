@@ -104,14 +104,15 @@ class GSTVLAModel(nn.Module):
         """Role of every parameter (name relative to this module): ``encoder`` (the frozen encoders),
         ``gst``, ``expert``, and the reasoning core's roles (:meth:`ReasoningCore.parameter_roles`)."""
         roles = {f"reasoning.{name}": role for name, role in self.reasoning.parameter_roles().items()}
-        for prefix, role in (
-            ("semantic_encoder.", "encoder"),
-            ("depth_expert.", "encoder"),
-            ("gst.", "gst"),
-            ("expert.", "expert"),
-        ):
-            roles |= {name: role for name, _ in self.named_parameters() if name.startswith(prefix)}
-        missing = [name for name, _ in self.named_parameters() if name not in roles]
+        by_module = {
+            "semantic_encoder": "encoder",
+            "depth_expert": "encoder",
+            "gst": "gst",
+            "expert": "expert",
+        }
+        for name, _ in self.named_parameters():
+            roles.setdefault(name, by_module.get(name.split(".", 1)[0]))
+        missing = [name for name, role in roles.items() if role is None]
         if missing:
             raise RuntimeError(f"parameters without a stage role: {missing[:5]}")
         return roles

@@ -24,18 +24,12 @@ from lerobot_gstvla.analysis import NULL_OPACITY, AttentionStats, patch_surfaces
 from lerobot_gstvla.bench.table import format_table
 from lerobot_gstvla.dacot.locators import SegmentationLocator, parse_instruction
 from lerobot_gstvla.keys import CameraKeys
-from lerobot_gstvla.scripts.checkpoint_arg import CheckpointArg
-
-
-@dataclass
-class AnalyzeDatasetConfig:
-    repo_id: str = "local/gstvla_fetch"
-    root: str | None = None  # None = $HF_LEROBOT_HOME/<repo_id>
+from lerobot_gstvla.scripts.cli_args import CheckpointArg, LocalDatasetArg
 
 
 @dataclass
 class AnalyzeConfig(CheckpointArg):
-    dataset: AnalyzeDatasetConfig = field(default_factory=AnalyzeDatasetConfig)
+    dataset: LocalDatasetArg = field(default_factory=LocalDatasetArg)
     frames: int = 64  # frames analysed, evenly spaced over the dataset
     labels: list[str] | None = None  # names of segmentation ids 1..n; None = those recorded in the dataset
     out: str = "outputs/analysis"
@@ -52,7 +46,7 @@ def analyze(cfg: AnalyzeConfig) -> tuple[list[dict], Path]:
 
     cfg.validate()
     from lerobot_gstvla.modeling_gstvla import GSTVLAPolicy
-    from lerobot_gstvla.processor_gstvla import GSTVLACameraProcessorStep
+    from lerobot_gstvla.processor_gstvla import camera_step
 
     policy = GSTVLAPolicy.from_pretrained(cfg.policy.pretrained_path, config=cfg.policy).to(cfg.device).eval()
     pc = policy.config
@@ -69,13 +63,7 @@ def analyze(cfg: AnalyzeConfig) -> tuple[list[dict], Path]:
         )
     locator = SegmentationLocator(labels)
     # The camera step of the policy's preprocessor: RGB, depth and K at the model's resolution.
-    camera = GSTVLACameraProcessorStep(
-        camera=pc.camera_name,
-        image_size=pc.encoder.image_size,
-        depth_unit="m",
-        intrinsics=pc.intrinsics.get(pc.camera_name),
-        require_depth=pc.encoder.depth_source == "observation",
-    )
+    camera = camera_step(pc, depth_unit="m")  # the dataset is read in metres
     size, patch = pc.encoder.image_size, policy.model.semantic_encoder.patch_size
     stats, skipped = AttentionStats(), 0
     for i in tqdm(

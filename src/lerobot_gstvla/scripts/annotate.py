@@ -36,6 +36,7 @@ from lerobot_gstvla.keys import (
     OBS_DACOT_VALID,
     CameraKeys,
 )
+from lerobot_gstvla.scripts.cli_args import LocalDatasetArg
 from lerobot_gstvla.scripts.interrupt import StopRequest
 from lerobot_gstvla.writer import EpisodeWriter, frame_from_item
 
@@ -48,17 +49,11 @@ THOUGHT_COLUMNS = {
 
 
 @dataclass
-class InputDatasetConfig:
-    repo_id: str = "local/gstvla_fetch"  # id of the dataset to annotate (with root: any local id)
-    root: str | None = None  # its directory; None = $HF_LEROBOT_HOME/<repo_id> (or the Hub cache)
-
-
-@dataclass
 class AnnotateConfig(EpisodeSourceConfig):
     """The input and output datasets; the episode settings (camera, locator, depth, K, trajectory keys)
     are those of :class:`lerobot_gstvla.dacot.episodes.EpisodeSourceConfig`."""
 
-    dataset: InputDatasetConfig = field(default_factory=InputDatasetConfig)
+    dataset: LocalDatasetArg = field(default_factory=LocalDatasetArg)
     output_root: str | None = None  # new dataset directory (must not exist); required unless in_place
     output_repo_id: str | None = None  # id written into the output; None = the input's
     in_place: bool = False  # replace the input root, keeping it as <root>.bak

@@ -21,7 +21,7 @@ from lerobot.envs.configs import EnvConfig
 
 import lerobot_gstvla  # noqa: F401  (registers the policy config and the env types)
 from lerobot_gstvla.keys import OBS_DACOT, OBS_DACOT_VALID, OBS_STATE, CameraKeys
-from lerobot_gstvla.scripts.checkpoint_arg import CheckpointArg
+from lerobot_gstvla.scripts.cli_args import CheckpointArg
 
 
 @dataclass

@@ -1,6 +1,7 @@
-"""The ``--policy.path=<checkpoint>`` argument of the plugin's commands that read a trained policy
-(``gstvla-visualize``, ``gstvla-analyze``): the saved config is loaded with the CLI's ``--policy.*``
-overrides, as ``lerobot-eval`` does."""
+"""Arguments shared by the plugin's commands: ``--policy.path=<checkpoint>`` of those that read a trained
+policy (``gstvla-visualize``, ``gstvla-analyze``; the saved config is loaded with the CLI's ``--policy.*``
+overrides, as ``lerobot-eval`` does) and ``--dataset.repo_id`` / ``--dataset.root`` of a local input
+dataset (``gstvla-annotate``, ``gstvla-analyze``)."""
 
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,3 +30,9 @@ class CheckpointArg:
     @classmethod
     def __get_path_fields__(cls) -> list[str]:
         return ["policy"]
+
+
+@dataclass
+class LocalDatasetArg:
+    repo_id: str = "local/gstvla_fetch"  # the dataset's id (with root: any local id)
+    root: str | None = None  # its directory; None = $HF_LEROBOT_HOME/<repo_id>
