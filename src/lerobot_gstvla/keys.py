@@ -11,6 +11,7 @@ camera ``<cam>``:
 
 The DA-CoT targets (``observation.dacot`` and its validity mask) are written by ``gstvla-annotate`` and
 read only in training; the text processor writes their tokens under ``observation.dacot.*``.
+``frame.action_is_pad`` marks the depth-only scene frames of a stage-1 dataset (``gstvla-mix-rgbd``).
 """
 
 from __future__ import annotations
@@ -37,6 +38,9 @@ OBS_DACOT = "observation.dacot"
 OBS_DACOT_VALID = "observation.dacot_valid"
 OBS_DACOT_TOKENS = f"{OBS_DACOT}.tokens"
 OBS_DACOT_MASK = f"{OBS_DACOT}.attention_mask"
+# A frame without an action target (a depth-only scene of gstvla-mix-rgbd): its whole action chunk is
+# padding. The "_is_pad" in the name is what carries it through LeRobot's processors to the policy.
+FRAME_ACTION_IS_PAD = "frame.action_is_pad"
 # Inputs that are mean/std-normalised (docs/design.md, Data contract): only the state is.
 NORMALIZED_OBSERVATION_KEYS = (OBS_STATE,)
 # Dataset features that only training reads (DA-CoT targets): never input features of a saved policy,
@@ -45,6 +49,7 @@ TRAINING_ONLY_KEYS = (OBS_DACOT, OBS_DACOT_VALID)
 
 __all__ = [
     "ACTION",
+    "FRAME_ACTION_IS_PAD",
     "NORMALIZED_OBSERVATION_KEYS",
     "OBS_DACOT",
     "OBS_DACOT_MASK",

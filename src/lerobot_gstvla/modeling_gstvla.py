@@ -24,7 +24,7 @@ from torch import Tensor, nn
 
 from .configuration_gstvla import ARCHITECTURE_FILE, GSTVLAConfig
 from .dacot.schema import parse
-from .keys import OBS_DACOT_MASK, OBS_DACOT_TOKENS, OBS_DEPTH, CameraKeys
+from .keys import FRAME_ACTION_IS_PAD, OBS_DACOT_MASK, OBS_DACOT_TOKENS, OBS_DEPTH, CameraKeys
 from .model.encoders import FrozenFeatureCache
 from .model.ensembling import TemporalEnsembler
 from .model.gstvla import LOSS_KEYS, STAGE_ROLES, GSTVLAModel, ModelInputs
@@ -228,6 +228,9 @@ class GSTVLAPolicy(PreTrainedPolicy):
                 f"{ACTION}_is_pad",
                 torch.zeros(x.actions.shape[:2], dtype=torch.bool, device=x.actions.device),
             )
+            if FRAME_ACTION_IS_PAD in batch:  # depth-only scene frames: the whole chunk is padding
+                no_robot = batch[FRAME_ACTION_IS_PAD].reshape(-1, 1).to(x.action_is_pad.device, torch.bool)
+                x.action_is_pad = x.action_is_pad | no_robot
             x.frame_ids = batch.get("index")  # the dataset's frame index: the feature cache's key
             if self.config.stage >= 2 and self.config.reasoning.use_cot and self.config.loss.cot_weight > 0:
                 x.cot_ids = self._require(

@@ -39,6 +39,7 @@ from transformers import PreTrainedTokenizerFast
 
 from .configuration_gstvla import GSTVLAConfig
 from .keys import (
+    FRAME_ACTION_IS_PAD,
     NORMALIZED_OBSERVATION_KEYS,
     OBS_DACOT,
     OBS_DACOT_MASK,
@@ -102,7 +103,8 @@ class GSTVLAObservationCheckStep(ObservationProcessorStep):
     - RGB ``observation.images.<cam>``: uint8 becomes float in [0, 1] (its one meaning); float16/64
       become float32; anything else, channels-last layouts, values outside [0, 1] (0-255 floats) and
       non-finite pixels are errors naming the key.
-    - ``observation.state``: the width the policy was built for, finite.
+    - ``observation.state``: the width the policy was built for, finite (except on the depth-only scene
+      frames of a stage-1 dataset, ``frame.action_is_pad``, which have no robot and NaN state).
     - an empty batch is an error.
     """
 
@@ -114,7 +116,8 @@ class GSTVLAObservationCheckStep(ObservationProcessorStep):
         if key in obs:
             obs[key] = self.check_rgb(obs[key], key)
         if OBS_STATE in obs:
-            self.check_state(obs[OBS_STATE])
+            comp = self.transition.get(TransitionKey.COMPLEMENTARY_DATA) or {}
+            self.check_state(obs[OBS_STATE], comp.get(FRAME_ACTION_IS_PAD))
         return obs
 
     def check_rgb(self, img: torch.Tensor, key: str) -> torch.Tensor:
@@ -146,15 +149,17 @@ class GSTVLAObservationCheckStep(ObservationProcessorStep):
             )
         return img
 
-    def check_state(self, state: torch.Tensor) -> None:
+    def check_state(self, state: torch.Tensor, no_robot: torch.Tensor | None = None) -> None:
         if self.state_dim is not None and state.shape[-1] != self.state_dim:
             raise ValueError(
                 f"{OBS_STATE}: width {state.shape[-1]} but the policy was trained with "
                 f"{self.state_dim} (shape {tuple(state.shape)}); give the same proprioception"
             )
-        finite = torch.isfinite(state)
+        finite = torch.isfinite(state).reshape(state.shape[0], -1)
+        if no_robot is not None:  # rows without a robot are not read (GSTVLAModel.forward)
+            finite = finite | no_robot.reshape(state.shape[0], 1).to(device=state.device, dtype=torch.bool)
         if not finite.all():
-            rows = _rows(~finite.reshape(state.shape[0], -1).all(1))
+            rows = _rows(~finite.all(1))
             raise ValueError(f"{OBS_STATE}: non-finite values in rows {rows}")
 
     def get_config(self) -> dict[str, Any]:
@@ -352,7 +357,13 @@ class GSTVLATextProcessorStep(ObservationProcessorStep):
                 f"'task' has {len(texts)} instructions for a batch of {batch}: give one per frame, "
                 f"or one string for all"
             )
-        empty = [i for i, t in enumerate(texts) if not isinstance(t, str) or not t.strip()]
+        no_robot = comp.get(FRAME_ACTION_IS_PAD)  # depth-only scene frames have no instruction
+        no_robot = [False] * batch if no_robot is None else no_robot.reshape(-1).tolist()
+        empty = [
+            i
+            for i, t in enumerate(texts)
+            if (not isinstance(t, str) or not t.strip()) and not (no_robot[i] and t == "")
+        ]
         if empty:
             raise ValueError(
                 f"'task' is empty (or not a string) for frames {empty}; GST-VLA needs an instruction"

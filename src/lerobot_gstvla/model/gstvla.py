@@ -153,46 +153,61 @@ class GSTVLAModel(nn.Module):
     ) -> Perception:
         return self.tokenize(*self.encode(images, depth, frame_ids), intrinsics)
 
-    def reason(self, p: Perception, x: ModelInputs, **kw) -> ReasoningOutput:
-        g = p.gst
-        return self.reasoning(
-            g.pooled,
-            p.semantic,
-            g.raw_tokens,
-            g.raw_mask,
-            x.instruction_ids,
-            x.instruction_mask,
-            x.state,
-            **kw,
-        )
-
     # ---- training ------------------------------------------------------------------------------------
 
     def forward(self, x: ModelInputs) -> tuple[Tensor, dict[str, Tensor]]:
-        """Composite loss and its terms (each a scalar tensor; the keys of LOSS_KEYS, always all of them)."""
+        """Composite loss and its terms (each a scalar tensor; the keys of LOSS_KEYS, always all of them).
+
+        L_depth is taken on every frame. A frame whose whole action chunk is padding (a depth-only RGB-D
+        scene of stage 1, which has no robot: NaN state and actions) has nothing for the reasoning or the
+        expert to learn, so both run on the other frames only; on those frames nothing changes (L_flow
+        already masks padded steps). A batch of scenes only gives L_flow = L_CoT = 0."""
         if x.actions is None or x.action_is_pad is None:
             raise ValueError("training needs actions and action_is_pad")
         w = self.cfg.loss
         p = self.perceive(x.images, x.intrinsics, x.depth, x.frame_ids)
-        use_cot = self.cfg.reasoning.use_cot and x.cot_ids is not None and w.cot_weight > 0
-        r = self.reason(
-            p, x, cot_ids=x.cot_ids if use_cot else None, cot_mask=x.cot_mask if use_cot else None
-        )
-        flow, aux = self.expert.loss(
-            x.actions, x.action_is_pad, x.state, r.hidden, r.hidden_mask, r.action_tokens
-        )
-        zero = flow.new_zeros(())
+        zero = p.gst.pooled.new_zeros(())
         depth = zero
         if p.gst.field is not None and w.depth_weight > 0:
             depth, _ = depth_render_loss(p.gst.field, p.depth, x.intrinsics, self.cfg.render)
-        cot = r.cot_loss if use_cot else zero
-        total = w.flow_weight * flow + w.cot_weight * cot + w.depth_weight * depth + aux["load_balance_loss"]
+        use_cot = self.cfg.reasoning.use_cot and x.cot_ids is not None and w.cot_weight > 0
+        robot = ~x.action_is_pad.all(dim=1)  # (B,) frames with at least one action target
+        flow = cot = balance = balance_loss = zero
+        if robot.any():
+            keep = None if robot.all() else robot
+
+            def rows(t: Tensor | None) -> Tensor | None:
+                return t if t is None or keep is None else t[keep]
+
+            g = p.gst
+            r = self.reasoning(
+                rows(g.pooled),
+                rows(p.semantic),
+                rows(g.raw_tokens),
+                rows(g.raw_mask),
+                rows(x.instruction_ids),
+                rows(x.instruction_mask),
+                rows(x.state),
+                cot_ids=rows(x.cot_ids) if use_cot else None,
+                cot_mask=rows(x.cot_mask) if use_cot else None,
+            )
+            flow, aux = self.expert.loss(
+                rows(x.actions),
+                rows(x.action_is_pad),
+                rows(x.state),
+                r.hidden,
+                r.hidden_mask,
+                r.action_tokens,
+            )
+            balance, balance_loss = aux["load_balance"], aux["load_balance_loss"]
+            cot = r.cot_loss if use_cot else zero
+        total = w.flow_weight * flow + w.cot_weight * cot + w.depth_weight * depth + balance_loss
         terms = {
             "loss": total,
             "flow_loss": flow,
             "cot_loss": cot,
             "depth_loss": depth,
-            "load_balance": aux["load_balance"],
+            "load_balance": balance,
         }
         return total, terms
 

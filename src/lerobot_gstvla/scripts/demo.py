@@ -60,6 +60,12 @@ class DemoConfig:
     # extra lerobot-train flags of GST-VLA's stage 1 (later stages inherit them through --policy.path),
     # e.g. '["--policy.encoder.feature_stride=8"]'
     policy_overrides: list[str] = field(default_factory=list)
+    # stage 1 on depth-only RGB-D scenes too (the paper's S1): > 0 renders --scenes MuJoCo table-top scenes
+    # of 8 views (gstvla-render-scenes), converts them (gstvla-convert-rgbd) and trains stage 1 on the robot
+    # frames mixed with this fraction of scene frames (gstvla-mix-rgbd). --steps='[0,...]' skips stage 1
+    # (the paper's no-S1 ablation: stage 2 from random GST and expert).
+    scene_fraction: float = 0.0
+    scenes: int = 64
     resume: bool = True  # reuse finished steps found in output_dir
 
 
@@ -140,6 +146,48 @@ class Demo:
             )
             self.drop_segmentation(annotated, self.out / "data" / name, f"local/{name}")
 
+    def stage1_scenes(self) -> str:
+        """The stage-1 dataset: ``train``, or ``stage1`` (train + rendered scenes) with --scene_fraction."""
+        c = self.cfg
+        if c.scene_fraction <= 0:
+            return "train"
+        data = self.out / "data"
+        self.run(
+            "render_scenes",
+            [
+                str(self.bin / "gstvla-render-scenes"),
+                f"--out={data / 'scenes_raw'}",
+                f"--scenes={c.scenes}",
+                f"--size={c.image_size}",
+            ],
+            done=data / "scenes_raw" / f"scene{c.scenes - 1:04d}_00",
+        )
+        self.run(
+            "convert_scenes",
+            [
+                str(self.bin / "gstvla-convert-rgbd"),
+                f"--input={data / 'scenes_raw'}",
+                "--layout=scannet",
+                f"--image_size={c.image_size}",
+                *self.data("scenes"),
+            ],
+            done=data / "scenes" / "meta" / "info.json",
+        )
+        self.run(
+            "mix_scenes",
+            [
+                str(self.bin / "gstvla-mix-rgbd"),
+                "--robot.repo_id=local/train",
+                f"--robot.root={data / 'train'}",
+                "--scenes.repo_id=local/scenes",
+                f"--scenes.root={data / 'scenes'}",
+                f"--scene_fraction={c.scene_fraction}",
+                *self.data("stage1"),
+            ],
+            done=data / "stage1" / "meta" / "info.json",
+        )
+        return "stage1"
+
     def drop_segmentation(self, src: Path, dst: Path, repo_id: str) -> None:
         """Training copy without the (H, W) segmentation masks: LeRobot decodes every column of the 10
         frames of an action chunk, and the masks make each sample about 3x slower to load."""
@@ -156,16 +204,19 @@ class Demo:
         """The three stages; returns stage 3's checkpoint. One data worker overlaps sample loading
         (about 0.6 s per batch of 16 here) with the optimizer step."""
         prev = None
+        stage1_data = self.stage1_scenes()
         for stage, steps in zip((1, 2, 3), self.cfg.steps, strict=True):
+            if steps == 0:
+                continue  # a skipped stage (no S1: stage 2 starts from random GST and expert)
             run_dir = self.out / "train" / f"{tag}_s{stage}"
             policy = [f"--config_path={REPO_CONFIGS / f'tiny_stage{stage}.json'}"]
-            policy += list(extra) if stage == 1 else [f"--policy.path={prev}", f"--policy.stage={stage}"]
+            policy += list(extra) if prev is None else [f"--policy.path={prev}", f"--policy.stage={stage}"]
             self.run(
                 f"train_{tag}_s{stage}",
                 [
                     str(self.bin / "lerobot-train"),
                     *policy,
-                    *self.data("train"),
+                    *self.data(stage1_data if stage == 1 else "train"),
                     f"--steps={steps}",
                     f"--batch_size={self.cfg.batch_size}",
                     f"--save_freq={steps}",
@@ -252,7 +303,9 @@ class Demo:
     def training_curves(self, tag: str) -> dict:
         """Loss terms and step-time split of the three stages of ``tag``, read from lerobot-train's logs."""
         return {
-            stage: parse_train_log(self.out / "logs" / f"train_{tag}_s{stage}.log") for stage in (1, 2, 3)
+            stage: parse_train_log(self.out / "logs" / f"train_{tag}_s{stage}.log")
+            for stage, steps in zip((1, 2, 3), self.cfg.steps, strict=True)
+            if steps > 0
         }
 
     def picture(self, ckpt: Path) -> Path:
@@ -465,8 +518,14 @@ def _cell(e: dict | None) -> str:
 def main() -> None:
     logging.basicConfig(level=logging.INFO)
     cfg = draccus.parse(DemoConfig)
-    if len(cfg.steps) != 3:
-        raise ValueError(f"--steps needs three values (stages 1, 2, 3), got {cfg.steps}")
+    if len(cfg.steps) != 3 or min(cfg.steps) < 0:
+        raise ValueError(
+            f"--steps needs three values >= 0 (stages 1, 2, 3; stage 1 may be 0), got {cfg.steps}"
+        )
+    if cfg.steps[1] == 0 or cfg.steps[2] == 0:
+        raise ValueError(f"--steps={cfg.steps}: only stage 1 can be skipped (0 steps)")
+    if not 0.0 <= cfg.scene_fraction < 1.0:
+        raise ValueError(f"--scene_fraction={cfg.scene_fraction} must be in [0, 1)")
     Demo(cfg).main()
 
 
