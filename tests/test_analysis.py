@@ -85,6 +85,18 @@ def test_analyze_command_on_a_recorded_episode(tmp_path, tiny_config):
     total = sum(shares[f"attention share: {k}"] for k in ("object", "background", "near-null"))
     assert total == pytest.approx(1.0)
     assert 0 < shares["object patches / valid patches (uniform attention)"] < 0.5  # the cube is in view
+    # the rendered depth's errors on the same frames (any dataset with depth; --attention=false skips the rest)
+    assert shares["rendered depth: AbsRel"] > 0 and 0 <= shares["rendered depth: delta < 1.25"] <= 1
+    depth_only, _ = analyze(
+        AnalyzeConfig(
+            policy=cfg,
+            dataset=LocalDatasetArg("local/fetch_pp", str(root)),
+            frames=2,
+            out=str(tmp_path / "depth_only"),
+            attention=False,
+        )
+    )
+    assert [r["quantity"] for r in depth_only] == ["rendered depth: AbsRel", "rendered depth: delta < 1.25"]
     assert (out / "analysis.png").stat().st_size > 10_000 and (out / "analysis.md").read_text().startswith(
         "quantity"
     )

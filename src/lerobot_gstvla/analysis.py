@@ -15,6 +15,12 @@ The pooling attention's share of each class is the attention mass on its patches
 N_g queries and the frames (the paper reports 60-70 % object, 20-30 % background, 5-15 % near-null).
 Opacity statistics are given per surface class (object, other objects, rest), before the near-null
 split. Patches without valid depth carry no Gaussian and no attention.
+
+The depth the Gaussian field renders (L_depth's rendering, every pixel of its target resolution) is
+compared with the target depth by the two standard monocular-depth errors, per image over its valid
+pixels and then averaged over images: AbsRel = mean |D_render - D| / D and delta < 1.25 = the share of
+pixels with max(D_render / D, D / D_render) < 1.25. Both are metric: L_depth's SILog term is partly scale
+invariant (lambda), and these numbers show whatever scale the field settled on.
 """
 
 from __future__ import annotations
@@ -26,6 +32,7 @@ import torch
 import torch.nn.functional as F
 
 NULL_OPACITY = 0.05
+DELTA = 1.25
 PAPER_SHARES = {"object": (0.60, 0.70), "background": (0.20, 0.30), "near-null": (0.05, 0.15)}
 SURFACES = ("object", "other objects", "rest")
 
@@ -89,6 +96,44 @@ class AttentionStats:
                     }
                 )
         return rows
+
+
+def depth_errors(rendered: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> tuple[float, float]:
+    """AbsRel and the delta < 1.25 share of one image's valid pixels (flat tensors of equal length)."""
+    r, t = rendered[valid].double(), target[valid].double()
+    if not len(t):
+        raise ValueError("the image has no valid target depth")
+    abs_rel = float(((r - t).abs() / t).mean())
+    ratio = torch.maximum(r / t.clamp_min(1e-9), t / r.clamp_min(1e-9))
+    return abs_rel, float((ratio < DELTA).double().mean())
+
+
+@dataclass
+class DepthStats:
+    """Per-image depth errors of the rendered Gaussian field."""
+
+    abs_rel: list[float] = field(default_factory=list)
+    delta1: list[float] = field(default_factory=list)
+
+    def add(self, rendered: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> None:
+        a, d = depth_errors(rendered, target, valid)
+        self.abs_rel.append(a)
+        self.delta1.append(d)
+
+    def table(self) -> list[dict]:
+        return [
+            {
+                "quantity": name,
+                "mean": float(np.mean(v)),
+                "std": float(np.std(v)),
+                "median": float(np.median(v)),
+                "n": len(v),
+            }
+            for name, v in (
+                ("rendered depth: AbsRel", self.abs_rel),
+                (f"rendered depth: delta < {DELTA}", self.delta1),
+            )
+        ]
 
 
 def patch_surfaces(segmentation: torch.Tensor, object_id: int, size: int, patch: int) -> torch.Tensor:

@@ -167,9 +167,6 @@ class GSTVLAModel(nn.Module):
         w = self.cfg.loss
         p = self.perceive(x.images, x.intrinsics, x.depth, x.frame_ids)
         zero = p.gst.pooled.new_zeros(())
-        depth = zero
-        if p.gst.field is not None and w.depth_weight > 0:
-            depth, _ = depth_render_loss(p.gst.field, p.depth, x.intrinsics, self.cfg.render)
         use_cot = self.cfg.reasoning.use_cot and x.cot_ids is not None and w.cot_weight > 0
         robot = ~x.action_is_pad.all(dim=1)  # (B,) frames with at least one action target
         flow = cot = balance = balance_loss = zero
@@ -201,6 +198,9 @@ class GSTVLAModel(nn.Module):
             )
             balance, balance_loss = aux["load_balance"], aux["load_balance_loss"]
             cot = r.cot_loss if use_cot else zero
+        depth = zero  # after the expert: its noise and times are drawn first, whatever the depth settings
+        if p.gst.field is not None and w.depth_weight > 0:
+            depth, _ = depth_render_loss(p.gst.field, p.depth, x.intrinsics, self.cfg.render)
         total = w.flow_weight * flow + w.cot_weight * cot + w.depth_weight * depth + balance_loss
         terms = {
             "loss": total,

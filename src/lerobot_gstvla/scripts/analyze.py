@@ -1,17 +1,20 @@
-"""``gstvla-analyze``: where a checkpoint's Gaussian tokens put their pooling attention, and their opacities.
+"""``gstvla-analyze``: where a checkpoint's Gaussian tokens put their pooling attention, their opacities,
+and how well the Gaussian field renders the depth.
 
     gstvla-analyze --policy.path=<run>/checkpoints/last/pretrained_model \\
-        --dataset.repo_id=local/fetch --dataset.root=DIR [--frames=64] [--out=outputs/analysis]
+        --dataset.repo_id=local/fetch --dataset.root=DIR [--frames=64] [--out=outputs/analysis] \\
+        [--attention=false]
 
-The dataset needs the simulator's segmentation of the policy's camera (``sim.segmentation.<cam>``, as
+The depth errors (AbsRel, delta < 1.25 of the rendered depth) are taken on every analysed frame of any
+dataset with depth, RGB-D scenes included. The attention analysis (on by default) needs the simulator's segmentation of the policy's camera (``sim.segmentation.<cam>``, as
 ``gstvla-record`` writes it) and the names of its ids (recorded in that feature, or ``--labels``). Frames
 are taken evenly over the dataset; those whose instruction names no segmented object (reach) are
-skipped. Writes ``analysis.json``, ``analysis.md`` and ``analysis.png`` (the measured shares beside the
+skipped from it. Writes ``analysis.json``, ``analysis.md`` and ``analysis.png`` (the measured shares beside the
 paper's ranges, opacity histograms) to ``--out``; the method is in :mod:`lerobot_gstvla.analysis`.
 """
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +23,7 @@ from lerobot.configs import parser
 from tqdm import tqdm
 
 import lerobot_gstvla  # noqa: F401  (registers the policy config)
-from lerobot_gstvla.analysis import NULL_OPACITY, AttentionStats, patch_surfaces, shares_figure
+from lerobot_gstvla.analysis import NULL_OPACITY, AttentionStats, DepthStats, patch_surfaces, shares_figure
 from lerobot_gstvla.bench.table import format_table
 from lerobot_gstvla.dacot.locators import SegmentationLocator, parse_instruction
 from lerobot_gstvla.keys import CameraKeys
@@ -34,6 +37,7 @@ class AnalyzeConfig(CheckpointArg):
     labels: list[str] | None = None  # names of segmentation ids 1..n; None = those recorded in the dataset
     out: str = "outputs/analysis"
     device: str = "cpu"
+    attention: bool = True  # the pooling-attention analysis (needs segmentation); false: depth errors only
 
     def validate(self) -> None:
         self.require_checkpoint()
@@ -45,6 +49,7 @@ def analyze(cfg: AnalyzeConfig) -> tuple[list[dict], Path]:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     cfg.validate()
+    from lerobot_gstvla.model.render import depth_render_loss
     from lerobot_gstvla.modeling_gstvla import GSTVLAPolicy
     from lerobot_gstvla.processor_gstvla import camera_step
 
@@ -52,29 +57,28 @@ def analyze(cfg: AnalyzeConfig) -> tuple[list[dict], Path]:
     pc = policy.config
     keys = CameraKeys(pc.camera_name)
     ds = LeRobotDataset(cfg.dataset.repo_id, root=cfg.dataset.root, depth_output_unit="m")
-    if keys.segmentation not in ds.meta.features:
-        raise KeyError(
-            f"{keys.segmentation} is not in the dataset: record it with gstvla-record --segmentation=true"
-        )
-    labels = cfg.labels or (ds.meta.features[keys.segmentation].get("info") or {}).get("labels")
-    if labels is None:
-        raise ValueError(
-            f"{keys.segmentation} has no recorded object names: give --labels='[\"red cube\", ...]'"
-        )
-    locator = SegmentationLocator(labels)
+    locator = None
+    if cfg.attention:
+        if keys.segmentation not in ds.meta.features:
+            raise KeyError(
+                f"{keys.segmentation} is not in the dataset: record it with gstvla-record --segmentation=true, "
+                "or give --attention=false for the depth errors only"
+            )
+        labels = cfg.labels or (ds.meta.features[keys.segmentation].get("info") or {}).get("labels")
+        if labels is None:
+            raise ValueError(
+                f"{keys.segmentation} has no recorded object names: give --labels='[\"red cube\", ...]'"
+            )
+        locator = SegmentationLocator(labels)
     # The camera step of the policy's preprocessor: RGB, depth and K at the model's resolution.
     camera = camera_step(pc, depth_unit="m")  # the dataset is read in metres
     size, patch = pc.encoder.image_size, policy.model.semantic_encoder.patch_size
-    stats, skipped = AttentionStats(), 0
+    render = replace(pc.render, num_rays=None)  # every pixel of L_depth's target resolution
+    stats, depth_stats, skipped = AttentionStats(), DepthStats(), 0
     for i in tqdm(
         np.linspace(0, len(ds) - 1, cfg.frames).round().astype(int), desc="gstvla-analyze", unit="frame"
     ):
         frame = ds[int(i)]
-        target, _ = parse_instruction(frame["task"])
-        index = None if target is None else locator.object_index(target, frame["task"])
-        if index is None:
-            skipped += 1
-            continue
         obs = {k: frame[k][None] for k in (keys.image, keys.depth, keys.intrinsics) if k in frame}
         obs = camera.observation(obs)
         depth = obs.get(keys.depth)
@@ -84,10 +88,23 @@ def analyze(cfg: AnalyzeConfig) -> tuple[list[dict], Path]:
                 obs[keys.intrinsics].to(cfg.device),
                 None if depth is None else depth.to(cfg.device),
             )
-        g = p.gst
-        if g.pool_attention is None or g.field is None:
+            g = p.gst
+            if g.field is None:
+                raise ValueError(
+                    "the checkpoint's tokens carry no Gaussian field (an ablation): nothing to analyse"
+                )
+            _, out = depth_render_loss(g.field, p.depth, obs[keys.intrinsics].to(cfg.device), render)
+        depth_stats.add(out["rendered"][0].cpu(), out["target"][0].cpu(), out["valid"][0].cpu())
+        if locator is None:
+            continue
+        target, _ = parse_instruction(frame["task"])
+        index = None if target is None else locator.object_index(target, frame["task"])
+        if index is None:
+            skipped += 1
+            continue
+        if g.pool_attention is None:
             raise ValueError(
-                "the checkpoint has no attention pooling over Gaussians (an ablation): nothing to analyse"
+                "the checkpoint has no attention pooling over Gaussians (an ablation): give --attention=false"
             )
         surface = patch_surfaces(frame[keys.segmentation], index + 1, size, patch)
         stats.add(
@@ -96,16 +113,17 @@ def analyze(cfg: AnalyzeConfig) -> tuple[list[dict], Path]:
             (g.field.valid[0] & g.raw_mask[0]).cpu(),
             surface,
         )
-    if not stats.object_patches:
+    if locator is not None and not stats.object_patches:
         raise ValueError(f"none of the {cfg.frames} frames names a segmented object: nothing to analyse")
-    rows = stats.table()
+    rows = (stats.table() if locator is not None else []) + depth_stats.table()
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "analysis.json").write_text(
         json.dumps(
             {
                 "rows": rows,
-                "frames": len(stats.object_patches),
+                "frames": len(depth_stats.abs_rel),
+                "attention_frames": len(stats.object_patches),
                 "skipped_frames": skipped,
                 "checkpoint": str(cfg.policy.pretrained_path),
                 "dataset": cfg.dataset.root or cfg.dataset.repo_id,
@@ -118,12 +136,14 @@ def analyze(cfg: AnalyzeConfig) -> tuple[list[dict], Path]:
         columns={k: k for k in ("quantity", "mean", "std", "median", f"below {NULL_OPACITY}", "paper", "n")},
     )
     (out / "analysis.md").write_text(table + "\n")
-    shares_figure(stats, out / "analysis.png")
     print(table)
-    print(
-        f"{len(stats.object_patches)} frames ({skipped} without a segmented target skipped); "
-        f"median object patches per frame {int(np.median(stats.object_patches))}; wrote {out}"
-    )
+    if locator is not None:
+        shares_figure(stats, out / "analysis.png")
+        print(
+            f"{len(stats.object_patches)} frames for the attention ({skipped} without a segmented target "
+            f"skipped); median object patches per frame {int(np.median(stats.object_patches))}"
+        )
+    print(f"depth errors on {len(depth_stats.abs_rel)} frames; wrote {out}")
     return rows, out
 
 
