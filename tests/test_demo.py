@@ -25,6 +25,8 @@ def test_miniature_demo_runs_every_step_and_writes_the_results(tmp_path):
         "--episode_length=3",
         "--cot_frames=2",
         "--image_size=64",
+        "--scene_fraction=0.5",  # stage 1 on the robot frames and as many rendered scene frames
+        "--scenes=2",
     ]
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=1200)
@@ -45,6 +47,18 @@ def test_miniature_demo_runs_every_step_and_writes_the_results(tmp_path):
         and (out / "loss_curves.png").stat().st_size > 10_000
     )
     assert set(results["training"]) == {"1", "2", "3"} and results["training"]["2"]["final"]["cot_loss"] > 0
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    stage1 = LeRobotDataset("local/stage1", root=out / "data" / "stage1")
+    robot = LeRobotDataset("local/train", root=out / "data" / "train")
+    scene_frames = len(stage1) - len(robot)  # whole 8-frame scenes until they are half of the frames
+    assert (
+        len(robot) <= scene_frames < len(robot) + 8 and stage1.meta.total_episodes > robot.meta.total_episodes
+    )
+    train_cfg = out / "train/gstvla_s1/checkpoints/last/pretrained_model/train_config.json"
+    assert json.loads(train_cfg.read_text())["dataset"]["root"] == str(out / "data" / "stage1")
+    confidence = {r["quantity"]: r["value"] for r in results["confidence"]}
+    assert confidence["episodes (success)"].endswith("of 2")
 
 
 def test_train_log_parsing_reads_loss_terms_and_the_time_split(tmp_path):

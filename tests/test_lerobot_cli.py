@@ -116,18 +116,50 @@ def test_lerobot_eval_runs_several_tasks_at_another_image_size(checkpoints, tmp_
             "--env.observation_height=96",
             "--env.observation_width=96",
             "--env.episode_length=3",
-            "--eval.n_episodes=1",
-            "--eval.batch_size=1",
+            "--eval.n_episodes=2",
+            "--eval.batch_size=2",
             "--eval.use_async_envs=false",
+            "--seed=7",
+            f"--policy.cot_log={out / 'cot.jsonl'}",
             f"--output_dir={out}",
         ]
     )
     info = json.loads((out / "eval_info.json").read_text())
-    assert set(info["per_group"]) == {"reach", "push"} and info["overall"]["n_episodes"] == 2
+    assert set(info["per_group"]) == {"reach", "push"} and info["overall"]["n_episodes"] == 4
     assert 0.0 <= info["overall"]["pc_success"] <= 100.0
     assert (
         "observation.dacot" not in json.loads((checkpoints[3] / "config.json").read_text())["input_features"]
     )
+    # every generated DA-CoT was logged (2 rollouts of 2 envs, one per step of 3); gstvla-confidence
+    # joins the first of each episode with its outcome and the simulator's c1 at that seed's reset
+    logged = [json.loads(line) for line in (out / "cot.jsonl").read_text().splitlines()]
+    assert len({(e["rollout"], e["row"]) for e in logged}) == 4 and all(
+        0 <= e["confidence"] <= 1 for e in logged
+    )
+    run_cli(
+        [
+            str(BIN / "gstvla-confidence"),
+            f"--eval_dir={out}",
+            "--env.type=gstvla_fetch",
+            "--env.task=reach,push",
+            "--seed=7",
+            "--batch_size=2",
+        ]
+    )
+    report = json.loads((out / "confidence.json").read_text())
+    assert [(e["task"], e["seed"]) for e in report["episodes"]] == [
+        ("reach", 7),
+        ("reach", 8),
+        ("push", 7),
+        ("push", 8),
+    ]
+    assert [e["success"] for e in report["episodes"]] == [
+        *info["per_task"][0]["metrics"]["successes"],
+        *info["per_task"][1]["metrics"]["successes"],
+    ]
+    first = [e for e in logged if e["call"] == 0]
+    assert sorted(e["confidence"] for e in report["episodes"]) == sorted(e["confidence"] for e in first)
+    assert (out / "confidence.png").stat().st_size > 5_000
 
 
 def test_push_to_hub_uploads_everything_needed_to_reload(checkpoints, tmp_path):

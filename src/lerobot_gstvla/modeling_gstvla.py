@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 from collections import deque
 from pathlib import Path
 
@@ -23,6 +24,7 @@ from lerobot.utils.device_utils import resolve_safetensors_device
 from torch import Tensor, nn
 
 from .configuration_gstvla import ARCHITECTURE_FILE, GSTVLAConfig
+from .dacot.confidence import depth_agreement
 from .dacot.schema import parse
 from .keys import FRAME_ACTION_IS_PAD, OBS_DACOT_MASK, OBS_DACOT_TOKENS, OBS_DEPTH, CameraKeys
 from .model.encoders import FrozenFeatureCache
@@ -57,6 +59,8 @@ class GSTVLAPolicy(PreTrainedPolicy):
             self.model.feature_cache = FrozenFeatureCache(config.feature_cache_mb * 2**20)
         self.apply_stage()
         self.last_cot: list[str] = []
+        self.last_cot_confidence: list[float] = []
+        self._rollout = -1  # reset() counts rollouts: the cot_log's key, with the batch row
         self.init_rtc_processor()
         self.reset()
 
@@ -278,6 +282,8 @@ class GSTVLAPolicy(PreTrainedPolicy):
     _action_queue_attrs = ("_action_queue",)  # what LeRobot's drop_queued_actions / count_queued_actions see
 
     def reset(self) -> None:
+        self._rollout += 1
+        self._calls = 0
         self._action_queue: deque[Tensor] = deque(maxlen=self.config.n_action_steps)
         coeff = self.config.expert.temporal_ensemble_coeff
         self._ensembler = TemporalEnsembler(coeff, self.config.chunk_size) if coeff is not None else None
@@ -367,11 +373,14 @@ class GSTVLAPolicy(PreTrainedPolicy):
         With ``config.rtc_config`` set and the unexecuted rest of the previous chunk given
         (``prev_chunk_left_over``, (T', A) or (B, T', A), normalised), the flow is guided so the first
         ``inference_delay`` actions continue it (LeRobot's RTC). The generated DA-CoT of the call is kept in
-        ``self.last_cot`` (texts) and ``self.last_cot_parsed`` (parsed records); ``timings`` receives
+        ``self.last_cot`` (texts), ``self.last_cot_parsed`` (parsed records) and
+        ``self.last_cot_confidence`` (:func:`~lerobot_gstvla.dacot.confidence.depth_agreement` of each c1
+        with the observed depth), appended to ``config.cot_log`` when set; ``timings`` receives
         milliseconds per phase."""
         integrate = self._rtc_integrator(inference_delay, prev_chunk_left_over, execution_horizon)
+        x = self._inputs(batch, training=False)
         out = self.model.sample_actions(
-            self._inputs(batch, training=False),
+            x,
             noise=noise,
             generate_cot=self.config.reasoning.use_cot,
             timings=timings,
@@ -379,6 +388,19 @@ class GSTVLAPolicy(PreTrainedPolicy):
         )
         self.last_cot = out.reasoning.cot_text or []
         self.last_cot_parsed = [parse(t) for t in self.last_cot]
+        depth = out.perception.depth[:, 0].float().cpu().numpy()
+        K = x.intrinsics.double().cpu().numpy()
+        scores = [
+            depth_agreement(r.record.centroid, depth[i], K[i]) for i, r in enumerate(self.last_cot_parsed)
+        ]
+        self.last_cot_confidence = [c for c, _ in scores]
+        if self.config.cot_log and self.last_cot:
+            with open(self.config.cot_log, "a") as f:
+                for i, (text, (conf, residual)) in enumerate(zip(self.last_cot, scores, strict=True)):
+                    row = {"rollout": self._rollout, "row": i, "call": self._calls, "text": text}
+                    row |= {"confidence": conf, "residual_m": None if math.isnan(residual) else residual}
+                    f.write(json.dumps(row) + "\n")
+        self._calls += 1
         return out.actions.float()
 
     @torch.no_grad()

@@ -276,10 +276,15 @@ class Demo:
         )
         return run_dir / "checkpoints" / "last" / "pretrained_model"
 
-    def evaluate(self, tag: str, ckpt: Path) -> dict:
+    def evaluate(self, tag: str, ckpt: Path, cot_log: bool = False) -> dict:
+        """lerobot-eval on the evaluation seeds; ``cot_log`` also logs every generated DA-CoT (cot.jsonl)."""
         c = self.cfg
         out = self.out / "eval" / tag
         length = [f"--env.episode_length={c.episode_length}"] if c.episode_length else []
+        if cot_log:
+            if not (out / "eval_info.json").exists():
+                (out / "cot.jsonl").unlink(missing_ok=True)  # the policy appends: start a fresh log
+            length.append(f"--policy.cot_log={out / 'cot.jsonl'}")
         self.run(
             f"eval_{tag}",
             [
@@ -307,6 +312,25 @@ class Demo:
             for stage, steps in zip((1, 2, 3), self.cfg.steps, strict=True)
             if steps > 0
         }
+
+    def confidence(self, eval_dir: Path) -> list[dict]:
+        """gstvla-confidence on GST-VLA's evaluation: its DA-CoT at reset against success."""
+        c = self.cfg
+        self.run(
+            "confidence",
+            [
+                str(self.bin / "gstvla-confidence"),
+                f"--eval_dir={eval_dir}",
+                "--env.type=gstvla_fetch",
+                f"--env.task={c.tasks}",
+                f"--env.observation_height={c.image_size}",
+                f"--env.observation_width={c.image_size}",
+                f"--seed={EVAL_SEED}",
+                f"--batch_size={min(c.eval_batch_size, c.eval_episodes)}",
+            ],
+            done=eval_dir / "confidence.json",
+        )
+        return json.loads((eval_dir / "confidence.json").read_text())["rows"]
 
     def picture(self, ckpt: Path) -> Path:
         png = self.out / "gaussian_field.png"
@@ -336,7 +360,8 @@ class Demo:
                 "dense_depth", [*extra, "--policy.gst.token_type=dense_depth"]
             )
             ckpts["ACT (RGB + state)"] = self.train_act()
-        evals = {name: self.evaluate(_slug(name), path) for name, path in ckpts.items()}
+        evals = {name: self.evaluate(_slug(name), path, name == "GST-VLA") for name, path in ckpts.items()}
+        confidence = self.confidence(self.out / "eval" / _slug("GST-VLA"))
         start = time.perf_counter()
         from lerobot_gstvla.scripts.demo_metrics import cot_accuracy_and_latency
 
@@ -353,6 +378,7 @@ class Demo:
             "checkpoints": {k: str(v) for k, v in ckpts.items()},
             "eval": {k: _success_by_task(v) for k, v in evals.items()},
             "dacot_and_latency": cot,
+            "confidence": confidence,
             "training": curves,
             "loss_curves": str(curves_png),
             "picture": str(png),
@@ -498,6 +524,13 @@ def format_results(r: dict) -> str:
         f"{lat['gst']:.1f} | {lat['cot']:.1f} | {lat['ode']:.1f} | {lat['total']:.1f} | "
         f"{lat['per_step']:.1f} (a chunk serves {d['n_action_steps']} steps) |"
     )
+    if r.get("confidence"):
+        lines += [
+            "",
+            "| DA-CoT at reset vs success (gstvla-confidence) | this run | paper |",
+            "|---|---|---|",
+        ]
+        lines += [f"| {row['quantity']} | {row['value']} | {row['paper']} |" for row in r["confidence"]]
     lines += [
         "",
         f"Gaussian field picture: {r['picture']}",
