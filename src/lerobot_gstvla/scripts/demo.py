@@ -209,8 +209,18 @@ class Demo:
             if steps == 0:
                 continue  # a skipped stage (no S1: stage 2 starts from random GST and expert)
             run_dir = self.out / "train" / f"{tag}_s{stage}"
-            policy = [f"--config_path={REPO_CONFIGS / f'tiny_stage{stage}.json'}"]
-            policy += list(extra) if prev is None else [f"--policy.path={prev}", f"--policy.stage={stage}"]
+            if prev is None:  # the first stage trained: the whole tiny preset, from its stage-1 file
+                policy = [
+                    f"--config_path={REPO_CONFIGS / 'tiny_stage1.json'}",
+                    *extra,
+                    f"--policy.stage={stage}",
+                ]
+            else:
+                policy = [
+                    f"--config_path={REPO_CONFIGS / f'tiny_stage{stage}.json'}",
+                    f"--policy.path={prev}",
+                    f"--policy.stage={stage}",
+                ]
             self.run(
                 f"train_{tag}_s{stage}",
                 [
