@@ -264,12 +264,16 @@ def scene_count(robot_frames: int, scene_fraction: float) -> int:
     return round(robot_frames * scene_fraction / (1.0 - scene_fraction))
 
 
-def write_new_dataset(root: Path, repo_id: str, fps: int, features: dict, episodes, video: bool) -> Path:
+def write_new_dataset(
+    root: Path, repo_id: str, fps: int, features: dict, episodes, video: bool, stats: dict | None = None
+) -> Path:
     """Write ``episodes`` (an iterable of lists of ``add_frame`` dicts) as a new LeRobotDataset at
-    ``root``. It is built in ``.<name>.partial`` beside ``root`` and renamed when complete, so a killed run
-    leaves no half dataset; an existing ``root`` is an error."""
+    ``root``, with ``stats`` (feature -> statistics) replacing LeRobot's aggregated ones for those features.
+    It is built in ``.<name>.partial`` beside ``root`` and renamed when complete, so a killed run leaves
+    no half dataset; an existing ``root`` is an error."""
     import shutil
 
+    from lerobot.datasets.io_utils import load_stats, write_stats
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     root = Path(root)
@@ -285,6 +289,8 @@ def write_new_dataset(root: Path, repo_id: str, fps: int, features: dict, episod
             ds.save_episode()
     finally:
         ds.finalize()
+    if stats:
+        write_stats({**load_stats(partial), **stats}, partial)
     partial.rename(root)
     return root
 
@@ -295,7 +301,6 @@ def mix_robot_and_scenes(
     """Write the stage-1 dataset (module docstring, step 3); returns its root and the robot and scene
     frame counts. Scene episodes (sequences) are taken whole and in order, cycling through ``scene_ds``
     when more are needed than it holds, until the scene frames reach ``scene_count``."""
-    from lerobot.datasets.io_utils import write_stats
     from tqdm import tqdm
 
     from lerobot_gstvla.writer import frame_from_item
@@ -350,16 +355,13 @@ def mix_robot_and_scenes(
             yield frames
 
     video = feats[keys.image]["dtype"] == "video"
-    try:
-        root = write_new_dataset(root, repo_id, robot_ds.meta.fps, feats, episodes(), video)
-    finally:
-        bar.close()
     # The scene frames' NaN state and action would make the aggregated statistics NaN: the state and
     # action are normalised with the robot dataset's statistics.
-    from lerobot.datasets.io_utils import load_stats
-
-    stats = load_stats(root)
-    for k in (OBS_STATE, ACTION):
-        stats[k] = {s: np.asarray(v) for s, v in robot_ds.meta.stats[k].items()}
-    write_stats(stats, root)
+    robot_stats = {
+        k: {s: np.asarray(v) for s, v in robot_ds.meta.stats[k].items()} for k in (OBS_STATE, ACTION)
+    }
+    try:
+        root = write_new_dataset(root, repo_id, robot_ds.meta.fps, feats, episodes(), video, robot_stats)
+    finally:
+        bar.close()
     return root, n_robot, written["scene"]
