@@ -126,6 +126,10 @@ def test_bad_files_are_errors_that_name_them(tmp_path, scannet_folder):
     f = FrameFiles(scannet_folder / "scene0000_00" / "color" / "0.jpg", eight_bit, np.eye(3))
     with pytest.raises(ValueError, match="16-bit"):
         load_frame(f, 1000.0)
+    broken = tmp_path / "broken.jpg"
+    broken.write_bytes(b"not an image")
+    with pytest.raises(ValueError, match="cannot read .*broken.jpg"):
+        load_frame(FrameFiles(broken, f.depth, np.eye(3)), 1000.0)
     with pytest.raises(ValueError, match="layout"):
         read_layout(scannet_folder, "hdf5")
 

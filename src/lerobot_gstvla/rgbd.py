@@ -164,12 +164,15 @@ def load_frame(f: FrameFiles, depth_scale: float, depth_kind: str = "z") -> tupl
     """RGB (H, W, 3) uint8 at the depth image's size and metric z-depth (H, W) float32 (0 = invalid)."""
     from PIL import Image, UnidentifiedImageError
 
-    try:
-        raw = Image.open(f.depth)
-        raw.load()
-        color = Image.open(f.color).convert("RGB")
-    except (UnidentifiedImageError, OSError) as e:
-        raise ValueError(f"cannot read {e.filename or f.color}: {e}") from e
+    def read(path: Path):
+        try:
+            image = Image.open(path)
+            image.load()
+            return image
+        except (UnidentifiedImageError, OSError) as e:
+            raise ValueError(f"cannot read {path}: {e}") from e
+
+    raw, color = read(f.depth), read(f.color).convert("RGB")
     depth = np.asarray(raw)
     if depth.ndim != 2 or depth.dtype not in (np.uint16, np.int32):
         raise ValueError(
