@@ -211,25 +211,6 @@ def square_crop_resize(
     return rgb, d[0, 0].numpy(), K
 
 
-def scene_features(camera: str, height: int, width: int, video: bool) -> dict:
-    """LeRobot features of a depth-only scene dataset: RGB, z-depth in metres and K of one camera."""
-    keys = CameraKeys(camera)
-    return {
-        keys.image: {
-            "dtype": "video" if video else "image",
-            "shape": (height, width, 3),
-            "names": ["height", "width", "channels"],
-        },
-        keys.depth: {
-            "dtype": "image",
-            "shape": (height, width, 1),
-            "names": ["height", "width", "channels"],
-            "info": {"is_depth_map": True},
-        },
-        keys.intrinsics: {"dtype": "float32", "shape": (3, 3), "names": None},
-    }
-
-
 def scene_frames(
     seq: Sequence, camera: str, depth_scale: float, depth_kind: str, size: int | None
 ) -> Iterator[dict]:

@@ -29,6 +29,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from lerobot_gstvla.keys import CameraKeys
+
 
 def commit_episode(ds, **resume_kwargs):
     """``ds.save_episode()``, then make it durable; returns the dataset to keep writing to."""
@@ -37,6 +39,25 @@ def commit_episode(ds, **resume_kwargs):
     ds.save_episode()
     ds.finalize()
     return LeRobotDataset.resume(ds.repo_id, root=Path(ds.root), **resume_kwargs)
+
+
+def camera_features(camera: str, height: int, width: int, video: bool) -> dict:
+    """LeRobot features of one RGB-D camera: RGB, z-depth in metres (a lossless depth-map image) and K."""
+    keys = CameraKeys(camera)
+    return {
+        keys.image: {
+            "dtype": "video" if video else "image",
+            "shape": (height, width, 3),
+            "names": ["height", "width", "channels"],
+        },
+        keys.depth: {
+            "dtype": "image",
+            "shape": (height, width, 1),
+            "names": ["height", "width", "channels"],
+            "info": {"is_depth_map": True},
+        },
+        keys.intrinsics: {"dtype": "float32", "shape": (3, 3), "names": None},
+    }
 
 
 def frame_from_item(item: dict, feats: dict) -> dict:

@@ -46,11 +46,11 @@ def convert(cfg: ConvertRGBDConfig) -> Path:
     from lerobot_gstvla.rgbd import (
         load_frame,
         read_layout,
-        scene_features,
         scene_frames,
         square_crop_resize,
         write_new_dataset,
     )
+    from lerobot_gstvla.writer import camera_features
 
     cfg.validate()
     sequences = read_layout(Path(cfg.input), cfg.layout, cfg.color_dir, cfg.depth_dir)
@@ -58,7 +58,7 @@ def convert(cfg: ConvertRGBDConfig) -> Path:
     rgb, _, _ = square_crop_resize(
         *load_frame(first, cfg.depth_scale, cfg.depth_kind), first.K, cfg.image_size
     )
-    features = scene_features(cfg.camera, rgb.shape[0], rgb.shape[1], cfg.video)
+    features = camera_features(cfg.camera, rgb.shape[0], rgb.shape[1], cfg.video)
     total = sum(len(s.frames) for s in sequences)
     bar = tqdm(total=total, desc="gstvla-convert-rgbd", unit="frame")
 

@@ -61,7 +61,7 @@ from lerobot_gstvla.keys import (
     CameraKeys,
 )
 from lerobot_gstvla.scripts.interrupt import StopRequest
-from lerobot_gstvla.writer import EpisodeWriter
+from lerobot_gstvla.writer import EpisodeWriter, camera_features
 
 PROGRESS_FILE = "meta/gstvla_record.json"
 MAX_GRIPPER_WIDTH = 0.1  # two Fetch fingers of 0.05 m travel each
@@ -100,18 +100,7 @@ def dataset_features(envs: list[GstvlaFetchEnv], segmentation: bool, video: bool
     """LeRobot feature spec of a recording of ``envs`` (one per task, same camera)."""
     h, w, n = envs[0].height, envs[0].width, max(e.scene.n_objects for e in envs)
     feats = {
-        KEYS.image: {
-            "dtype": "video" if video else "image",
-            "shape": (h, w, 3),
-            "names": ["height", "width", "channels"],
-        },
-        KEYS.depth: {
-            "dtype": "image",
-            "shape": (h, w, 1),
-            "names": ["height", "width", "channels"],
-            "info": {"is_depth_map": True},
-        },
-        KEYS.intrinsics: {"dtype": "float32", "shape": (3, 3), "names": None},
+        **camera_features(CAMERA, h, w, video),
         OBS_STATE: {"dtype": "float32", "shape": (len(STATE_NAMES),), "names": list(STATE_NAMES)},
         ACTION: {"dtype": "float32", "shape": (4,), "names": ACTION_NAMES},
         SIM_EE_POSE: {"dtype": "float32", "shape": (7,), "names": ["x", "y", "z", "qw", "qx", "qy", "qz"]},
