@@ -132,6 +132,12 @@ def test_bad_files_are_errors_that_name_them(tmp_path, scannet_folder):
         load_frame(FrameFiles(broken, f.depth, np.eye(3)), 1000.0)
     with pytest.raises(ValueError, match="layout"):
         read_layout(scannet_folder, "hdf5")
+    one = tmp_path / "one" / "s"
+    shutil.copytree(scannet_folder / "scene0000_00", one)
+    for i in (1, 2):
+        (one / "color" / f"{i}.jpg").unlink()
+    with pytest.raises(ValueError, match="at least 2 frames"):  # LeRobot's 1-frame episode statistics differ
+        read_layout(one.parent, "scannet")
 
 
 def test_paired_layout_with_per_frame_intrinsics(tmp_path, scenes):
