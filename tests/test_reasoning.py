@@ -1,10 +1,12 @@
 import copy
+from dataclasses import replace
 
 import pytest
 import torch
 from transformers import AutoModelForCausalLM
 
 from lerobot_gstvla.model.config import ReasoningConfig
+from lerobot_gstvla.model.decoding import LEAN_FAMILIES
 from lerobot_gstvla.model.reasoning import ReasoningCore, build_language_model
 from lerobot_gstvla.model.text import encode_cot, encode_instructions
 
@@ -38,6 +40,8 @@ def _cfg(family: str = "qwen2", **kw) -> ReasoningConfig:
         "num_action_queries": 3,
         "max_cot_tokens": 24,
     }
+    if family not in LEAN_FAMILIES:  # Gemma scales embeddings and norms its own way: its own forward
+        base["decode"] = "transformers"
     return ReasoningConfig(**{**base, **kw})
 
 
@@ -136,6 +140,60 @@ def test_kv_cached_generation_equals_uncached_token_for_token():
     assert a.cot_text == b.cot_text
     torch.testing.assert_close(a.hidden, b.hidden, rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(a.action_tokens, b.action_tokens, rtol=1e-4, atol=1e-5)
+
+
+def _generate(core, inputs, decode, **kw):
+    core.cfg = replace(core.cfg, decode=decode)
+    return core.generate(**inputs, **kw)
+
+
+@pytest.mark.parametrize("family", ["qwen2", "llama"])
+def test_lean_decoding_equals_the_transformers_forward_token_for_token(family):
+    # Batch of two with a padded instruction and a sample with masked Gaussians; merged LoRA, open gates.
+    core = _core(_cfg(family), active=True)
+    inputs, _, _ = _inputs(core)
+    lean = _generate(core, inputs, "lean", max_new_tokens=16)
+    ref = _generate(core, inputs, "transformers", max_new_tokens=16)
+    assert lean.cot_ids.shape == (2, 16) and len(set(lean.cot_ids[0].tolist())) >= 3  # not one repeated token
+    assert torch.equal(lean.cot_ids, ref.cot_ids) and torch.equal(lean.cot_mask, ref.cot_mask)
+    assert torch.equal(lean.hidden_mask, ref.hidden_mask)
+    torch.testing.assert_close(lean.hidden, ref.hidden, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(lean.action_tokens, ref.action_tokens, rtol=1e-4, atol=1e-5)
+
+
+def test_lean_decoding_stops_rows_at_eos_like_the_transformers_forward():
+    core = _core(active=True)
+    eos = core.tokenizer.eos_token_id
+    inputs, _, _ = _inputs(core)
+    second = int(_generate(core, inputs, "transformers", max_new_tokens=2).cot_ids[1, 1])
+    with torch.no_grad():  # row 1 now ends at its second token, row 0 goes on with a padded neighbour
+        core.lm.lm_head.weight[eos] = 10.0 * core.lm.lm_head.weight[second]
+    ref = _generate(core, inputs, "transformers", max_new_tokens=12)
+    lean = _generate(core, inputs, "lean", max_new_tokens=12)
+    assert (ref.cot_ids == eos).any() and not ref.cot_mask.all()
+    assert torch.equal(lean.cot_ids, ref.cot_ids) and torch.equal(lean.cot_mask, ref.cot_mask)
+    torch.testing.assert_close(lean.hidden, ref.hidden, rtol=1e-4, atol=1e-5)
+
+
+def test_lean_decoder_follows_a_weight_update():
+    # Its merged weights are a copy: an in-place update (an optimizer step) must rebuild them.
+    core = _core(active=True)
+    inputs, _, _ = _inputs(core)
+    before = _generate(core, inputs, "lean", max_new_tokens=10)
+    with torch.no_grad():
+        for name, p in core.named_parameters():
+            if "lora_B" in name or name.endswith("mlp.down_proj.weight"):
+                p.mul_(-1.5)
+    after = _generate(core, inputs, "lean", max_new_tokens=10)
+    ref = _generate(core, inputs, "transformers", max_new_tokens=10)
+    assert not torch.equal(before.cot_ids, after.cot_ids)
+    assert torch.equal(after.cot_ids, ref.cot_ids)
+    torch.testing.assert_close(after.action_tokens, ref.action_tokens, rtol=1e-4, atol=1e-5)
+
+
+def test_lean_decoding_of_an_unsupported_lm_is_a_clear_error():
+    with pytest.raises(ValueError, match="reasoning.decode='transformers'"):
+        _core(_cfg("gemma", decode="lean"))
 
 
 def test_generation_stops_at_eos_and_matches_teacher_forced_forward():

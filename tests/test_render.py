@@ -155,6 +155,80 @@ def test_chunked_rendering_equals_the_reference_forward_and_backward(distance, o
         assert torch.allclose(a, b, atol=1e-10)
 
 
+def hard_field(seed=3, dtype=torch.float64):
+    """Random field with what the fused path must get right: invalid Gaussians, one behind the camera,
+    a near-opaque one that hits the alpha clamp and one exactly on the ray axis (perpendicular offset 0)."""
+    f = random_field(B=2, N=9, dtype=dtype, seed=seed)
+    means, log_scales, opacities = f.means.clone(), f.log_scales.clone(), f.opacities.clone()
+    means[0, 2] = torch.tensor([0.1, 0.0, -0.5], dtype=dtype)  # behind the camera
+    means[1, 4] = torch.tensor([0.0, 0.0, 1.2], dtype=dtype)  # on the optical axis
+    opacities[1, 4], log_scales[1, 4] = 1.0, 0.5  # alpha above alpha_max: the clamp is active
+    valid = torch.ones(2, 9, dtype=torch.bool)
+    valid[0, 7:] = False
+    return GaussianField(means, log_scales, opacities, valid)
+
+
+def rays(n, seed=4, dtype=torch.float64):
+    g = torch.Generator().manual_seed(seed)
+    d = torch.randn(2, n, 3, generator=g, dtype=dtype) * 0.2 + torch.tensor([0, 0, 1.0], dtype=dtype)
+    d[:, 0] = torch.tensor([0.0, 0.0, 1.0], dtype=dtype)
+    return F.normalize(d, dim=-1)
+
+
+def render_and_grads(fn, f, dirs, cfg, **kw):
+    leaves = [t.clone().requires_grad_(True) for t in f[:3]]
+    depth, acc = fn(GaussianField(*leaves, f.valid), dirs, cfg, **kw)
+    weights = torch.linspace(0.5, 1.5, depth.shape[1], dtype=depth.dtype)
+    # a loss on both outputs, so the backward gets gradients for the distance and the accumulated weight
+    grads = torch.autograd.grad((depth.square() * weights).sum() + (acc * weights.flip(0)).sum(), leaves)
+    return depth, acc, grads
+
+
+@pytest.mark.parametrize("distance", ["paper", "perpendicular"])
+@pytest.mark.parametrize("normalize", [False, True])
+def test_fused_backward_equals_the_reference_values_and_gradients(distance, normalize):
+    # The hand-derived backward (eager here) against autograd through the plain all-rays implementation;
+    # 30 rays in chunks of 8 also exercise the padded last chunk.
+    f, dirs = hard_field(), rays(30)
+    cfg = replace(CFG, distance=distance, normalize_weights=normalize, ray_chunk=8)
+    ref = render_and_grads(render_rays_reference, f, dirs, cfg)
+    fused = render_and_grads(render_rays, f, dirs, replace(cfg, fused=True), compiled=False)
+    assert torch.allclose(fused[0], ref[0], atol=1e-12) and torch.allclose(fused[1], ref[1], atol=1e-12)
+    for a, b in zip(fused[2], ref[2], strict=True):
+        assert torch.allclose(a, b, rtol=1e-9, atol=1e-10)
+    assert ref[2][2].abs().sum() > 0  # the opacities do receive gradient
+
+
+def test_compiled_fused_render_equals_the_reference():
+    # torch.compile of the same two functions in float32 (C++ on this CPU): what render.fused=True runs,
+    # against the float64 reference; its error is float32 rounding, as the plain float32 path's is.
+    f64, dirs64 = hard_field(), rays(40)
+    cfg = replace(CFG, distance="paper", ray_chunk=16)
+    ref = render_and_grads(render_rays_reference, f64, dirs64, cfg)
+    f32 = GaussianField(*(t.float() for t in f64[:3]), f64.valid)
+    fused = render_and_grads(render_rays, f32, dirs64.float(), replace(cfg, fused=True))
+    assert torch.allclose(fused[0].double(), ref[0], rtol=1e-6, atol=1e-6)
+    for a, b in zip(fused[2], ref[2], strict=True):
+        assert (a.double() - b).abs().max() <= 1e-5 * b.abs().max()
+
+
+def test_fused_render_keeps_no_rays_by_gaussians_tensor_for_backward():
+    f = random_field(B=2, N=64)
+    leaves = [t.clone().requires_grad_(True) for t in f[:3]]
+    dirs = F.normalize(torch.randn(2, 2000, 3) * 0.2 + torch.tensor([0, 0, 1.0]), dim=-1)
+    saved = []
+    cfg = replace(CFG, ray_chunk=100, fused=True)
+    with torch.autograd.graph.saved_tensors_hooks(lambda t: saved.append(t.numel()) or t, lambda t: t):
+        depth, _ = render_rays(GaussianField(*leaves, f.valid), dirs, cfg, compiled=False)
+    depth.sum().backward()
+    assert max(saved) <= 2 * 2000 * 3
+
+
+def test_fused_render_needs_the_per_image_order():
+    with pytest.raises(ValueError, match="render.order='z'"):
+        RenderConfig(fused=True, order="ray")
+
+
 @pytest.mark.parametrize("distance,order", [("paper", "z"), ("perpendicular", "z"), ("perpendicular", "ray")])
 def test_render_gradcheck_through_mu_sigma_alpha(distance, order):
     f = random_field(B=1, N=3, dtype=torch.float64, seed=1)

@@ -35,6 +35,7 @@ NOT_ARCHITECTURE = (
     "render",
     "reasoning.max_cot_tokens",
     "reasoning.lora_dropout",
+    "reasoning.decode",
     "expert.num_inference_steps",
     "expert.temporal_ensemble_coeff",
     "expert.load_balance_weight",

@@ -1,15 +1,20 @@
-"""DA-CoT generation speed with and without the LM's KV cache (docs/method.md §8 latency: ~80 tokens).
+"""DA-CoT generation speed: the lean decode step, transformers' forward with its KV cache, and no cache.
 
 For each preset the same prompt ([Z_tilde; instruction; e_s]) is decoded greedily for the same number of
-tokens, with the KV cache and without it (every step re-runs the whole sequence), followed by the
-action-query pass. ``prefill`` rows time the same call with one new token; the marginal per-token cost
-is (ms(n) - ms(1)) / (n - 1). Weights are random (the paper-size LM is Qwen2.5-0.5B's architecture
-built from its config), which changes nothing about speed.
+tokens three ways: ``reasoning.decode="lean"`` (model/decoding.py), ``"transformers"`` with the KV cache,
+and without any cache (every step re-runs the whole sequence); each call includes the prefill and the
+action-query pass, and the script checks that the three give the same tokens. ``prefill`` rows time the
+same call with one new token; the marginal per-token cost is (ms(n) - ms(1)) / (n - 1), and ``of_bound``
+compares it with reading every LM weight once per token at this machine's measured copy bandwidth.
+Weights are random (the paper-size LM is Qwen2.5-0.5B's architecture built from its config), which
+changes nothing about speed.
 
     python -m lerobot_gstvla.bench.decoding [--quick]
 """
 
 from __future__ import annotations
+
+from dataclasses import replace
 
 import torch
 
@@ -18,7 +23,7 @@ from ..model.presets import QWEN25_05B_CONFIG, tiny_reasoning_config
 from ..model.reasoning import ReasoningCore
 from ..model.text import build_tokenizer, encode_instructions
 from .cli import section_main
-from .timing import time_ms
+from .timing import memory_bandwidth_gbs, time_ms
 
 INSTRUCTION = "pick up the red cube and place it in the bowl"
 
@@ -76,34 +81,43 @@ def run(quick: bool) -> list[dict]:
             lambda core=core, inputs=inputs: core.generate(**inputs, max_new_tokens=1), p["repeats"], warmup=0
         ).min_ms
         results = {}
-        for cache in (True, False):
+        for mode, cache in (("lean", True), ("transformers", True), ("transformers", False)):
+            core.cfg = replace(core.cfg, decode=mode)
             t = time_ms(
                 lambda c=cache, core=core, inputs=inputs, n=n: core.generate(
                     **inputs, max_new_tokens=n, use_cache=c
                 ),
                 p["repeats"],
-                warmup=0,
+                warmup=0 if mode == "lean" or not cache else 1,
             )
-            results[cache] = (t.min_ms, t.result.cot_ids)
-        if not torch.equal(results[True][1], results[False][1]):
-            raise RuntimeError(f"{p['preset']}: cached and uncached generation disagree")
-        generated = int(results[True][1].shape[1])
+            results[mode, cache] = (t.min_ms, t.result.cot_ids)
+        first = results["lean", True][1]
+        if not all(torch.equal(first, r[1]) for r in results.values()):
+            raise RuntimeError(f"{p['preset']}: the decoding paths disagree on the greedy tokens")
+        generated = int(first.shape[1])
+        # the bound of reading every LM weight once per token at this machine's copy bandwidth
+        lm_bytes = sum(t.numel() * t.element_size() for t in core.lm.parameters())
+        bound = memory_bandwidth_gbs("cpu", mb=256) * 1e9 / lm_bytes
         base = {"preset": p["preset"], "prompt_tokens": prompt, "threads": torch.get_num_threads()}
         rows.append(
             dict(name="prefill+actions", **base, kv_cache=True, new_tokens=1, ms=round(prefill_ms, 1))
         )
-        for cache in (True, False):
-            ms = results[cache][0]
+        uncached = results["transformers", False][0]
+        for (mode, cache), (ms, _) in results.items():
+            per_token = (ms - prefill_ms) / max(generated - 1, 1)
             rows.append(
                 dict(
                     name="dacot_generation",
                     **base,
+                    decode=mode,
                     kv_cache=cache,
                     new_tokens=generated,
                     ms=round(ms, 1),
                     tokens_per_s=round(generated / ms * 1000.0, 1),
-                    ms_per_token=round((ms - prefill_ms) / max(generated - 1, 1), 2),
-                    speedup=round(results[False][0] / results[True][0], 2) if cache else 1.0,
+                    ms_per_token=round(per_token, 3),
+                    speedup=round(uncached / ms, 2),
+                    of_bound=round(1e3 / per_token / bound, 3),
+                    bound_tokens_per_s=round(bound, 1),
                 )
             )
         del core
@@ -113,6 +127,7 @@ def run(quick: bool) -> list[dict]:
 COLUMNS = (
     "name",
     "preset",
+    "decode",
     "kv_cache",
     "prompt_tokens",
     "new_tokens",
@@ -120,6 +135,8 @@ COLUMNS = (
     "tokens_per_s",
     "ms_per_token",
     "speedup",
+    "of_bound",
+    "bound_tokens_per_s",
     "threads",
 )
 

@@ -1,8 +1,9 @@
 """Benchmark rows for the Gaussian Spatial Tokenizer and the depth renderer at paper sizes.
 
 Paper sizes: 16 x 16 patches of width 1152 (SigLIP So400m/14 at 224 px), d_g = 768, N_g = 128,
-256 Gaussians rendered against a 224 x 224 depth map. Each row is measured in a fresh subprocess so
-its peak resident memory (``ru_maxrss``) is its own. FLOPs are counted by torch's FlopCounterMode
+256 Gaussians rendered against a 224 x 224 depth map. The render rows run the plain chunked path
+and ``render.fused`` (the compiled hand-derived backward) side by side, with ray-Gaussian pairs per
+second. Each row is measured in a fresh subprocess so its peak resident memory (``ru_maxrss``) is its own. FLOPs are counted by torch's FlopCounterMode
 (matrix products only; elementwise work is not counted, so the fraction of peak is a lower bound).
 
     python -m lerobot_gstvla.bench.perception [--quick]
@@ -12,6 +13,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import resource
+import time
 from dataclasses import replace
 
 import torch
@@ -50,22 +52,33 @@ def _gst_forward(batch: int, repeats: int) -> dict:
     return {"name": f"GST forward, batch {batch}", "ms": ms, "flops": flops}
 
 
-def _render_loss(batch: int, num_rays: int | None, repeats: int) -> dict:
+def _render_loss(batch: int, num_rays: int | None, repeats: int, fused: bool = False) -> dict:
     torch.manual_seed(0)
     gst = GaussianSpatialTokenizer(GSTConfig(), PAPER_C, PAPER_GRID, PAPER_PATCH)
     feats, depth, K = _inputs(batch)
     with torch.no_grad():
         field = gst(feats, depth, K).field
     leaves = [t.detach().clone().requires_grad_(True) for t in field[:3]]
-    cfg = replace(RenderConfig(), num_rays=num_rays)
+    cfg = replace(RenderConfig(), num_rays=num_rays, fused=fused)
 
     def step():
         loss, _ = depth_render_loss(type(field)(*leaves, field.valid), depth, K, cfg)
         loss.backward()
 
-    ms, flops = _timed(step, repeats)
-    rays = "all 224x224 rays" if num_rays is None else f"{num_rays} rays/image"
-    return {"name": f"render loss fwd+bwd, batch {batch}, {rays}", "ms": ms, "flops": flops}
+    extra = {}
+    if fused:  # the first call compiles (not timed); the kernels are elementwise, FLOPs are not counted
+        start = time.perf_counter()
+        step()
+        extra["compile_s"] = time.perf_counter() - start
+        ms, flops = time_ms(step, repeats, warmup=0).median_ms, 0.0
+    else:
+        ms, flops = _timed(step, repeats)
+    rays = IMAGE * IMAGE if num_rays is None else num_rays
+    label = "all 224x224 rays" if num_rays is None else f"{num_rays} rays/image"
+    path = "fused (render.fused)" if fused else "plain"
+    name = f"render loss fwd+bwd, {path}, batch {batch}, {label}"
+    pairs = batch * rays * field.means.shape[1] / (ms / 1e3)  # ray-Gaussian pairs per second
+    return {"name": name, "ms": ms, "flops": flops, "Mpairs_per_s": pairs / 1e6, **extra}
 
 
 def _child(queue, fn, args):
@@ -89,10 +102,11 @@ def _isolated(fn, *args) -> dict:
 def run(quick: bool = False) -> list[dict]:
     repeats = 1 if quick else 3
     rows = [_isolated(_gst_forward, 1, repeats * 3), _isolated(_gst_forward, 8, repeats)]
-    rows.append(_isolated(_render_loss, 1, None, repeats))
-    if not quick:
-        rows.append(_isolated(_render_loss, 8, None, 1))
-    rows.append(_isolated(_render_loss, 8, 4096, repeats))
+    for fused in (False, True):  # side by side in one run
+        rows.append(_isolated(_render_loss, 1, None, repeats, fused))
+        if not quick:
+            rows.append(_isolated(_render_loss, 8, None, 1, fused))
+        rows.append(_isolated(_render_loss, 8, 4096, repeats, fused))
     for r in rows:
         r["section"] = "gst"
     return rows

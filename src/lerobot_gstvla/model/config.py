@@ -123,8 +123,13 @@ class RenderConfig:
     min_depth: float = 1e-3
     # Compare z-depth with z-depth: the rendered ray distance is multiplied by the ray's d_z.
     compare_z_depth: bool = True
-    # Rays per chunk: bounds memory to chunk x Gaussians per image, forward and backward.
+    # Rays per chunk: bounds memory to chunk x Gaussians per image, forward and backward (the fused path
+    # splits the chunk over the images of the batch: ray_chunk // B rays of each image at a time).
     ray_chunk: int = 4096
+    # Fused kernels: the compositing of a chunk and its hand-derived backward, compiled by torch.compile
+    # (C++ on CPU, Triton on GPU; the first call of each shape compiles for a few seconds). Same values
+    # and gradients as the plain path (render_rays_reference), several times faster; needs order="z".
+    fused: bool = False
     # SILog lambda (paper: 0.85).
     silog_lambda: float = 0.85
 
@@ -133,6 +138,10 @@ class RenderConfig:
             raise ValueError(f"render.distance={self.distance!r}; expected 'paper' or 'perpendicular'")
         if self.order not in ("z", "ray"):
             raise ValueError(f"render.order={self.order!r}; expected 'z' (per image) or 'ray' (per ray)")
+        if self.fused and self.order != "z":
+            raise ValueError(
+                "render.fused=True composites in one per-image order; set render.order='z' or render.fused=False"
+            )
 
 
 @dataclass
@@ -177,6 +186,14 @@ class ReasoningConfig:
     # DA-CoT ablations: the chain on/off and which thoughts are kept.
     use_cot: bool = True
     thoughts: tuple[str, ...] = ("c1", "c2", "c3", "c4")
+    # Greedy decoding after the prefill: "lean" runs each token through model/decoding.py's short step
+    # (merged LoRA, stacked Q/K/V, preallocated K/V; Llama-style LMs such as Qwen2), "transformers"
+    # through the LM's own forward with its DynamicCache. Same tokens; lean is several times faster.
+    decode: str = "lean"
+
+    def __post_init__(self):
+        if self.decode not in ("lean", "transformers"):
+            raise ValueError(f"reasoning.decode={self.decode!r}; expected 'lean' or 'transformers'")
 
 
 @dataclass

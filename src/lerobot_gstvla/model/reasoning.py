@@ -27,6 +27,7 @@ from torch import nn
 from transformers import AutoConfig, AutoModelForCausalLM, DynamicCache, PreTrainedModel
 
 from .config import ReasoningConfig
+from .decoding import LeanDecoder, lean_support
 from .text import build_tokenizer, decode_cot
 
 
@@ -113,11 +114,13 @@ class DaCoTDecoderLayer(nn.Module):
             raise ValueError("DaCoTDecoderLayer needs dacot_context=DaCoTContext(...) in the LM call")
         out = self.block(hidden_states, *args, **kwargs)
         h = out[0] if isinstance(out, tuple) else out  # (B, L, d_vlm)
-        kv = dacot_context.kv(self.layer_idx, self.cross_attn)
-        h = h + torch.tanh(self.gate) * self.cross_attn(
-            h, kv, dacot_context.key_mask, dacot_context.row_scale
-        )
+        h = self.dacot(h, dacot_context)
         return (h, *out[1:]) if isinstance(out, tuple) else h
+
+    def dacot(self, h: torch.Tensor, ctx: DaCoTContext) -> torch.Tensor:
+        """The gated sublayer: h + tanh(g) CA(LN(h), W_raw T_raw)."""
+        kv = ctx.kv(self.layer_idx, self.cross_attn)
+        return h + torch.tanh(self.gate) * self.cross_attn(h, kv, ctx.key_mask, ctx.row_scale)
 
 
 def build_language_model(cfg: ReasoningConfig) -> PreTrainedModel:
@@ -173,6 +176,11 @@ class ReasoningCore(nn.Module):
             raise ValueError(f"{name} has no decoder .layers ModuleList; this LM family is unsupported")
         for i, block in enumerate(layers):
             layers[i] = DaCoTDecoderLayer(block, i, d, cfg.cot_cross_attn_heads, cfg.cot_gate_init)
+        if cfg.decode == "lean" and (reason := lean_support(self.lm)) is not None:
+            raise ValueError(
+                f"reasoning.decode='lean' cannot run {type(self.lm).__name__}: {reason}; "
+                "set reasoning.decode='transformers' (--policy.reasoning.decode=transformers)"
+            )
         self.projector = SpatialProjector(
             token_dim, semantic_dim, d, cfg.projector_layers, cfg.projector_heads
         )
@@ -314,6 +322,15 @@ class ReasoningCore(nn.Module):
 
     # ---- inference ------------------------------------------------------------------------------------
 
+    def lean_decoder(self) -> LeanDecoder:
+        """The lean decode step (model/decoding.py), built once; its merged weights follow the parameters."""
+        if "_lean" not in self.__dict__:
+            self.__dict__["_lean"] = LeanDecoder(
+                self.lm, self.cfg
+            )  # not a submodule: holds no weights of its own
+        self.__dict__["_lean"].refresh()
+        return self.__dict__["_lean"]
+
     @torch.no_grad()
     def generate(
         self,
@@ -344,22 +361,29 @@ class ReasoningCore(nn.Module):
         cache = DynamicCache(config=self.lm.config) if use_cache else None
         eos, pad = self.tokenizer.eos_token_id, self.tokenizer.pad_token_id
         pieces = [self._run(seq, mask, ctx, cache)]  # hidden states, (B, P, d_vlm) first
-        ids, valid = [], []
-        done = torch.zeros(b, dtype=torch.bool, device=device)
-        for step in range(n_new):
-            token = self.logits(pieces[-1][:, -1]).argmax(dim=-1)  # (B,)
-            alive = ~done
-            token = torch.where(alive, token, torch.full_like(token, pad))
-            ids.append(token)
-            valid.append(alive)
-            done = done | (token == eos)
-            if bool(done.all()) or step == n_new - 1:
-                break
-            new, mask = self.embed_ids(token)[:, None], torch.cat([mask, alive[:, None]], dim=1)
-            seq = torch.cat([seq, new], dim=1)
-            pieces.append(
-                self._run(new, mask, ctx, cache) if use_cache else self._run(seq, mask, ctx)[:, -1:]
+        if use_cache and self.cfg.decode == "lean":  # model/decoding.py
+            ids, valid, steps, cache = self.lean_decoder().greedy(
+                pieces[0], mask, cache, ctx, n_new, eos, pad
             )
+            pieces += steps
+            mask = torch.cat([mask, torch.stack(valid[:-1], dim=1)], dim=1) if len(valid) > 1 else mask
+        else:
+            ids, valid = [], []
+            done = torch.zeros(b, dtype=torch.bool, device=device)
+            for step in range(n_new):
+                token = self.logits(pieces[-1][:, -1]).argmax(dim=-1)  # (B,)
+                alive = ~done
+                token = torch.where(alive, token, torch.full_like(token, pad))
+                ids.append(token)
+                valid.append(alive)
+                done = done | (token == eos)
+                if bool(done.all()) or step == n_new - 1:
+                    break
+                new, mask = self.embed_ids(token)[:, None], torch.cat([mask, alive[:, None]], dim=1)
+                seq = torch.cat([seq, new], dim=1)
+                pieces.append(
+                    self._run(new, mask, ctx, cache) if use_cache else self._run(seq, mask, ctx)[:, -1:]
+                )
         # The last generated token and the N_a action queries in one pass.
         final = torch.cat([self.embed_ids(ids[-1])[:, None], queries], dim=1)  # (B, 1 + N_a, d_vlm)
         mask = torch.cat([mask, valid[-1][:, None], q_mask], dim=1)  # (B, L)

@@ -25,6 +25,8 @@ over valid target pixels of each image, averaged over the images that have any.
 
 from __future__ import annotations
 
+import functools
+
 import torch
 import torch.nn.functional as F
 
@@ -120,18 +122,152 @@ class _ChunkedComposite(torch.autograd.Function):
         return *grads, None, None, None
 
 
+# ---- fused path (render.fused): the chunk's compositing and its hand-derived backward as two pure
+# functions that torch.compile turns into a few fused loops each. Layout: means_t, var_t (B, 3, N) so that
+# the Gaussian axis is contiguous, norm = ||c_k|| (B, N), dirs (B, R, 3); every (B, R, N) quantity is
+# recomputed in backward instead of stored, as in the plain chunked path.
+#
+# Backward of D = sum_k w_k p_k and A = sum_k w_k with w_k = a_k T_k, T_k = prod_{j<k} (1 - a_j):
+#   dL/dw_k = c_k = g_D p_k + g_A,    dL/dp_k |direct = g_D w_k,
+#   dL/da_k = T_k c_k - (sum_{m>k} w_m c_m) / (1 - a_k)    (a_k <= alpha_max < 1),
+# and sum_{m>k} w_m c_m = (g_D D + g_A A) - cumsum_k(w c). Then a = o exp(u), u = -off^2 / (2 v) with
+# v = d^T Sigma d, off = ||c|| - p (paper) or off^2 = ||c||^2 - p^2 (perpendicular), p = c . d.
+
+
+def _dot(dirs: torch.Tensor, cols: torch.Tensor) -> torch.Tensor:
+    """(B, R, 3) x (B, 3, N) -> (B, R, N) as three broadcast products (fuses; a K=3 matmul does not)."""
+    return sum(dirs[:, :, i : i + 1] * cols[:, None, i] for i in range(3))
+
+
+def _exclusive(t_incl: torch.Tensor) -> torch.Tensor:
+    return F.pad(t_incl[..., :-1], (1, 0), value=1.0)  # T_k = prod_{j<k} from prod_{j<=k}
+
+
+def _fused_forward(means_t, var_t, norm, opac, valid, dirs, alpha_max: float, paper: bool):
+    proj = _dot(dirs, means_t)  # (B, R, N)
+    off2 = (norm[:, None] - proj) ** 2 if paper else (norm * norm)[:, None] - proj * proj
+    a_raw = opac[:, None] * torch.exp(-0.5 * off2 / _dot(dirs * dirs, var_t))
+    a = torch.where(valid[:, None] & (proj > 0), a_raw.clamp(max=alpha_max), 0.0)
+    w = a * _exclusive(torch.cumprod(1 - a, -1))
+    return (w * proj).sum(-1), w.sum(-1)  # (B, R) twice
+
+
+def _fused_backward(means_t, var_t, norm, opac, valid, dirs, D, A, gD, gA, alpha_max: float, paper: bool):
+    proj = _dot(dirs, means_t)
+    off = norm[:, None] - proj
+    off2 = off * off if paper else (norm * norm)[:, None] - proj * proj
+    inv_v = 1.0 / _dot(dirs * dirs, var_t)
+    e = torch.exp(-0.5 * off2 * inv_v)
+    a_raw = opac[:, None] * e
+    front = valid[:, None] & (proj > 0)
+    a = torch.where(front, a_raw.clamp(max=alpha_max), 0.0)
+    one_minus = 1 - a
+    T = _exclusive(torch.cumprod(one_minus, -1))
+    w = a * T
+    c = gD[..., None] * proj + gA[..., None]  # dL/dw
+    after = (gD * D + gA * A)[..., None] - torch.cumsum(w * c, -1)  # sum_{m>k} w_m c_m
+    g_a_raw = torch.where(front & (a_raw <= alpha_max), T * c - after / one_minus, 0.0)  # clamp passes <=
+    g_off2 = -0.5 * g_a_raw * a_raw * inv_v
+    g_v = -g_off2 * off2 * inv_v
+    g_proj = gD[..., None] * w
+    if paper:
+        g_off = 2 * off * g_off2
+        g_proj, g_norm = g_proj - g_off, g_off.sum(1)
+    else:
+        g_off2 = torch.where(off2 > 0, g_off2, 0.0)  # the reference clamps off^2 at 0
+        g_proj, g_norm = g_proj - 2 * proj * g_off2, 2 * norm * g_off2.sum(1)
+    g_means_t = torch.stack([(g_proj * dirs[:, :, i : i + 1]).sum(1) for i in range(3)], 1)  # (B, 3, N)
+    g_var_t = torch.stack([(g_v * dirs[:, :, i : i + 1] ** 2).sum(1) for i in range(3)], 1)
+    return g_means_t, g_var_t, g_norm, (g_a_raw * e).sum(1)
+
+
+@functools.cache
+def _compiled(fn):
+    return torch.compile(fn, dynamic=False, fullgraph=True)
+
+
+def _ray_chunks(dirs: torch.Tensor, *per_ray: torch.Tensor, size: int):
+    """Chunks of ``size`` rays (the last one padded with the optical axis and zero gradients), so that
+    one compiled shape serves every chunk."""
+    n = dirs.shape[1]
+    pad = -n % size
+    if pad:
+        axis = torch.zeros_like(dirs[:, :pad])
+        axis[..., 2] = 1.0
+        dirs = torch.cat([dirs, axis], dim=1)
+        per_ray = [F.pad(t, (0, pad)) for t in per_ray]
+    for i in range(0, n + pad, size):
+        yield dirs[:, i : i + size], *(t[:, i : i + size] for t in per_ray)
+
+
+def _fused_chunk(cfg: RenderConfig, dirs: torch.Tensor) -> int:
+    """Rays per fused chunk: ``ray_chunk`` rays over the whole batch, so that a chunk's (B, rays, N)
+    intermediates stay cache-sized whatever the batch."""
+    return max(1, min(cfg.ray_chunk // dirs.shape[0], dirs.shape[1]))
+
+
+class _FusedComposite(torch.autograd.Function):
+    """``composite`` (order "z") with the hand-derived backward above, both compiled; chunked like
+    ``_ChunkedComposite`` so memory stays at one chunk of (B, chunk, N)."""
+
+    @staticmethod
+    def forward(ctx, means, log_scales, opacities, valid, dirs, cfg, compiled):
+        size = _fused_chunk(cfg, dirs)
+        means_t, var_t = (
+            means.transpose(1, 2).contiguous(),
+            torch.exp(2 * log_scales).transpose(1, 2).contiguous(),
+        )
+        norm = means.norm(dim=-1)
+        fwd = _compiled(_fused_forward) if compiled else _fused_forward
+        paper = cfg.distance == "paper"
+        outs = [
+            fwd(means_t, var_t, norm, opacities, valid, d, cfg.alpha_max, paper)
+            for (d,) in _ray_chunks(dirs, size=size)
+        ]
+        n = dirs.shape[1]
+        distance, acc = (torch.cat(x, dim=1)[:, :n] for x in zip(*outs, strict=True))
+        ctx.save_for_backward(means, log_scales, opacities, valid, dirs, distance, acc)
+        ctx.cfg, ctx.compiled = cfg, compiled
+        return distance, acc
+
+    @staticmethod
+    def backward(ctx, grad_distance, grad_acc):
+        means, log_scales, opacities, valid, dirs, distance, acc = ctx.saved_tensors
+        cfg = ctx.cfg
+        size = _fused_chunk(cfg, dirs)
+        var = torch.exp(2 * log_scales)
+        means_t, var_t = means.transpose(1, 2).contiguous(), var.transpose(1, 2).contiguous()
+        norm = means.norm(dim=-1)
+        bwd = _compiled(_fused_backward) if ctx.compiled else _fused_backward
+        paper = cfg.distance == "paper"
+        sums = None
+        chunks = _ray_chunks(
+            dirs, distance, acc, grad_distance.contiguous(), grad_acc.contiguous(), size=size
+        )
+        for d, D, A, gD, gA in chunks:
+            part = bwd(means_t, var_t, norm, opacities, valid, d, D, A, gD, gA, cfg.alpha_max, paper)
+            sums = list(part) if sums is None else [s + p for s, p in zip(sums, part, strict=True)]
+        g_means_t, g_var_t, g_norm, g_opac = sums
+        g_means = g_means_t.transpose(1, 2) + (g_norm / norm.clamp_min(1e-12))[..., None] * means
+        return g_means, g_var_t.transpose(1, 2) * 2 * var, g_opac, None, None, None, None
+
+
 def render_rays(
-    field: GaussianField, dirs: torch.Tensor, cfg: RenderConfig
+    field: GaussianField, dirs: torch.Tensor, cfg: RenderConfig, compiled: bool = True
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Chunked rendering with bounded memory; same result as ``render_rays_reference``. Compositing runs
-    in at least float32 whatever the model's dtype (transmittance products lose too much in bf16)."""
+    in at least float32 whatever the model's dtype (transmittance products lose too much in bf16).
+    ``cfg.fused`` picks the hand-derived backward, compiled unless ``compiled=False`` (tests)."""
     f = sort_front_to_back(field)
 
     def wide(t):
         return t.to(torch.promote_types(t.dtype, torch.float32))  # bf16 -> float32; float64 stays
 
     params = (wide(f.means), wide(f.log_scales), wide(f.opacities))
-    distance, acc = _ChunkedComposite.apply(*params, f.valid, wide(dirs.detach()), cfg)
+    if cfg.fused:
+        distance, acc = _FusedComposite.apply(*params, f.valid, wide(dirs.detach()), cfg, compiled)
+    else:
+        distance, acc = _ChunkedComposite.apply(*params, f.valid, wide(dirs.detach()), cfg)
     return finish_depth(distance, acc, dirs, cfg), acc
 
 
