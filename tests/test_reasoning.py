@@ -191,6 +191,18 @@ def test_lean_decoder_follows_a_weight_update():
     torch.testing.assert_close(after.action_tokens, ref.action_tokens, rtol=1e-4, atol=1e-5)
 
 
+def test_compiled_lean_decoding_equals_the_transformers_forward():
+    # decode="compiled": the lean step through torch.compile (C++ on this CPU), a fixed K/V capacity so
+    # that instructions of another length reuse the compiled step.
+    core = _core(_cfg(decode="compiled"), active=True)
+    for instructions in (("pick up the cube", "open it"), ("go", "push the block to the left")):
+        inputs, _, _ = _inputs(core, instructions=instructions)
+        compiled = _generate(core, inputs, "compiled", max_new_tokens=10)
+        ref = _generate(core, inputs, "transformers", max_new_tokens=10)
+        assert torch.equal(compiled.cot_ids, ref.cot_ids) and torch.equal(compiled.cot_mask, ref.cot_mask)
+        torch.testing.assert_close(compiled.hidden, ref.hidden, rtol=1e-4, atol=1e-5)
+
+
 def test_lean_decoding_of_an_unsupported_lm_is_a_clear_error():
     with pytest.raises(ValueError, match="reasoning.decode='transformers'"):
         _core(_cfg("gemma", decode="lean"))

@@ -1,9 +1,10 @@
 """DA-CoT generation speed: the lean decode step, transformers' forward with its KV cache, and no cache.
 
 For each preset the same prompt ([Z_tilde; instruction; e_s]) is decoded greedily for the same number of
-tokens three ways: ``reasoning.decode="lean"`` (model/decoding.py), ``"transformers"`` with the KV cache,
-and without any cache (every step re-runs the whole sequence); each call includes the prefill and the
-action-query pass, and the script checks that the three give the same tokens. ``prefill`` rows time the
+tokens four ways: ``reasoning.decode="lean"`` (model/decoding.py), ``"compiled"`` (the same step through
+torch.compile), ``"transformers"`` with the KV cache, and without any cache (every step re-runs the whole
+sequence); each call includes the prefill and the action-query pass, and the script checks that all
+give the same tokens. ``prefill`` rows time the
 same call with one new token; the marginal per-token cost is (ms(n) - ms(1)) / (n - 1), and ``of_bound``
 compares it with reading every LM weight once per token at this machine's measured copy bandwidth.
 Weights are random (the paper-size LM is Qwen2.5-0.5B's architecture built from its config), which
@@ -81,14 +82,15 @@ def run(quick: bool) -> list[dict]:
             lambda core=core, inputs=inputs: core.generate(**inputs, max_new_tokens=1), p["repeats"], warmup=0
         ).min_ms
         results = {}
-        for mode, cache in (("lean", True), ("transformers", True), ("transformers", False)):
+        modes = (("lean", True), ("compiled", True), ("transformers", True), ("transformers", False))
+        for mode, cache in modes:
             core.cfg = replace(core.cfg, decode=mode)
             t = time_ms(
                 lambda c=cache, core=core, inputs=inputs, n=n: core.generate(
                     **inputs, max_new_tokens=n, use_cache=c
                 ),
                 p["repeats"],
-                warmup=0 if mode == "lean" or not cache else 1,
+                warmup=1 if mode == "compiled" else 0,  # the first compiled call compiles
             )
             results[mode, cache] = (t.min_ms, t.result.cot_ids)
         first = results["lean", True][1]

@@ -187,13 +187,16 @@ class ReasoningConfig:
     use_cot: bool = True
     thoughts: tuple[str, ...] = ("c1", "c2", "c3", "c4")
     # Greedy decoding after the prefill: "lean" runs each token through model/decoding.py's short step
-    # (merged LoRA, stacked Q/K/V, preallocated K/V; Llama-style LMs such as Qwen2), "transformers"
-    # through the LM's own forward with its DynamicCache. Same tokens; lean is several times faster.
+    # (merged LoRA, stacked Q/K/V, preallocated K/V; Llama-style LMs such as Qwen2), "compiled" the same
+    # step through torch.compile (the first call of each batch size compiles for tens of seconds),
+    # "transformers" the LM's own forward with its DynamicCache. Same tokens; see docs/reasoning.md.
     decode: str = "lean"
 
     def __post_init__(self):
-        if self.decode not in ("lean", "transformers"):
-            raise ValueError(f"reasoning.decode={self.decode!r}; expected 'lean' or 'transformers'")
+        if self.decode not in ("lean", "compiled", "transformers"):
+            raise ValueError(
+                f"reasoning.decode={self.decode!r}; expected 'lean', 'compiled' or 'transformers'"
+            )
 
 
 @dataclass

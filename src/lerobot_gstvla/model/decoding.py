@@ -142,7 +142,7 @@ def _prepare_block(layer: nn.Module) -> _Block:
 class LeanDecoder:
     """Prepared weights of the LM's blocks plus the per-call K/V buffers; see the module docstring."""
 
-    def __init__(self, lm: nn.Module, cfg: ReasoningConfig):
+    def __init__(self, lm: nn.Module, cfg: ReasoningConfig, compiled: bool = False):
         reason = lean_support(lm)
         if reason is not None:
             raise ValueError(
@@ -161,6 +161,14 @@ class LeanDecoder:
         self._params += [*head.parameters(), *self.embedding.parameters(), *self.final_norm.parameters()]
         self._versions: list[tuple[int, int]] | None = None
         self.blocks: list[_Block] = []
+        # decode="compiled": the same step through torch.compile (C++ wrapper: no Python between the
+        # kernels); the first call of each batch size compiles (tens of seconds on a CPU)
+        self.compiled = compiled
+        self._advance = (
+            torch.compile(self.advance, dynamic=False, fullgraph=True, options={"cpp_wrapper": True})
+            if compiled
+            else self.advance
+        )
 
     @torch.no_grad()
     def refresh(self) -> None:
@@ -192,47 +200,61 @@ class LeanDecoder:
         self.cos, self.sin_signed, self.half = cos[0], sin[0] * sign, half
 
     @torch.inference_mode()
-    def greedy(self, prefill: torch.Tensor, mask: torch.Tensor, cache, ctx, n_new: int, eos: int, pad: int):
+    def greedy(self, prefill, mask, cache, ctx, n_new: int, eos: int, pad: int, capacity: int | None = None):
         """Greedy decoding after the prefill, as ReasoningCore.generate's loop does it: rows stop at EOS and
-        then emit ``pad`` (masked as keys). prefill (B, P, d) hidden states, mask (B, P) valid prefix.
+        then emit ``pad`` (masked as keys). prefill (B, P, d) hidden states, mask (B, P) valid prefix;
+        ``capacity`` K/V slots (at least P + n_new; a fixed value keeps one compiled shape per batch size).
 
         Returns the ids and valid flags per step (lists of (B,)), the hidden states of the fed tokens
         (list of (B, 1, d)) and a transformers cache of every fed position for the final pass."""
         b, length = mask.shape
-        self.start(cache, length, length + n_new)
-        key_mask = torch.zeros(b, length + n_new, dtype=torch.bool, device=mask.device)
+        capacity = length + n_new if capacity is None else capacity
+        if capacity < length + n_new:
+            raise ValueError(f"K/V capacity {capacity} < prefix {length} + {n_new} new tokens")
+        self.start(cache, length, capacity)
+        key_mask = torch.zeros(b, capacity, dtype=torch.bool, device=mask.device)
         key_mask[:, :length] = mask
-        keys4d = key_mask[:, None, None, :]  # a view: the step sees each new slot
         position = mask.sum(dim=1, keepdim=True) - 1  # (B, 1) position of the last valid token
         done = torch.zeros(b, dtype=torch.bool, device=mask.device)
         h, ids, valid, hidden = prefill[:, -1], [], [], []
+        slot = torch.tensor([length - 1], device=mask.device)
+        state = (done, position, slot)
         for step in range(n_new):
-            logits = (
-                torch.mm(h, self.head)
-                if self.head_bias is None
-                else torch.addmm(self.head_bias, h, self.head)
-            )
-            if self.softcap is not None:
-                logits = torch.tanh(logits / self.softcap) * self.softcap
-            token = logits.argmax(dim=-1).masked_fill_(done, pad)  # (B,)
-            alive = ~done
+            # pick a token from h and feed it at once; after the last pick its step is not used
+            token, alive, h_next, state = self._advance(h, state, key_mask, ctx, eos, pad)
             ids.append(token)
             valid.append(alive)
-            done = done | (token == eos)
-            if step == n_new - 1 or bool(done.all()):
+            if step == n_new - 1 or bool(state[0].all()):
                 break
-            slot = length + step
-            key_mask[:, slot] = alive
-            position = position + alive[:, None]  # positions count valid tokens only
-            hidden.append(
-                self.step(F.embedding(token, self.embedding.weight)[:, None], position, slot, keys4d, ctx)
-            )
-            h = hidden[-1][:, 0]
+            hidden.append(h_next[:, None])
+            h = h_next
         return ids, valid, hidden, self.cache_until(type(cache), self.lm.config, length + len(hidden))
 
-    def step(self, embeds: torch.Tensor, positions: torch.Tensor, slot: int, key_mask: torch.Tensor, ctx):
-        """One token per row: embeds (B, 1, d), positions (B, 1), key_mask (B, 1, 1, max_length) bool with
-        the new slot set. Writes K/V at ``slot``; returns the final-norm hidden state (B, 1, d)."""
+    def advance(self, h: torch.Tensor, state, key_mask: torch.Tensor, ctx, eos: int, pad: int):
+        """One decoding iteration: the greedy token from the final-norm hidden state h (B, d) (``pad`` for
+        rows already done), then that token fed through the blocks at the next K/V slot.
+        state = (done (B,) bool, position (B, 1) of the last valid token, slot (1,) of the last fed token).
+        Returns the token, its valid flag, the new hidden state (B, d) and the new state."""
+        done, position, slot = state
+        logits = (
+            torch.mm(h, self.head) if self.head_bias is None else torch.addmm(self.head_bias, h, self.head)
+        )
+        if self.softcap is not None:
+            logits = torch.tanh(logits / self.softcap) * self.softcap
+        token = logits.argmax(dim=-1).masked_fill(done, pad)  # (B,)
+        alive = ~done
+        slot = slot + 1
+        key_mask.index_copy_(1, slot, alive[:, None])  # a padded row's token is no key
+        position = position + alive[:, None]  # positions count valid tokens only
+        embeds = F.embedding(token, self.embedding.weight)[:, None]
+        h_next = self.step(embeds, position, slot, key_mask[:, None, None, :], ctx)[:, 0]
+        return token, alive, h_next, (done | (token == eos), position, slot)
+
+    def step(
+        self, embeds: torch.Tensor, positions: torch.Tensor, slot: torch.Tensor, key_mask: torch.Tensor, ctx
+    ):
+        """One token per row: embeds (B, 1, d), positions (B, 1), slot (1,) long, key_mask (B, 1, 1, capacity)
+        bool with the new slot set. Writes K/V at ``slot``; returns the final-norm hidden state (B, 1, d)."""
         b = embeds.shape[0]
         h = embeds[:, 0]  # (B, d)
         cos, sin = self.cos[positions], self.sin_signed[positions]  # (B, 1, d_h): broadcast over heads
@@ -242,8 +264,8 @@ class LeanDecoder:
             n_qk = (blk.heads + blk.kv_heads) * blk.head_dim
             qk = qkv[:, :n_qk].view(b, blk.heads + blk.kv_heads, blk.head_dim)
             qk = qk * cos + qk.roll(self.half, dims=-1) * sin  # rotary on Q and K at once
-            self.keys[i][:, :, slot] = qk[:, blk.heads :]
-            self.values[i][:, :, slot] = qkv[:, n_qk:].view(b, blk.kv_heads, blk.head_dim)
+            self.keys[i].index_copy_(2, slot, qk[:, blk.heads :, None])
+            self.values[i].index_copy_(2, slot, qkv[:, n_qk:].view(b, blk.kv_heads, 1, blk.head_dim))
             out = F.scaled_dot_product_attention(
                 qk[:, : blk.heads, None],  # (B, H, 1, d_h)
                 self.keys[i],

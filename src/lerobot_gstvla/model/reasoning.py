@@ -176,9 +176,9 @@ class ReasoningCore(nn.Module):
             raise ValueError(f"{name} has no decoder .layers ModuleList; this LM family is unsupported")
         for i, block in enumerate(layers):
             layers[i] = DaCoTDecoderLayer(block, i, d, cfg.cot_cross_attn_heads, cfg.cot_gate_init)
-        if cfg.decode == "lean" and (reason := lean_support(self.lm)) is not None:
+        if cfg.decode != "transformers" and (reason := lean_support(self.lm)) is not None:
             raise ValueError(
-                f"reasoning.decode='lean' cannot run {type(self.lm).__name__}: {reason}; "
+                f"reasoning.decode={cfg.decode!r} cannot run {type(self.lm).__name__}: {reason}; "
                 "set reasoning.decode='transformers' (--policy.reasoning.decode=transformers)"
             )
         self.projector = SpatialProjector(
@@ -323,13 +323,14 @@ class ReasoningCore(nn.Module):
     # ---- inference ------------------------------------------------------------------------------------
 
     def lean_decoder(self) -> LeanDecoder:
-        """The lean decode step (model/decoding.py), built once; its merged weights follow the parameters."""
-        if "_lean" not in self.__dict__:
-            self.__dict__["_lean"] = LeanDecoder(
-                self.lm, self.cfg
-            )  # not a submodule: holds no weights of its own
-        self.__dict__["_lean"].refresh()
-        return self.__dict__["_lean"]
+        """The lean decode step (model/decoding.py), built once per mode; its merged weights follow the
+        parameters. Not a submodule: it holds no weights of its own, only copies derived from the LM's."""
+        compiled = self.cfg.decode == "compiled"
+        lean = self.__dict__.get("_lean")
+        if lean is None or lean.compiled != compiled:
+            lean = self.__dict__["_lean"] = LeanDecoder(self.lm, self.cfg, compiled=compiled)
+        lean.refresh()
+        return lean
 
     @torch.no_grad()
     def generate(
@@ -361,9 +362,12 @@ class ReasoningCore(nn.Module):
         cache = DynamicCache(config=self.lm.config) if use_cache else None
         eos, pad = self.tokenizer.eos_token_id, self.tokenizer.pad_token_id
         pieces = [self._run(seq, mask, ctx, cache)]  # hidden states, (B, P, d_vlm) first
-        if use_cache and self.cfg.decode == "lean":  # model/decoding.py
+        if use_cache and self.cfg.decode != "transformers":  # model/decoding.py
+            # compiled: a fixed K/V capacity (the longest instruction), one compiled shape per batch size
+            fixed = mask.shape[1] - instruction_ids.shape[1] + self.cfg.max_instruction_tokens + n_new
+            capacity = fixed if self.cfg.decode == "compiled" else None
             ids, valid, steps, cache = self.lean_decoder().greedy(
-                pieces[0], mask, cache, ctx, n_new, eos, pad
+                pieces[0], mask, cache, ctx, n_new, eos, pad, capacity
             )
             pieces += steps
             mask = torch.cat([mask, torch.stack(valid[:-1], dim=1)], dim=1) if len(valid) > 1 else mask
