@@ -33,6 +33,8 @@ def test_bench_gpu_reports_latency_decoding_render_and_training_rows(tmp_path):
     bound = decoding["bandwidth_gbs"] * 1e9 / (decoding["lm_weights_mb"] * 2**20)
     assert abs(decoding["bound_tokens_per_s"] - bound) < 1e-3 * bound
     assert any(n.startswith("render loss fwd+bwd (batch 2, 64 Gaussians)") for n in names)
+    fused = rows[names.index("render loss fwd+bwd, render.fused (batch 2, 64 Gaussians)")]
+    assert "error" not in fused and fused["compile_s"] > 0
     assert any(n.startswith("training step (batch 2") for n in names)
     assert all(r["ms"] > 0 for r in rows)
     assert json.loads(out.read_text())["device"] == "cpu"

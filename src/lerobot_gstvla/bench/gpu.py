@@ -10,7 +10,11 @@ default) on ``--device`` and prints:
 - DA-CoT decoding in tokens per second against the bound of reading the LM's weights once per token at
   this device's measured memory bandwidth (a large device-to-device copy);
 - the render loss (L_depth, 224 x 224 rays x 256 Gaussians) forward + backward, and one full training
-  step (every trainable part of stage 3, AdamW) at the paper's per-GPU batch, each with its peak memory.
+  step (every trainable part of stage 3, AdamW) at the paper's per-GPU batch, each with its peak memory;
+- the same render loss with ``render.fused`` (compiled by torch.compile, Triton kernels on CUDA), last, so
+  that a compile failure on a new machine loses only that row, which then shows the error.
+
+DA-CoT decoding uses the default ``reasoning.decode="lean"`` (model/decoding.py).
 
     make bench-gpu            # = python -m lerobot_gstvla.bench.gpu
     python -m lerobot_gstvla.bench.gpu --device=cpu --preset=tiny --repeats=2   # a smoke run
@@ -23,6 +27,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import time
+from dataclasses import replace
 from pathlib import Path
 
 import torch
@@ -153,9 +159,34 @@ def run(device: str, dtype: str, preset: str, cot_tokens: int, batch: int, repea
             "peak_mb": peak_memory_mb(train_step, dev),
         }
     )
+    rows.append(_fused_render_row(render_step, cfg, dev, repeats, pairs, batch, n_gauss))
     for r in rows:
         r.update(section="gpu", preset=preset, dtype=dtype, device=device)
     return rows
+
+
+def _fused_render_row(render_step, cfg, dev, repeats, pairs, batch, n_gauss) -> dict:
+    """The same render step with ``render.fused`` (torch.compile: Triton on CUDA), last so that a compile
+    failure on a new machine costs this row only; the row then carries the error instead of a time."""
+    name = f"render loss fwd+bwd, render.fused (batch {batch}, {n_gauss} Gaussians)"
+    plain = cfg.render
+    cfg.render = replace(plain, fused=True)
+    try:
+        start = time.perf_counter()
+        render_step()  # compiles
+        compile_s = time.perf_counter() - start
+        ms = time_ms(render_step, repeats, device=dev).median_ms
+        return {
+            "name": name,
+            "ms": ms,
+            "ray_gaussian_pairs_per_s": pairs / (ms / 1e3),
+            "peak_mb": peak_memory_mb(render_step, dev),
+            "compile_s": compile_s,
+        }
+    except Exception as err:  # reported in the table, never replaced by a number
+        return {"name": name, "ms": float("nan"), "error": f"{type(err).__name__}: {err}"[:200]}
+    finally:
+        cfg.render = plain
 
 
 def main(argv: list[str] | None = None) -> list[dict]:

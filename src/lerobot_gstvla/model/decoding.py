@@ -1,21 +1,22 @@
-"""The lean greedy decode step of the DA-CoT (docs/reasoning.md, "Decoding speed").
+"""The lean greedy decode iteration of the DA-CoT (docs/speed.md §2).
 
-One generated token through transformers' decoder forward costs about 1.2-1.5 ms on the tiny preset, also
-compiled with a static cache (measured): the time goes to per-token framework work (mask building, cache
-objects, dozens of module calls, peft's LoRA wrappers), not to arithmetic. This module runs the decode
-step of a Llama-style block (Qwen2, Llama, Mistral: RMSNorm, rotary attention with grouped K/V heads,
-gated MLP) as a short list of tensor operations on weights prepared once:
+One generated token through transformers' decoder forward costs about 1.6 ms on the tiny preset (1.2 ms
+even compiled with a static cache, measured): the time goes to per-token framework work (mask building,
+cache objects, dozens of module calls, peft's LoRA wrappers), not to arithmetic. This module runs one
+iteration (pick the greedy token, feed it through a Llama-style block stack: Qwen2, Llama, Mistral) as a
+short list of tensor operations on weights prepared once:
 
 - each self-attention projection with its LoRA update merged (peft's ``get_delta_weight``), and Q, K, V
   stacked into one matrix product;
-- K/V in preallocated buffers, written in place at the step's slot; the key mask grows by one column;
+- K/V in preallocated buffers, written in place at the token's slot; the key mask grows by one entry;
 - the model's arithmetic, operation for operation: transformers' RMSNorm (float32 statistics), the
   LM's own rotary embedding table, rotate_half as a roll with the sign folded into sin (exact), the
   residuals folded into ``addmm``, and the DA-CoT cross-attention sublayer on its prepared weights.
 
-The prefill and the final pass (last token and action queries) stay on transformers' forward. The
-prepared weights are rebuilt when any of their parameters changes (an optimizer step bumps its version,
-a move to another device gives it new storage).
+``compiled=True`` (``reasoning.decode="compiled"``) runs the same iteration through ``torch.compile``. The
+prefill and the final pass (last token and action queries) stay on transformers' forward. The prepared
+weights are rebuilt when any of their parameters changes (an optimizer step bumps its version, a move to
+another device gives it new storage).
 """
 
 from __future__ import annotations
@@ -199,7 +200,7 @@ class LeanDecoder:
         sign = torch.cat([-torch.ones(half), torch.ones(half)]).to(sin)
         self.cos, self.sin_signed, self.half = cos[0], sin[0] * sign, half
 
-    @torch.inference_mode()
+    @torch.no_grad()
     def greedy(self, prefill, mask, cache, ctx, n_new: int, eos: int, pad: int, capacity: int | None = None):
         """Greedy decoding after the prefill, as ReasoningCore.generate's loop does it: rows stop at EOS and
         then emit ``pad`` (masked as keys). prefill (B, P, d) hidden states, mask (B, P) valid prefix;
