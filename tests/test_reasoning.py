@@ -189,6 +189,11 @@ def test_lean_decoder_follows_a_weight_update():
     assert not torch.equal(before.cot_ids, after.cot_ids)
     assert torch.equal(after.cot_ids, ref.cot_ids)
     torch.testing.assert_close(after.action_tokens, ref.action_tokens, rtol=1e-4, atol=1e-5)
+    # a load that replaces the Parameter objects (assign=True) is seen as well
+    core.load_state_dict(_core(seed=5, active=True).state_dict(), assign=True)
+    loaded = _generate(core, inputs, "lean", max_new_tokens=10)
+    assert torch.equal(loaded.cot_ids, _generate(core, inputs, "transformers", max_new_tokens=10).cot_ids)
+    assert not torch.equal(loaded.cot_ids, after.cot_ids)
 
 
 def test_compiled_lean_decoding_equals_the_transformers_forward():

@@ -157,9 +157,6 @@ class LeanDecoder:
         self.final_norm = decoder.norm
         self.embedding = lm.get_input_embeddings()
         self.softcap = getattr(lm.config, "final_logit_softcapping", None)
-        head = lm.get_output_embeddings()
-        self._params = [p for layer in decoder.layers for p in layer.parameters()]
-        self._params += [*head.parameters(), *self.embedding.parameters(), *self.final_norm.parameters()]
         self._versions: list[tuple[int, int]] | None = None
         self.blocks: list[_Block] = []
         # decode="compiled": the same step through torch.compile (C++ wrapper: no Python between the
@@ -174,7 +171,8 @@ class LeanDecoder:
     @torch.no_grad()
     def refresh(self) -> None:
         """Re-prepare the merged weights if any block parameter changed since the last call."""
-        versions = [(p.data_ptr(), p._version) for p in self._params]  # moved, loaded or stepped
+        # every LM parameter, looked up afresh (a load with assign=True replaces the Parameter objects)
+        versions = [(p.data_ptr(), p._version) for p in self.lm.parameters()]  # moved, loaded or stepped
         if versions != self._versions:
             self.blocks = [_prepare_block(layer) for layer in self.lm.get_decoder().layers]
             head = self.lm.get_output_embeddings()
