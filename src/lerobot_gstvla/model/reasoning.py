@@ -12,8 +12,9 @@
   with EOS); action queries (N_a)]. Padding is masked as keys, positions count valid tokens only, so a
   padded row computes what the unpadded sample computes alone.
 - L_CoT = mean over valid CoT tokens of -log p(y_t | y_<t, X) (teacher forcing).
-- Inference: greedy DA-CoT generation with a KV cache, then the last token and the action queries in one
-  pass. Ablations: ``use_cot=False`` (no CoT segment, L_CoT = 0); ``thoughts`` drop thoughts from the text.
+- Inference: greedy DA-CoT generation with a KV cache (each token through model/decoding.py's lean step,
+  or the LM's own forward with ``decode="transformers"``), then the last token and the action queries in
+  one pass. Ablations: ``use_cot=False`` (no CoT segment, L_CoT = 0); ``thoughts`` drop thoughts from the text.
 """
 
 from __future__ import annotations
