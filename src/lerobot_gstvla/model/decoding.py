@@ -27,8 +27,6 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .config import ReasoningConfig
-
 _BLOCK_PARTS = ("input_layernorm", "post_attention_layernorm", "self_attn", "mlp")
 _ATTN_PARTS = ("q_proj", "k_proj", "v_proj", "o_proj")
 _MLP_PARTS = ("gate_proj", "up_proj", "down_proj", "act_fn")
@@ -58,6 +56,15 @@ def lean_support(lm: nn.Module) -> str | None:
         if getattr(attn, "sliding_window", None) is not None:
             return "it uses sliding-window attention"
     return None
+
+
+def require_lean_support(lm: nn.Module, decode: str) -> None:
+    """A ValueError naming the fix when ``reasoning.decode=decode`` cannot run ``lm``."""
+    if (reason := lean_support(lm)) is not None:
+        raise ValueError(
+            f"reasoning.decode={decode!r} cannot run {type(lm).__name__}: {reason}; "
+            "set reasoning.decode='transformers' (--policy.reasoning.decode=transformers)"
+        )
 
 
 def _weight(linear: nn.Module) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -143,15 +150,9 @@ def _prepare_block(layer: nn.Module) -> _Block:
 class LeanDecoder:
     """Prepared weights of the LM's blocks plus the per-call K/V buffers; see the module docstring."""
 
-    def __init__(self, lm: nn.Module, cfg: ReasoningConfig, compiled: bool = False):
-        reason = lean_support(lm)
-        if reason is not None:
-            raise ValueError(
-                f"reasoning.decode='lean' cannot run {type(lm).__name__}: {reason}; "
-                "set reasoning.decode='transformers'"
-            )
+    def __init__(self, lm: nn.Module, compiled: bool = False):
+        require_lean_support(lm, "compiled" if compiled else "lean")
         self.lm = lm
-        self.cfg = cfg
         decoder = lm.get_decoder()
         self.rotary = decoder.rotary_emb
         self.final_norm = decoder.norm

@@ -28,7 +28,7 @@ from torch import nn
 from transformers import AutoConfig, AutoModelForCausalLM, DynamicCache, PreTrainedModel
 
 from .config import ReasoningConfig
-from .decoding import LeanDecoder, lean_support
+from .decoding import LeanDecoder, require_lean_support
 from .text import build_tokenizer, decode_cot
 
 
@@ -177,11 +177,8 @@ class ReasoningCore(nn.Module):
             raise ValueError(f"{name} has no decoder .layers ModuleList; this LM family is unsupported")
         for i, block in enumerate(layers):
             layers[i] = DaCoTDecoderLayer(block, i, d, cfg.cot_cross_attn_heads, cfg.cot_gate_init)
-        if cfg.decode != "transformers" and (reason := lean_support(self.lm)) is not None:
-            raise ValueError(
-                f"reasoning.decode={cfg.decode!r} cannot run {type(self.lm).__name__}: {reason}; "
-                "set reasoning.decode='transformers' (--policy.reasoning.decode=transformers)"
-            )
+        if cfg.decode != "transformers":
+            require_lean_support(self.lm, cfg.decode)
         self.projector = SpatialProjector(
             token_dim, semantic_dim, d, cfg.projector_layers, cfg.projector_heads
         )
@@ -329,7 +326,7 @@ class ReasoningCore(nn.Module):
         compiled = self.cfg.decode == "compiled"
         lean = self.__dict__.get("_lean")
         if lean is None or lean.compiled != compiled:
-            lean = self.__dict__["_lean"] = LeanDecoder(self.lm, self.cfg, compiled=compiled)
+            lean = self.__dict__["_lean"] = LeanDecoder(self.lm, compiled=compiled)
         lean.refresh()
         return lean
 

@@ -200,6 +200,11 @@ def _ray_chunks(dirs: torch.Tensor, *per_ray: torch.Tensor, size: int):
         yield dirs[:, i : i + size], *(t[:, i : i + size] for t in per_ray)
 
 
+def _columns(means: torch.Tensor, var: torch.Tensor):
+    """The fused functions' inputs: means and axis variances as (B, 3, N), and ||c_k|| (B, N)."""
+    return means.transpose(1, 2).contiguous(), var.transpose(1, 2).contiguous(), means.norm(dim=-1)
+
+
 def _fused_chunk(cfg: RenderConfig, dirs: torch.Tensor) -> int:
     """Rays per fused chunk: ``ray_chunk`` rays over the whole batch, so that a chunk's (B, rays, N)
     intermediates stay cache-sized whatever the batch."""
@@ -213,11 +218,7 @@ class _FusedComposite(torch.autograd.Function):
     @staticmethod
     def forward(ctx, means, log_scales, opacities, valid, dirs, cfg, compiled):
         size = _fused_chunk(cfg, dirs)
-        means_t, var_t = (
-            means.transpose(1, 2).contiguous(),
-            torch.exp(2 * log_scales).transpose(1, 2).contiguous(),
-        )
-        norm = means.norm(dim=-1)
+        means_t, var_t, norm = _columns(means, torch.exp(2 * log_scales))
         fwd = _compiled(_fused_forward) if compiled else _fused_forward
         paper = cfg.distance == "paper"
         outs = [
@@ -236,8 +237,7 @@ class _FusedComposite(torch.autograd.Function):
         cfg = ctx.cfg
         size = _fused_chunk(cfg, dirs)
         var = torch.exp(2 * log_scales)
-        means_t, var_t = means.transpose(1, 2).contiguous(), var.transpose(1, 2).contiguous()
-        norm = means.norm(dim=-1)
+        means_t, var_t, norm = _columns(means, var)
         bwd = _compiled(_fused_backward) if ctx.compiled else _fused_backward
         paper = cfg.distance == "paper"
         sums = None
