@@ -17,7 +17,8 @@ def test_miniature_demo_runs_every_step_and_writes_the_results(tmp_path):
         str(BIN / "gstvla-demo"),
         f"--output_dir={out}",
         "--tasks=reach,pick_place",
-        "--episodes=2",
+        "--episodes=3",
+        '--task_weights={"reach": 2}',  # cycle reach, reach, pick_place
         "--heldout_episodes=1",
         "--steps=[2,2,2]",
         "--batch_size=2",
@@ -51,6 +52,8 @@ def test_miniature_demo_runs_every_step_and_writes_the_results(tmp_path):
 
     stage1 = LeRobotDataset("local/stage1", root=out / "data" / "stage1")
     robot = LeRobotDataset("local/train", root=out / "data" / "train")
+    tasks = [robot.meta.episodes[e]["tasks"][0] for e in range(robot.meta.total_episodes)]
+    assert [t.split()[0] for t in tasks] == ["move", "move", "pick"]
     scene_frames = len(stage1) - len(robot)  # whole 8-frame scenes until they are half of the frames
     assert (
         len(robot) <= scene_frames < len(robot) + 8 and stage1.meta.total_episodes > robot.meta.total_episodes

@@ -176,6 +176,38 @@ def test_several_tasks_cycle_in_one_dataset_with_padded_objects(tmp_path):
     assert first["sim.object_poses"].abs().sum() == 0 and last["sim.object_poses"].abs().sum() > 0
 
 
+def test_task_weights_repeat_a_task_within_each_cycle(tmp_path):
+    from lerobot_gstvla.scripts.record import task_cycle
+
+    assert task_cycle(["reach", "push", "pick_place"], {"reach": 3}) == [0, 0, 0, 1, 2]
+    assert task_cycle(["reach", "push"], {}) == [0, 1]
+    root = tmp_path / "weighted"
+    cfg = RecordConfig(
+        env=GstvlaFetchEnvConfig(task="reach,push", observation_height=32, observation_width=32),
+        dataset=RecordDatasetConfig(repo_id="local/weighted", root=str(root), video=False),
+        episodes=4,
+        segmentation=False,
+        task_weights={"reach": 2},
+    )
+    record(cfg)
+    ds = LeRobotDataset("local/weighted", root=root, depth_output_unit="m")
+    first_task = {}
+    for i in range(len(ds)):
+        first_task.setdefault(int(ds[i]["episode_index"]), ds[i]["task"])
+    reach, push = "move the gripper to the purple target", "push the red cube to the purple target"
+    assert [first_task[e] for e in range(4)] == [reach, reach, push, reach]  # cycle reach, reach, push
+    progress = json.loads((root / PROGRESS_FILE).read_text())
+    assert progress["settings"]["task_weights"] == {"reach": 2}
+
+
+@pytest.mark.parametrize(
+    ("weights", "message"), [({"pick_color": 2}, "does not list"), ({"reach": 0}, "whole number >= 1")]
+)
+def test_task_weights_must_name_listed_tasks_with_whole_weights(weights, message):
+    with pytest.raises(ValueError, match=message):
+        RecordConfig(env=GstvlaFetchEnvConfig(task="reach,push"), task_weights=weights)
+
+
 def _episodes(task: str, seed: int, n_objects: int, variants: list[dict]) -> list[tuple[list, bool]]:
     """run_episode of one seed once per keyword variant (32 px, no masks)."""
     from lerobot_gstvla.scripts.interrupt import StopRequest

@@ -40,6 +40,9 @@ class DemoConfig:
     output_dir: str = "outputs/demo"
     tasks: str = "reach,push,pick_place,pick_color"
     episodes: int = 48  # training demonstrations, cycling through the tasks
+    # episodes of a task per cycle (gstvla-record --task_weights; the others: 1). '{reach: 4}' with 84
+    # episodes gives reach 22 % of the frames instead of 7 %: measured, reach stayed at 35 % (README)
+    task_weights: dict[str, int] = field(default_factory=dict)
     heldout_episodes: int = 8  # demonstrations for the DA-CoT accuracy (never trained on)
     # training demonstrations only (gstvla-record's docs): frames after the success step with the expert
     # holding, and noise on the executed displacement with the expert's clean action recorded. Off: at
@@ -52,6 +55,10 @@ class DemoConfig:
     # the DA-CoT needs stage 2's 1200 (c1 3.1 cm on held-out frames), L_flow still falls at the end
     steps: list[int] = field(default_factory=lambda: [600, 1200, 600])
     batch_size: int = 16
+    # actions executed per inference, for GST-VLA and ACT alike (stored in their checkpoints). 1 re-plans
+    # every control step: on one stage-3 checkpoint and the same 80 seeds, reach 5 % with 5 steps per
+    # chunk (the tiny preset's default), 25 % with 2, 35 % with 1 (README, measured)
+    n_action_steps: int = 1
     eval_episodes: int = 20  # per task, on the same seeds for every policy (95% Wilson interval in the table)
     eval_batch_size: int = 5
     episode_length: int | None = None  # None: each task's own time limit
@@ -113,7 +120,11 @@ class Demo:
     def record(self) -> None:
         c = self.cfg
         size = [f"--env.observation_height={c.image_size}", f"--env.observation_width={c.image_size}"]
-        coverage = [f"--hold_steps={c.hold_steps}", f"--action_noise={c.action_noise}"]
+        coverage = [
+            f"--hold_steps={c.hold_steps}",
+            f"--action_noise={c.action_noise}",
+            f"--task_weights={json.dumps(c.task_weights)}",
+        ]
         for name, episodes, seed, extra in (
             ("train_raw", c.episodes, DEMO_SEED, coverage),
             ("heldout_raw", c.heldout_episodes, HELDOUT_SEED, []),
@@ -212,6 +223,7 @@ class Demo:
             if prev is None:  # the first stage trained: the whole tiny preset, from its stage-1 file
                 policy = [
                     f"--config_path={REPO_CONFIGS / 'tiny_stage1.json'}",
+                    f"--policy.n_action_steps={self.cfg.n_action_steps}",
                     *extra,
                     f"--policy.stage={stage}",
                 ]
@@ -258,7 +270,7 @@ class Demo:
         run_dir = self.out / "train" / "act"
         steps = sum(self.cfg.steps)
         # Fitted to these short episodes and this budget, as GST-VLA is: the same chunk (10) and executed
-        # steps (5); a randomly initialised ResNet backbone (no ImageNet download offline), so the backbone
+        # steps (--n_action_steps); a randomly initialised ResNet backbone (no ImageNet download offline), so the backbone
         # trains at the same learning rate as the rest; 1e-4 instead of ACT's 1e-5 for runs of a few
         # thousand steps (ACT's default is tuned for 100k-step runs with a pretrained backbone).
         self.run(
@@ -270,7 +282,7 @@ class Demo:
                 "--policy.push_to_hub=false",
                 "--policy.pretrained_backbone_weights=null",
                 "--policy.chunk_size=10",
-                "--policy.n_action_steps=5",
+                f"--policy.n_action_steps={self.cfg.n_action_steps}",
                 "--policy.optimizer_lr=1e-4",
                 "--policy.optimizer_lr_backbone=1e-4",
                 *self.data("train_rgb"),

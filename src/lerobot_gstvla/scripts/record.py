@@ -10,6 +10,9 @@ DA-CoT annotation needs under ``sim.*`` keys (see docs/simulation.md for keys an
 ``--env.task`` may list several tasks (``--env.task=reach,push,pick_place,pick_color``): the kept
 episodes then cycle through them, so one multi-task dataset holds every instruction; object arrays
 are padded to the task with the most objects, with ``sim.object_valid`` marking the real ones.
+``--task_weights='{reach: 4}'`` visits a task that many times per cycle (the others once): reach's
+expert succeeds in 3-5 steps against 15-30 for the cube tasks, so four reach episodes per cycle give
+reach about as many frames as each cube task.
 
 Episode ``k`` of a run is the env reset with seed ``--seed + k``. Only successful episodes are kept
 unless ``--keep_failed=true``. Restarting with the same root resumes: the seeds already tried are
@@ -88,8 +91,18 @@ class RecordConfig:
     max_attempts: int | None = None  # give up after this many tries in total; None = 2 * episodes + 10
     hold_steps: int = 0  # frames recorded after the success step with the expert holding (module docstring)
     action_noise: float = 0.0  # std of the noise added to the executed displacement, action units (DART)
+    # episodes per cycle of the named tasks (the others: 1), e.g. '{reach: 4}' (module docstring)
+    task_weights: dict[str, int] = field(default_factory=dict)
 
     def __post_init__(self):
+        unknown = sorted(set(self.task_weights) - set(self.env.tasks))
+        if unknown:
+            raise ValueError(
+                f"--task_weights names {unknown}, which --env.task={self.env.task} does not list"
+            )
+        bad = {t: w for t, w in self.task_weights.items() if not isinstance(w, int) or w < 1}
+        if bad:
+            raise ValueError(f"--task_weights={bad}: every weight must be a whole number >= 1")
         if self.hold_steps < 0:
             raise ValueError(f"--hold_steps={self.hold_steps} must be >= 0")
         if not 0.0 <= self.action_noise <= 1.0:
@@ -180,7 +193,14 @@ def _settings(cfg: RecordConfig) -> dict:
         "video": cfg.dataset.video,
         "hold_steps": cfg.hold_steps,
         "action_noise": cfg.action_noise,
+        # only when set, so datasets recorded before the flag existed still resume
+        **({"task_weights": cfg.task_weights} if cfg.task_weights else {}),
     }
+
+
+def task_cycle(tasks: list[str], weights: dict[str, int]) -> list[int]:
+    """Indices into ``tasks`` of one recording cycle: each task ``weights.get(task, 1)`` times, in order."""
+    return [i for i, t in enumerate(tasks) for _ in range(weights.get(t, 1))]
 
 
 def _open_dataset(cfg: RecordConfig, envs: list[GstvlaFetchEnv], root: Path | None) -> EpisodeWriter:
@@ -261,6 +281,7 @@ def record(cfg: RecordConfig) -> Path:
     if cfg.env.obs_type != "pixels_depth_agent_pos":
         raise ValueError("--env.obs_type must be pixels_depth_agent_pos to record images and depth")
     tasks = list(cfg.env.tasks)
+    cycle = task_cycle(tasks, cfg.task_weights)
     envs = [GstvlaFetchEnv(t, **cfg.env.gym_kwargs) for t in tasks]
     n_objects = max(e.scene.n_objects for e in envs)
     try:
@@ -279,7 +300,7 @@ def record(cfg: RecordConfig) -> Path:
             try:
                 while len(kept) < cfg.episodes and len(tried) < max_attempts and not stop.requested:
                     seed = cfg.seed + len(tried)
-                    i = len(kept) % len(tasks)  # kept episodes cycle through the tasks
+                    i = cycle[len(kept) % len(cycle)]  # kept episodes cycle through the tasks
                     frames, success = run_episode(
                         envs[i],
                         tasks[i],
