@@ -40,11 +40,15 @@ def test_miniature_demo_runs_every_step_and_writes_the_results(tmp_path):
     # the parse rate counts only frames whose annotation has a thought; with none it is undefined
     assert (0.0 <= d["parse_rate"] <= 1.0) if d["parse_frames"] else math.isnan(d["parse_rate"])
     assert all(d["latency_ms"][k] > 0 for k in ("encode", "gst", "cot", "ode", "total"))
+    losses = results["loss_terms"]  # the training objective on training and held-out frames
+    assert set(losses) == {"train", "heldout"}
+    assert all(t["frames"] > 0 and t["flow_loss"] > 0 and t["cot_loss"] > 0 for t in losses.values())
     for stage in (1, 2, 3):
         assert (out / f"train/gstvla_s{stage}/checkpoints/last/pretrained_model/model.safetensors").exists()
     assert (out / "eval/gst_vla/eval_info.json").exists() and Path(results["picture"]).stat().st_size > 10_000
     assert (
         "| GST-VLA |" in (out / "results.md").read_text()
+        and "| heldout demonstrations |" in (out / "results.md").read_text()
         and (out / "loss_curves.png").stat().st_size > 10_000
     )
     assert set(results["training"]) == {"1", "2", "3"} and results["training"]["2"]["final"]["cot_loss"] > 0

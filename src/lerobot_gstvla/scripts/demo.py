@@ -55,14 +55,16 @@ class DemoConfig:
     # the DA-CoT needs stage 2's 1200 (c1 3.1 cm on held-out frames), L_flow still falls at the end
     steps: list[int] = field(default_factory=lambda: [600, 1200, 600])
     batch_size: int = 16
-    # actions executed per inference, for GST-VLA and ACT alike (stored in their checkpoints). 1 re-plans
-    # every control step: on one stage-3 checkpoint and the same 80 seeds, reach 5 % with 5 steps per
-    # chunk (the tiny preset's default), 25 % with 2, 35 % with 1 (README, measured)
-    n_action_steps: int = 1
+    # actions executed per inference, for GST-VLA and ACT alike (stored in their checkpoints; lerobot-eval
+    # --policy.n_action_steps overrides it). 1 re-plans every control step: on four GST-VLA checkpoints
+    # and the same 80 seeds it changed overall success by +5, +11, -3, -1 points (README), within the
+    # spread, at 5x the inferences, so the demo keeps the tiny preset's 5
+    n_action_steps: int = 5
     eval_episodes: int = 20  # per task, on the same seeds for every policy (95% Wilson interval in the table)
     eval_batch_size: int = 5
     episode_length: int | None = None  # None: each task's own time limit
     cot_frames: int = 40  # held-out frames for DA-CoT accuracy and latency
+    loss_frames: int = 160  # frames of the training and of the held-out set for the final loss terms
     baseline: bool = False  # also ACT and the no-DA-CoT / dense-depth ablations
     # extra lerobot-train flags of GST-VLA's stage 1 (later stages inherit them through --policy.path),
     # e.g. '["--policy.encoder.feature_stride=8"]'
@@ -385,12 +387,17 @@ class Demo:
         evals = {name: self.evaluate(_slug(name), path, name == "GST-VLA") for name, path in ckpts.items()}
         confidence = self.confidence(self.out / "eval" / _slug("GST-VLA"))
         start = time.perf_counter()
-        from lerobot_gstvla.scripts.demo_metrics import cot_accuracy_and_latency
+        from lerobot_gstvla.scripts.demo_metrics import cot_accuracy_and_latency, loss_terms
 
         cot = cot_accuracy_and_latency(
             ckpts["GST-VLA"], self.out / "data" / "heldout", "local/heldout", c.cot_frames
         )
         self.timings["cot_accuracy_and_latency"] = time.perf_counter() - start
+        start = time.perf_counter()
+        losses = loss_terms(
+            ckpts["GST-VLA"], {s: self.out / "data" / s for s in ("train", "heldout")}, c.loss_frames
+        )
+        self.timings["loss_terms"] = time.perf_counter() - start
         png = self.picture(ckpts["GST-VLA"])
         curves = self.training_curves("gstvla")
         curves_png = plot_curves(curves, self.out / "loss_curves.png")
@@ -400,6 +407,7 @@ class Demo:
             "checkpoints": {k: str(v) for k, v in ckpts.items()},
             "eval": {k: _success_by_task(v) for k, v in evals.items()},
             "dacot_and_latency": cot,
+            "loss_terms": losses,
             "confidence": confidence,
             "training": curves,
             "loss_curves": str(curves_png),
@@ -530,6 +538,17 @@ def format_results(r: dict) -> str:
             f"{fmt(f.get('cot_loss'))} | {fmt(f.get('depth_loss'))} | {fmt(t.get('step_s'))} | {fmt(t.get('data_s'))} | "
             f"{fmt(t.get('updt_s'))} |"
         )
+    if r.get("loss_terms"):
+        lines += [
+            "",
+            "| final checkpoint, training objective on | frames | L_flow | L_CoT | L_depth |",
+            "|---|---|---|---|---|",
+        ]
+        for name, t in r["loss_terms"].items():
+            lines.append(
+                f"| {name} demonstrations | {t['frames']} | {t['flow_loss']:.3f} | {t['cot_loss']:.3f} | "
+                f"{t['depth_loss']:.3f} |"
+            )
     d = r["dacot_and_latency"]
     lines += [
         "",

@@ -1,4 +1,5 @@
-"""DA-CoT accuracy and control-loop latency of a checkpoint on held-out annotated frames (docs/method.md §8).
+"""DA-CoT accuracy and control-loop latency of a checkpoint on held-out annotated frames (docs/method.md §8),
+and its loss terms on training and held-out frames (the generalisation gap).
 
 For each frame: the policy generates its DA-CoT and an action chunk; the text is parsed back into a
 record and compared with the frame's annotation (``observation.dacot``): median c1 / c2 / c4 errors in
@@ -75,3 +76,41 @@ def cot_accuracy_and_latency(ckpt: Path, root: Path, repo_id: str, n_frames: int
         "threads": torch.get_num_threads(),
         "example_cot": policy.last_cot[0],
     }
+
+
+LOSS_TERMS = ("flow_loss", "cot_loss", "depth_loss")
+
+
+def loss_terms(ckpt: Path, datasets: dict[str, Path], n_frames: int = 160, repeats: int = 2) -> dict:
+    """Mean loss terms of the checkpoint on ``n_frames`` evenly spaced frames of each dataset (name ->
+    root), with the training objective itself: the annotated DA-CoT as the teacher-forced text, a
+    flow time and noise drawn per frame (``repeats`` draws, seeded, so every checkpoint and dataset sees
+    the same draws), the renderer's random rays. On the training frames it is what the training log
+    reports; on held-out demonstrations the difference is what the policy memorised."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    import lerobot_policy_gstvla  # noqa: F401
+    from lerobot_gstvla.modeling_gstvla import GSTVLAPolicy
+    from lerobot_gstvla.processor_gstvla import make_gstvla_pre_post_processors_from_pretrained
+
+    policy = GSTVLAPolicy.from_pretrained(ckpt).eval()
+    pre, _ = make_gstvla_pre_post_processors_from_pretrained(policy.config, ckpt)
+    out = {}
+    for name, root in datasets.items():
+        meta = LeRobotDataset(f"local/{name}", root=root, depth_output_unit="m").meta
+        chunk = {"action": [i / meta.fps for i in policy.config.action_delta_indices]}
+        ds = LeRobotDataset(f"local/{name}", root=root, depth_output_unit="m", delta_timestamps=chunk)
+        frames = np.linspace(0, len(ds) - 1, min(n_frames, len(ds))).astype(int).tolist()
+        loader = torch.utils.data.DataLoader(torch.utils.data.Subset(ds, frames), batch_size=16)
+        terms: dict[str, list[float]] = {k: [] for k in LOSS_TERMS}
+        torch.manual_seed(0)
+        with torch.no_grad():
+            for _ in range(repeats):
+                for batch in loader:
+                    n = len(batch["index"])
+                    _, t = policy.forward(pre(batch))
+                    for k in LOSS_TERMS:
+                        terms[k].append(t[k] * n)
+        out[name] = {k: float(sum(v) / (repeats * len(frames))) for k, v in terms.items()}
+        out[name]["frames"] = len(frames)
+    return out
