@@ -272,8 +272,8 @@ class Demo:
         run_dir = self.out / "train" / "act"
         steps = sum(self.cfg.steps)
         # Fitted to these short episodes and this budget, as GST-VLA is: the same chunk (10) and executed
-        # steps (--n_action_steps); a randomly initialised ResNet backbone (no ImageNet download offline), so the backbone
-        # trains at the same learning rate as the rest; 1e-4 instead of ACT's 1e-5 for runs of a few
+        # steps (--n_action_steps); a randomly initialised ResNet backbone (no ImageNet download offline),
+        # so the backbone trains at the same learning rate as the rest; 1e-4 instead of ACT's 1e-5 for runs of a few
         # thousand steps (ACT's default is tuned for 100k-step runs with a pretrained backbone).
         self.run(
             "train_act",

@@ -12,7 +12,7 @@ episodes then cycle through them, so one multi-task dataset holds every instruct
 are padded to the task with the most objects, with ``sim.object_valid`` marking the real ones.
 ``--task_weights='{reach: 4}'`` visits a task that many times per cycle (the others once): reach's
 expert succeeds in 3-5 steps against 15-30 for the cube tasks, so four reach episodes per cycle give
-reach about as many frames as each cube task.
+reach about as many frames as pick_place or pick_color.
 
 Episode ``k`` of a run is the env reset with seed ``--seed + k``. Only successful episodes are kept
 unless ``--keep_failed=true``. Restarting with the same root resumes: the seeds already tried are
