@@ -154,16 +154,21 @@ def test_interrupted_run_resumes_without_duplicates(tmp_path):
     assert all(seeds[k] == episodes[k] for k in range(len(ds)))  # episode k is seed k, each exactly once
 
 
-def test_several_tasks_cycle_in_one_dataset_with_padded_objects(tmp_path):
-    root = tmp_path / "multi"
+def _record_tasks(root, task: str, size: int, episodes: int, **kw) -> LeRobotDataset:
+    """A multi-task recording without masks or video at size x size pixels, reloaded."""
     cfg = RecordConfig(
-        env=GstvlaFetchEnvConfig(task="reach,pick_color", observation_height=64, observation_width=64),
-        dataset=RecordDatasetConfig(repo_id="local/multi", root=str(root), video=False),
-        episodes=2,
+        env=GstvlaFetchEnvConfig(task=task, observation_height=size, observation_width=size),
+        dataset=RecordDatasetConfig(repo_id=f"local/{root.name}", root=str(root), video=False),
+        episodes=episodes,
         segmentation=False,
+        **kw,
     )
     record(cfg)
-    ds = LeRobotDataset("local/multi", root=root, depth_output_unit="m")
+    return LeRobotDataset(f"local/{root.name}", root=root, depth_output_unit="m")
+
+
+def test_several_tasks_cycle_in_one_dataset_with_padded_objects(tmp_path):
+    ds = _record_tasks(tmp_path / "multi", "reach,pick_color", 64, 2)
     assert ds.meta.total_episodes == 2
     first = ds[0]
     last = ds[len(ds) - 1]
@@ -182,15 +187,7 @@ def test_task_weights_repeat_a_task_within_each_cycle(tmp_path):
     assert task_cycle(["reach", "push", "pick_place"], {"reach": 3}) == [0, 0, 0, 1, 2]
     assert task_cycle(["reach", "push"], {}) == [0, 1]
     root = tmp_path / "weighted"
-    cfg = RecordConfig(
-        env=GstvlaFetchEnvConfig(task="reach,push", observation_height=32, observation_width=32),
-        dataset=RecordDatasetConfig(repo_id="local/weighted", root=str(root), video=False),
-        episodes=4,
-        segmentation=False,
-        task_weights={"reach": 2},
-    )
-    record(cfg)
-    ds = LeRobotDataset("local/weighted", root=root, depth_output_unit="m")
+    ds = _record_tasks(root, "reach,push", 32, 4, task_weights={"reach": 2})
     first_task = {}
     for i in range(len(ds)):
         first_task.setdefault(int(ds[i]["episode_index"]), ds[i]["task"])
