@@ -23,15 +23,21 @@ from lerobot_gstvla.keys import OBS_DACOT, OBS_DACOT_VALID
 THOUGHT_OF = {f.name: f.thought for f in FIELDS}
 
 
-def cot_accuracy_and_latency(ckpt: Path, root: Path, repo_id: str, n_frames: int) -> dict:
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
+def _load(ckpt: Path):
+    """The checkpoint's policy (eval mode) and its preprocessor (registered steps only)."""
     import lerobot_policy_gstvla  # noqa: F401
     from lerobot_gstvla.modeling_gstvla import GSTVLAPolicy
     from lerobot_gstvla.processor_gstvla import make_gstvla_pre_post_processors_from_pretrained
 
     policy = GSTVLAPolicy.from_pretrained(ckpt).eval()
-    pre, _ = make_gstvla_pre_post_processors_from_pretrained(policy.config, ckpt)  # registered steps only
+    pre, _ = make_gstvla_pre_post_processors_from_pretrained(policy.config, ckpt)
+    return policy, pre
+
+
+def cot_accuracy_and_latency(ckpt: Path, root: Path, repo_id: str, n_frames: int) -> dict:
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    policy, pre = _load(ckpt)
     ds = LeRobotDataset(repo_id, root=root, depth_output_unit="m")
     thoughts = set(policy.config.reasoning.thoughts)
     rows, parsed_ok, phases, tokens = (
@@ -87,18 +93,13 @@ def loss_terms(ckpt: Path, datasets: dict[str, Path], n_frames: int = 160, repea
     flow time and noise drawn per frame (``repeats`` draws, seeded, so every checkpoint and dataset sees
     the same draws), the renderer's random rays. On the training frames it is what the training log
     reports; on held-out demonstrations the difference is what the policy memorised."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 
-    import lerobot_policy_gstvla  # noqa: F401
-    from lerobot_gstvla.modeling_gstvla import GSTVLAPolicy
-    from lerobot_gstvla.processor_gstvla import make_gstvla_pre_post_processors_from_pretrained
-
-    policy = GSTVLAPolicy.from_pretrained(ckpt).eval()
-    pre, _ = make_gstvla_pre_post_processors_from_pretrained(policy.config, ckpt)
+    policy, pre = _load(ckpt)
     out = {}
     for name, root in datasets.items():
-        meta = LeRobotDataset(f"local/{name}", root=root, depth_output_unit="m").meta
-        chunk = {"action": [i / meta.fps for i in policy.config.action_delta_indices]}
+        fps = LeRobotDatasetMetadata(f"local/{name}", root=root).fps
+        chunk = {"action": [i / fps for i in policy.config.action_delta_indices]}
         ds = LeRobotDataset(f"local/{name}", root=root, depth_output_unit="m", delta_timestamps=chunk)
         frames = np.linspace(0, len(ds) - 1, min(n_frames, len(ds))).astype(int).tolist()
         loader = torch.utils.data.DataLoader(torch.utils.data.Subset(ds, frames), batch_size=16)
