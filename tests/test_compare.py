@@ -30,7 +30,8 @@ def _results(root, episodes, steps, reach, overall, ci, heldout=None):
 def test_compare_sorts_runs_by_the_axis_and_reports_their_numbers(tmp_path):
     big = _results(tmp_path, 192, [600, 1200, 600], 45.0, 27.5, [20.0, 36.0], heldout=0.6)
     small = _results(tmp_path, 48, [600, 1200, 600], 40.0, 20.0, [13.0, 30.0])  # predates loss_terms
-    table = compare(CompareConfig(runs=[str(big), str(small)], out=str(tmp_path / "cmp"))).splitlines()
+    cfg = CompareConfig(runs=[str(big), str(small)], out=str(tmp_path / "cmp"), measure_missing=False)
+    table = compare(cfg).splitlines()
     assert table[0].startswith("| run | episodes | steps | actions per inference | reach | overall [95 %]")
     assert table[2] == "| demo_48 | 48 | 2400 | 5 | 40 % | 20.0 % [13-30] | 88 % | 4.2 | - | - | 25.0 |"
     assert (

@@ -66,6 +66,16 @@ def test_miniature_demo_runs_every_step_and_writes_the_results(tmp_path):
     assert json.loads(train_cfg.read_text())["dataset"]["root"] == str(out / "data" / "stage1")
     confidence = {r["quantity"]: r["value"] for r in results["confidence"]}
     assert confidence["episodes (success)"].endswith("of 2")
+    # gstvla-compare measures the loss terms of a run whose results.json predates them: the demo's numbers
+    from lerobot_gstvla.scripts.compare import load_run
+
+    older = tmp_path / "older_run"
+    older.mkdir()
+    (older / "data").symlink_to(out / "data")
+    (older / "results.json").write_text(json.dumps({k: v for k, v in results.items() if k != "loss_terms"}))
+    row = load_run(older)
+    assert math.isclose(row["flow_heldout"], losses["heldout"]["flow_loss"], rel_tol=1e-4)
+    assert math.isclose(row["flow_train"], losses["train"]["flow_loss"], rel_tol=1e-4)
 
 
 def test_train_log_parsing_reads_loss_terms_and_the_time_split(tmp_path):

@@ -8,8 +8,10 @@ success per task with the overall 95 % interval, the DA-CoT on held-out frames, 
 flow loss on training and on held-out demonstrations, and the wall time) and ``compare.png`` (overall
 success with its interval and each task's success, and the two flow losses, against ``--x``: the number
 of training episodes or the optimizer steps of the three stages). The runs should share their
-evaluation seeds and held-out demonstrations, as every ``gstvla-demo`` does; a run without the loss
-terms (older than ``gstvla-demo``'s ``loss_terms``) has none in the table or the plot.
+evaluation seeds and held-out demonstrations, as every ``gstvla-demo`` does. For a run older than
+``gstvla-demo``'s loss terms, ``--measure_missing=true`` (the default) measures them now, with the same
+function on the run's final checkpoint and its ``data/train`` and ``data/heldout``; with false such a run
+has none in the table or the plot.
 """
 
 import json
@@ -29,6 +31,7 @@ class CompareConfig:
     runs: list[str] = field(default_factory=list)  # gstvla-demo output dirs (each has results.json)
     x: str = "episodes"  # the horizontal axis: episodes | steps
     out: str = "outputs/compare"  # compare.md and compare.png go here
+    measure_missing: bool = True  # measure the loss terms of runs whose results.json predates them
 
     def validate(self) -> None:
         if len(self.runs) < 1:
@@ -37,7 +40,7 @@ class CompareConfig:
             raise ValueError(f"--x={self.x}: choose one of {sorted(X_AXES)}")
 
 
-def load_run(run: Path) -> dict:
+def load_run(run: Path, measure_missing: bool = True) -> dict:
     """One row of the comparison from a gstvla-demo output dir."""
     path = run / "results.json"
     if not path.is_file():
@@ -46,6 +49,12 @@ def load_run(run: Path) -> dict:
     if POLICY not in r["eval"]:
         raise KeyError(f"{path}: no {POLICY} evaluation (eval has {sorted(r['eval'])})")
     c, d, losses = r["config"], r["dacot_and_latency"], r.get("loss_terms") or {}
+    if not losses and measure_missing:
+        from lerobot_gstvla.scripts.demo_metrics import loss_terms
+
+        logging.info("%s: results.json predates the loss terms; measuring them on its checkpoint", run)
+        data = {name: run / "data" / name for name in ("train", "heldout")}
+        losses = loss_terms(Path(r["checkpoints"][POLICY]), data, c.get("loss_frames", 160))
     return {
         "run": run.name,
         "episodes": c["episodes"],
@@ -81,6 +90,17 @@ def format_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def _mean_line(ax, xs: list, ys: list, **kw) -> None:
+    """The points, and a line through the mean of the runs at each x (repeated trainings share an x)."""
+    pts = [(a, b) for a, b in zip(xs, ys, strict=True) if b is not None and not math.isnan(b)]
+    if not pts:
+        return
+    at = sorted({a for a, _ in pts})
+    mean = [sum(b for a, b in pts if a == u) / sum(a == u for a, _ in pts) for u in at]
+    (line,) = ax.plot(at, mean, "-", lw=kw.pop("lw", 1.0), **kw)
+    ax.plot(*zip(*pts, strict=True), "o", ms=4, color=line.get_color())
+
+
 def plot(rows: list[dict], x: str, png: Path) -> Path:
     """Success (overall with its interval, each task thin) and the two flow losses against ``x``."""
     import matplotlib
@@ -91,13 +111,8 @@ def plot(rows: list[dict], x: str, png: Path) -> Path:
     xs = [r[x] for r in rows]
     fig, (ok, loss) = plt.subplots(1, 2, figsize=(10, 3.6))
     for task in [t for t in rows[0]["success"] if t != "overall"]:
-        ok.plot(
-            xs,
-            [r["success"].get(task, {}).get("pc_success", math.nan) for r in rows],
-            ".-",
-            lw=0.8,
-            label=task,
-        )
+        ys = [r["success"].get(task, {}).get("pc_success", math.nan) for r in rows]
+        _mean_line(ok, xs, ys, lw=0.8, label=task)
     overall = [r["success"]["overall"] for r in rows]
     mid = [o["pc_success"] for o in overall]
     ci = [o["ci95"] or (m, m) for o, m in zip(overall, mid, strict=True)]
@@ -105,16 +120,18 @@ def plot(rows: list[dict], x: str, png: Path) -> Path:
         [m - lo for m, (lo, _) in zip(mid, ci, strict=True)],
         [hi - m for m, (_, hi) in zip(mid, ci, strict=True)],
     ]
-    ok.errorbar(xs, mid, yerr=err, fmt="o-", color="k", lw=2, capsize=4, label="overall (95 %)")
+    _mean_line(ok, xs, mid, color="k", lw=2, label="overall, 95 % interval")
+    ok.errorbar(xs, mid, yerr=err, fmt="none", ecolor="k", capsize=4)
     ok.set_ylabel("success (%)")
     ok.set_ylim(0, 100)
-    ok.set_title(f"{POLICY} success")
-    for key, label in (("flow_train", "training frames"), ("flow_heldout", "held-out demonstrations")):
-        pts = [(a, r[key]) for a, r in zip(xs, rows, strict=True) if r[key] is not None]
-        if pts:
-            loss.plot(*zip(*pts, strict=True), "o-", label=label)
+    ok.set_title(f"{POLICY} success ({rows[0]['success']['overall']['n_episodes']} episodes per run)")
+    _mean_line(loss, xs, [r["flow_train"] for r in rows], label="training frames")
+    _mean_line(loss, xs, [r["flow_heldout"] for r in rows], label="held-out demonstrations")
     loss.set_title("L_flow of the final checkpoint")
     for ax in (ok, loss):
+        if x == "episodes":  # data doubles between runs: an even spacing per doubling
+            ax.set_xscale("log", base=2)
+            ax.set_xticks(sorted(set(xs)), [str(v) for v in sorted(set(xs))])
         ax.set_xlabel(X_AXES[x])
         ax.legend(fontsize=7)
     fig.tight_layout()
@@ -125,7 +142,7 @@ def plot(rows: list[dict], x: str, png: Path) -> Path:
 
 def compare(cfg: CompareConfig) -> str:
     cfg.validate()
-    rows = sorted((load_run(Path(r)) for r in cfg.runs), key=lambda r: r[cfg.x])
+    rows = sorted((load_run(Path(r), cfg.measure_missing) for r in cfg.runs), key=lambda r: r[cfg.x])
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     table = format_table(rows)

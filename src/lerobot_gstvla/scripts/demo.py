@@ -13,7 +13,7 @@ ablations (no DA-CoT; dense depth tokens instead of Gaussians) with the same num
 and evaluates them on the same seeds. Every command is the real CLI a user runs; each one's output
 goes to the terminal and to ``<output_dir>/logs/``.
 
-    gstvla-demo [--output_dir=outputs/demo] [--episodes=48] [--steps='[600,1200,600]'] [--baseline=true]
+    gstvla-demo [--output_dir=outputs/demo] [--episodes=96] [--steps='[600,1200,600]'] [--baseline=true]
 """
 
 from __future__ import annotations
@@ -39,7 +39,10 @@ DEMO_SEED, HELDOUT_SEED, EVAL_SEED = 0, 50_000, 100_000  # disjoint seed ranges:
 class DemoConfig:
     output_dir: str = "outputs/demo"
     tasks: str = "reach,push,pick_place,pick_color"
-    episodes: int = 48  # training demonstrations, cycling through the tasks
+    # training demonstrations, cycling through the tasks. At the same 2400 steps, 48 / 96 / 192 episodes
+    # gave a held-out L_flow of 0.71-0.74 / 0.57 / 0.35 and parse 89-92 / 95 / 97 % (README,
+    # gstvla-compare); recording and annotation scale with it (3.5 min for 48 on the idle 2-core CPU)
+    episodes: int = 96
     # episodes of a task per cycle (gstvla-record --task_weights; the others: 1). '{reach: 4}' with 84
     # episodes gives reach 22 % of the frames instead of 7 %: measured, reach stayed at 35 % (README)
     task_weights: dict[str, int] = field(default_factory=dict)
