@@ -59,7 +59,7 @@ def load_run(run: Path, measure_missing: bool = True) -> dict:
         "run": run.name,
         "episodes": c["episodes"],
         "steps": sum(c["steps"]),
-        "n_action_steps": c.get("n_action_steps"),
+        "n_action_steps": c.get("n_action_steps") or _checkpoint_n_action_steps(r),
         "success": r["eval"][POLICY],
         "parse_rate": d["parse_rate"],
         "c1_cm": d["c1_cm"],
@@ -67,6 +67,13 @@ def load_run(run: Path, measure_missing: bool = True) -> dict:
         "flow_heldout": losses.get("heldout", {}).get("flow_loss"),
         "minutes": r["total_seconds"] / 60,
     }
+
+
+def _checkpoint_n_action_steps(results: dict) -> int | None:
+    """The executed actions per inference stored in the checkpoint (runs older than the demo's flag)."""
+    ckpt = results.get("checkpoints", {}).get(POLICY)
+    config = Path(ckpt) / "config.json" if ckpt else None
+    return json.loads(config.read_text()).get("n_action_steps") if config and config.is_file() else None
 
 
 def format_table(rows: list[dict]) -> str:
