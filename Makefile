@@ -45,9 +45,10 @@ demo: $(STAMP)
 baseline: $(STAMP)
 	$(VENV)/bin/gstvla-demo --output_dir=outputs/demo --baseline=true
 
-# the longer profile: twice the demonstrations, 2.5 x the optimizer steps (about 50 min on 2 CPU cores)
+# the longer profile: twice the demonstrations and twice the optimizer steps of `make demo` (README: 25 %
+# overall against 17.5-21 % at 2400 steps; training about 40 min on 2 CPU cores, recording 192 episodes ~15)
 demo-long: $(STAMP)
-	$(VENV)/bin/gstvla-demo --output_dir=outputs/demo_long --episodes=96 --steps='[1500,3000,1500]'
+	$(VENV)/bin/gstvla-demo --output_dir=outputs/demo_long192 --episodes=192 --steps='[1200,2400,1200]'
 
 bench: $(STAMP)
 	$(PY) -m lerobot_gstvla.bench --out outputs/bench.json
