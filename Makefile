@@ -46,7 +46,8 @@ baseline: $(STAMP)
 	$(VENV)/bin/gstvla-demo --output_dir=outputs/demo --baseline=true
 
 # the longer profile: twice the demonstrations and twice the optimizer steps of `make demo` (README: 25 %
-# overall against 17.5-21 % at 2400 steps; training about 40 min on 2 CPU cores, recording 192 episodes ~15)
+# overall; 192 episodes at 2400 steps gave 17.5 %). 4800 steps at the measured 0.47-0.51 s are about 40 min
+# on 2 CPU cores; recording and annotating 192 episodes took 18 min on the shared CPU
 demo-long: $(STAMP)
 	$(VENV)/bin/gstvla-demo --output_dir=outputs/demo_long192 --episodes=192 --steps='[1200,2400,1200]'
 

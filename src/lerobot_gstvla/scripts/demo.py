@@ -40,7 +40,7 @@ class DemoConfig:
     output_dir: str = "outputs/demo"
     tasks: str = "reach,push,pick_place,pick_color"
     # training demonstrations, cycling through the tasks. At the same 2400 steps, 48 / 96 / 192 episodes
-    # gave a held-out L_flow of 0.71-0.74 / 0.57 / 0.35 and parse 89-92 / 95 / 97 % (README,
+    # gave a held-out L_flow of 0.71-0.74 / 0.57 / 0.35 and parse 87-92 / 95 / 97 % (README,
     # gstvla-compare); recording and annotation scale with it (3.5 min for 48 on the idle 2-core CPU)
     episodes: int = 96
     # episodes of a task per cycle (gstvla-record --task_weights; the others: 1). '{reach: 4}' with 84
