@@ -20,9 +20,9 @@ $(STAMP): pyproject.toml requirements/libero-nodeps.txt
 		else echo "ffmpeg not found: install it (apt install ffmpeg) so torchcodec can decode videos"; fi; }
 	@test -x $(PY) || { test -n "$(PYTHON312)" || { echo "Python 3.12 not found: install it or pass PYTHON312=/path/to/python3.12"; exit 1; }; \
 		echo "creating $(VENV) with $(PYTHON312)"; $(PYTHON312) -m venv $(VENV); }
-	$(PY) -m pip install --upgrade --quiet pip
-	$(PY) -m pip install --progress-bar off -e ".[dev]"
-	$(PY) -m pip install --progress-bar off --no-deps -r requirements/libero-nodeps.txt
+	$(PY) -m pip install --no-cache-dir --upgrade --quiet pip
+	$(PY) -m pip install --no-cache-dir --progress-bar off -e ".[dev]"
+	$(PY) -m pip install --no-cache-dir --progress-bar off --no-deps -r requirements/libero-nodeps.txt
 	@touch $(STAMP)
 
 setup: $(STAMP)
