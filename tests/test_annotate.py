@@ -278,6 +278,7 @@ def test_killed_run_leaves_the_input_intact_and_a_rerun_completes(recorded, anno
         "--dataset.repo_id=local/pp",
         f"--dataset.root={recorded}",
         f"--output_root={out}",
+        "--commit_every=1",  # every episode durable as it is written: the kill comes after the first
     ]
     env = dict(os.environ, HF_HUB_OFFLINE="1", OMP_NUM_THREADS="1")
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

@@ -105,7 +105,7 @@ def _progress(root):
 
 
 def _reach_command(root):
-    """gstvla-record of 6 reach episodes at 64 px into ``root``, and its environment."""
+    """gstvla-record of 6 reach episodes at 64 px, committed two at a time, into ``root``, and its env."""
     cmd = [
         sys.executable,
         "-m",
@@ -119,6 +119,7 @@ def _reach_command(root):
         "--dataset.repo_id=local/reach",
         f"--dataset.root={root}",
         "--dataset.video=false",
+        "--commit_every=2",
     ]
     return cmd, dict(os.environ, MUJOCO_GL="egl", HF_HUB_OFFLINE="1")
 
@@ -262,7 +263,7 @@ def test_a_killed_run_keeps_every_saved_episode_loadable_and_resumes(tmp_path):
     kept = _progress(root)["episodes"]
     assert 2 <= len(kept) < 6, "the run was not killed early enough"
     ds = LeRobotDataset("local/reach", root=root, depth_output_unit="m")  # loadable as it is
-    assert ds.meta.total_episodes in (len(kept), len(kept) + 1)  # + the episode saved as the kill came
+    assert ds.meta.total_episodes in (len(kept), len(kept) + 2)  # + the batch committed as the kill came
     assert (
         len(ds) == ds.meta.total_frames
         and int(ds[len(ds) - 1]["episode_index"]) == ds.meta.total_episodes - 1
@@ -272,3 +273,56 @@ def test_a_killed_run_keeps_every_saved_episode_loadable_and_resumes(tmp_path):
     ds = LeRobotDataset("local/reach", root=root, depth_output_unit="m")
     assert ds.meta.total_episodes == 6
     assert sorted({int(ds[i]["sim.seed"]) for i in range(len(ds))}) == [0, 1, 2, 3, 4, 5]
+
+
+def test_episodes_in_memory_at_a_kill_are_recorded_again_in_seed_order(tmp_path):
+    root = tmp_path / "reach"
+    _record_tasks(root, "reach", 64, 2, commit_every=2)
+    progress = _progress(root)
+    assert progress["episodes"] == [0, 1] and progress["pending"] == []
+    # as a kill leaves it: seed 2 succeeded but was still in memory, seed 3 was tried after it
+    progress["pending"], progress["tried_seeds"] = [2], [0, 1, 2, 3]
+    (root / PROGRESS_FILE).write_text(json.dumps(progress))
+    ds = _record_tasks(root, "reach", 64, 3, commit_every=2)
+    assert sorted({int(ds[i]["sim.seed"]) for i in range(len(ds))}) == [0, 1, 2]  # not seed 4
+    assert _progress(root)["episodes"] == [0, 1, 2] and _progress(root)["tried_seeds"] == [0, 1, 2]
+
+
+def test_writer_commits_in_batches_and_tells_what_a_kill_lost(tmp_path):
+    from lerobot_gstvla.writer import EpisodeWriter
+
+    feats = {"x": {"dtype": "float32", "shape": (1,), "names": None}}
+    root = tmp_path / "w"
+
+    def create(path):
+        return LeRobotDataset.create("local/w", 10, feats, root=path, use_videos=False)
+
+    def reopen():
+        return EpisodeWriter.open(root, "local/w", "meta/p.json", {"a": 1}, create, "test", commit_every=2)
+
+    def episode(k):  # two frames whose value is the episode's entry
+        return [{"x": np.array([float(k)], np.float32), "task": "t"} for _ in range(2)]
+
+    writer = reopen()
+    for k in range(3):
+        writer.write_episode(episode(k), k)
+    assert writer.episodes == [0, 1] and writer.entries == [0, 1, 2]
+    # no close(): as after a kill, episode 2 exists only in memory
+    writer = reopen()
+    assert writer.episodes == [0, 1] and writer.lost == [2] and writer.entries == [0, 1]
+    for k in (2, 3):
+        writer.write_episode(episode(k), k)  # the second one commits the batch
+    progress = json.loads((root / "meta/p.json").read_text())
+    # as a kill between the commit and the progress file leaves it: the batch is on disk, still pending
+    progress["episodes"], progress["pending"] = [0, 1], [2, 3]
+    (root / "meta/p.json").write_text(json.dumps(progress))
+    writer = reopen()
+    assert writer.episodes == [0, 1, 2, 3] and writer.lost == []
+    writer.write_episode(episode(4), 4)
+    writer.close()  # commits the last, odd episode
+    ds = LeRobotDataset("local/w", root=root)
+    assert ds.meta.total_episodes == 5
+    values = np.asarray(ds.hf_dataset.with_format("numpy")["x"]).ravel().tolist()
+    assert values == [0, 0, 1, 1, 2, 2, 3, 3, 4, 4]
+    with pytest.raises(ValueError, match="commit at least every episode"):
+        EpisodeWriter(None, root / "meta/p.json", {}, {}, commit_every=0)

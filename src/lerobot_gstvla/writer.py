@@ -2,20 +2,22 @@
 ``gstvla-annotate``.
 
 A progress file inside the dataset (``meta/gstvla_<tool>.json``) holds the settings of the run, one
-entry per saved episode (what it was made from: an env seed, a source episode index), the entry being
-saved, and whatever else the tool keeps there. Writing an episode is: mark its entry pending, save the
-episode, make it durable, record the entry as saved. A process killed at any point leaves a dataset
-that loads with every episode saved before it, and :meth:`EpisodeWriter.open` resumes it: a pending
-entry whose episode reached the disk counts as saved, and a run with other settings is refused.
+entry per saved episode (what it was made from: an env seed, a source episode index), the entries
+written since the last commit (``pending``), and whatever else the tool keeps there. Episodes are kept
+in memory and committed ``commit_every`` at a time: add their frames, save them, make them durable,
+record their entries as saved. A process killed at any point leaves a dataset that loads with every
+episode committed before it, and :meth:`EpisodeWriter.open` resumes it: pending entries whose episodes
+reached the disk count as saved, those that did not are :attr:`EpisodeWriter.lost` (the tool redoes
+them), and a run with other settings is refused.
 
 Durability: LeRobot keeps the current data file's Parquet writer and a buffer of episode metadata open
 until ``finalize()``, so a process killed after ``save_episode`` leaves a dataset that cannot be loaded.
-:func:`commit_episode` finalizes after every episode and reopens the dataset with
-``LeRobotDataset.resume``, which starts the next episode in a new data file. The cost is one data and
-one metadata file per episode, and reopening rereads the metadata: measured on a 2-core CPU, 0.09 s
-after the first episode growing to 0.34 s after the 40th (``save_episode`` itself takes 0.04 s), so a
-recording of thousands of episodes should be split over several datasets until LeRobot can flush its
-writers without closing the dataset.
+:func:`commit_episodes` finalizes after each batch and reopens the dataset with
+``LeRobotDataset.resume``, which starts the next batch in a new data file. Reopening rereads the metadata
+of every file so far, a cost that grows with the number of commits: committing after every episode, a
+384-episode recording on a 2-core CPU went from 1.2 s to 5.4 s per episode by its 217th, 83 % of the time
+in ``resume`` (py-spy). Batches of :data:`COMMIT_EVERY` episodes keep that cost a small part of the
+recording; a kill loses at most the batch in memory.
 """
 
 from __future__ import annotations
@@ -31,12 +33,17 @@ import torch
 
 from lerobot_gstvla.keys import CameraKeys
 
+COMMIT_EVERY = 16  # episodes written per durable commit (the module docstring)
 
-def commit_episode(ds, **resume_kwargs):
-    """``ds.save_episode()``, then make it durable; returns the dataset to keep writing to."""
+
+def commit_episodes(ds, episodes: list[list[dict]], **resume_kwargs):
+    """Add and save each episode's frames, then make them durable; returns the dataset to keep writing to."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    ds.save_episode()
+    for frames in episodes:
+        for frame in frames:
+            ds.add_frame(frame)
+        ds.save_episode()
     ds.finalize()
     return LeRobotDataset.resume(ds.repo_id, root=Path(ds.root), **resume_kwargs)
 
@@ -85,9 +92,21 @@ def frame_from_item(item: dict, feats: dict) -> dict:
 class EpisodeWriter:
     """A dataset being written episode by episode, with its progress file (see the module docstring)."""
 
-    def __init__(self, ds, progress_path: Path, progress: dict, resume_kwargs: dict):
+    def __init__(
+        self,
+        ds,
+        progress_path: Path,
+        progress: dict,
+        resume_kwargs: dict,
+        commit_every: int = COMMIT_EVERY,
+        lost: list | None = None,
+    ):
+        if commit_every < 1:
+            raise ValueError(f"commit_every={commit_every}: commit at least every episode (>= 1)")
         self.ds, self.progress_path, self.progress = ds, progress_path, progress
-        self._resume_kwargs = resume_kwargs
+        self._resume_kwargs, self.commit_every = resume_kwargs, commit_every
+        self._queue: list[list[dict]] = []  # frames of the pending entries, in order
+        self.lost = lost or []  # entries pending when an earlier run was killed, not on disk
 
     @classmethod
     def open(
@@ -99,6 +118,7 @@ class EpisodeWriter:
         create: Callable[[Path], Any],
         tool: str,
         extra: dict | None = None,
+        commit_every: int = COMMIT_EVERY,
         **resume_kwargs,
     ) -> EpisodeWriter:
         """Create the dataset with ``create(root)`` when ``root`` holds none (``extra`` seeds the progress
@@ -117,10 +137,10 @@ class EpisodeWriter:
                 "settings": settings,
                 "repo_id": repo_id,
                 "episodes": [],
-                "pending": None,
+                "pending": [],
                 **(extra or {}),
             }
-            writer = cls(create(root), path, progress, resume_kwargs)
+            writer = cls(create(root), path, progress, resume_kwargs, commit_every)
             writer.save_progress()
             return writer
         if not path.exists():
@@ -135,30 +155,52 @@ class EpisodeWriter:
             )
         ds = LeRobotDataset.resume(repo_id, root=root, **resume_kwargs)
         episodes, pending = progress["episodes"], progress["pending"]
-        if pending is not None and ds.meta.total_episodes == len(episodes) + 1:
-            episodes.append(pending)  # killed between saving the episode and recording it: the disk has it
-        progress["pending"] = None
+        if pending is None:
+            pending = []
+        elif not isinstance(pending, list):
+            pending = [pending]  # a progress file of the one-episode commits before COMMIT_EVERY
+        lost = []
+        if pending and ds.meta.total_episodes == len(episodes) + len(pending):
+            episodes += pending  # killed between committing the batch and recording it: the disk has it
+        else:
+            lost = pending
+        progress["pending"] = []
         if ds.meta.total_episodes != len(episodes):
             raise RuntimeError(
                 f"{root}: {ds.meta.total_episodes} episodes on disk but {path.name} lists {len(episodes)}; "
                 f"the dataset was changed outside {tool}"
             )
-        return cls(ds, path, progress, resume_kwargs)
+        return cls(ds, path, progress, resume_kwargs, commit_every, lost)
 
     @property
     def episodes(self) -> list:
-        """The entries of the saved episodes, in order."""
+        """The entries of the committed episodes, in order (the list itself: it grows at each commit)."""
         return self.progress["episodes"]
 
+    @property
+    def entries(self) -> list:
+        """The entries of every episode written so far, committed or pending."""
+        return self.progress["episodes"] + self.progress["pending"]
+
     def write_episode(self, frames: list[dict], entry) -> None:
-        """Add ``frames`` as one episode and make it durable; ``entry`` says what it was made from."""
-        for frame in frames:
-            self.ds.add_frame(frame)
-        self.progress["pending"] = entry
-        self.save_progress()
-        self.ds = commit_episode(self.ds, **self._resume_kwargs)
-        self.episodes.append(entry)
-        self.progress["pending"] = None
+        """Add ``frames`` as one episode (``entry`` says what it was made from); every ``commit_every``
+        episodes the pending ones are committed."""
+        self._queue.append(frames)
+        self.progress["pending"].append(entry)
+        if len(self._queue) >= self.commit_every:
+            self.commit()
+        else:
+            self.save_progress()
+
+    def commit(self) -> None:
+        """Save the pending episodes and make them durable."""
+        if not self._queue:
+            return
+        self.save_progress()  # the pending entries, before their episodes can reach the disk
+        queue, self._queue = self._queue, []  # a failed commit is not retried by close()
+        self.ds = commit_episodes(self.ds, queue, **self._resume_kwargs)
+        self.episodes.extend(self.progress["pending"])
+        self.progress["pending"] = []
         self.save_progress()
 
     def save_progress(self) -> None:
@@ -168,7 +210,8 @@ class EpisodeWriter:
         os.replace(tmp, self.progress_path)
 
     def close(self) -> None:
-        """Drop the frames of an unsaved episode and finalize the dataset."""
+        """Commit the pending episodes, drop the frames of an unsaved one and finalize the dataset."""
+        self.commit()
         if self.ds.has_pending_frames():
             self.ds.clear_episode_buffer()
         self.ds.finalize()

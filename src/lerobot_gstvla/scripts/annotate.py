@@ -38,7 +38,7 @@ from lerobot_gstvla.keys import (
 )
 from lerobot_gstvla.scripts.cli_args import LocalDatasetArg
 from lerobot_gstvla.scripts.interrupt import StopRequest
-from lerobot_gstvla.writer import EpisodeWriter, frame_from_item
+from lerobot_gstvla.writer import COMMIT_EVERY, EpisodeWriter, frame_from_item
 
 PROGRESS_FILE = "meta/gstvla_annotate.json"
 DEFAULT_FEATURES = ("timestamp", "frame_index", "episode_index", "index", "task_index")
@@ -58,6 +58,7 @@ class AnnotateConfig(EpisodeSourceConfig):
     output_repo_id: str | None = None  # id written into the output; None = the input's
     in_place: bool = False  # replace the input root, keeping it as <root>.bak
     annotator: AnnotatorConfig = field(default_factory=AnnotatorConfig)
+    commit_every: int = COMMIT_EVERY  # episodes per durable commit: a kill loses at most the ones in memory
 
 
 # ---- what the output holds ----------------------------------------------------------------------------
@@ -118,6 +119,7 @@ def output_features(meta, cfg: AnnotateConfig) -> tuple[dict, bool, bool]:
 def _settings(cfg: AnnotateConfig) -> dict:
     s = asdict(cfg)
     s.pop("in_place")
+    s.pop("commit_every")  # how often the output is made durable, not what it holds
     return s
 
 
@@ -153,7 +155,13 @@ def _open_partial(cfg: AnnotateConfig, partial: Path, feats: dict, meta, repo_id
     if (partial / "meta").exists():
         try:
             return EpisodeWriter.open(
-                partial, repo_id, PROGRESS_FILE, _settings(cfg), create, "gstvla-annotate"
+                partial,
+                repo_id,
+                PROGRESS_FILE,
+                _settings(cfg),
+                create,
+                "gstvla-annotate",
+                commit_every=cfg.commit_every,
             )
         except ValueError:
             raise  # other settings: the user decides
@@ -162,7 +170,14 @@ def _open_partial(cfg: AnnotateConfig, partial: Path, feats: dict, meta, repo_id
     if partial.exists():
         shutil.rmtree(partial)
     return EpisodeWriter.open(
-        partial, repo_id, PROGRESS_FILE, _settings(cfg), create, "gstvla-annotate", extra={"complete": False}
+        partial,
+        repo_id,
+        PROGRESS_FILE,
+        _settings(cfg),
+        create,
+        "gstvla-annotate",
+        extra={"complete": False},
+        commit_every=cfg.commit_every,
     )
 
 

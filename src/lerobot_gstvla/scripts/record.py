@@ -64,7 +64,7 @@ from lerobot_gstvla.keys import (
     CameraKeys,
 )
 from lerobot_gstvla.scripts.interrupt import StopRequest
-from lerobot_gstvla.writer import EpisodeWriter, camera_features
+from lerobot_gstvla.writer import COMMIT_EVERY, EpisodeWriter, camera_features
 
 PROGRESS_FILE = "meta/gstvla_record.json"
 MAX_GRIPPER_WIDTH = 0.1  # two Fetch fingers of 0.05 m travel each
@@ -93,6 +93,7 @@ class RecordConfig:
     action_noise: float = 0.0  # std of the noise added to the executed displacement, action units (DART)
     # episodes per cycle of the named tasks (the others: 1), e.g. '{reach: 4}' (module docstring)
     task_weights: dict[str, int] = field(default_factory=dict)
+    commit_every: int = COMMIT_EVERY  # episodes per durable commit: a kill loses at most the ones in memory
 
     def __post_init__(self):
         unknown = sorted(set(self.task_weights) - set(self.env.tasks))
@@ -227,10 +228,14 @@ def _open_dataset(cfg: RecordConfig, envs: list[GstvlaFetchEnv], root: Path | No
         create,
         tool="gstvla-record",
         extra={"tried_seeds": []},
+        commit_every=cfg.commit_every,
         image_writer_threads=cfg.dataset.image_writer_threads,
     )
     tried = writer.progress["tried_seeds"]
     tried += [seed for seed in writer.episodes if seed not in tried]  # killed before the attempt was noted
+    if writer.lost:  # killed with episodes in memory: try again from the first of them, in seed order
+        del tried[tried.index(min(writer.lost)) :]
+        writer.save_progress()
     return writer
 
 
@@ -291,16 +296,16 @@ def record(cfg: RecordConfig) -> Path:
         kept, tried = writer.episodes, writer.progress["tried_seeds"]
         bar = tqdm(
             total=cfg.episodes,
-            initial=min(len(kept), cfg.episodes),
+            initial=min(len(writer.entries), cfg.episodes),
             desc=f"recording {','.join(tasks)}",
             unit="ep",
         )
         n_frames, t0 = 0, time.perf_counter()
         with StopRequest() as stop:
             try:
-                while len(kept) < cfg.episodes and len(tried) < max_attempts and not stop.requested:
+                while len(writer.entries) < cfg.episodes and len(tried) < max_attempts and not stop.requested:
                     seed = cfg.seed + len(tried)
-                    i = cycle[len(kept) % len(cycle)]  # kept episodes cycle through the tasks
+                    i = cycle[len(writer.entries) % len(cycle)]  # kept episodes cycle through the tasks
                     frames, success = run_episode(
                         envs[i],
                         tasks[i],
@@ -321,7 +326,7 @@ def record(cfg: RecordConfig) -> Path:
                     writer.save_progress()
                     bar.set_postfix(
                         tried=len(tried),
-                        success=f"{len(kept)}/{len(tried)}",
+                        success=f"{len(writer.entries)}/{len(tried)}",
                         fps=f"{n_frames / (time.perf_counter() - t0):.1f}",
                     )
             finally:
