@@ -152,33 +152,22 @@ def _open_partial(cfg: AnnotateConfig, partial: Path, feats: dict, meta, repo_id
             repo_id, meta.fps, feats, root=root, robot_type=meta.robot_type, use_videos=use_videos
         )
 
+    def open_writer(extra: dict | None = None) -> EpisodeWriter:
+        settings = _settings(cfg)
+        return EpisodeWriter.open(
+            partial, repo_id, PROGRESS_FILE, settings, create, "gstvla-annotate", extra, cfg.commit_every
+        )
+
     if (partial / "meta").exists():
         try:
-            return EpisodeWriter.open(
-                partial,
-                repo_id,
-                PROGRESS_FILE,
-                _settings(cfg),
-                create,
-                "gstvla-annotate",
-                commit_every=cfg.commit_every,
-            )
+            return open_writer()
         except ValueError:
             raise  # other settings: the user decides
         except Exception as err:  # noqa: BLE001  (a hard kill mid-write: the partial build cannot be trusted)
             logging.warning("the partial build %s cannot be resumed (%s); starting over", partial, err)
     if partial.exists():
         shutil.rmtree(partial)
-    return EpisodeWriter.open(
-        partial,
-        repo_id,
-        PROGRESS_FILE,
-        _settings(cfg),
-        create,
-        "gstvla-annotate",
-        extra={"complete": False},
-        commit_every=cfg.commit_every,
-    )
+    return open_writer({"complete": False})
 
 
 def _finish(partial: Path, out: Path, backup: Path | None) -> None:
