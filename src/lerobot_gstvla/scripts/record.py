@@ -32,6 +32,15 @@ Two settings make the demonstrations cover what a learned policy meets (both off
   (noise injection in the manner of DART, Laskey et al. 2017): the data then shows how the expert
   corrects small deviations, the states a learned policy drifts into. The gripper command is not noised;
   the noise of episode ``k`` is seeded by its env seed, so a recording is reproducible.
+
+``--policy.path=CKPT`` records DAgger data (Ross et al., 2011) in simulation, the scripted expert as the
+teacher: the trained policy drives the env, run as ``lerobot-eval`` runs it (its processors, its action
+queue), and every frame records the expert's action at the state the policy reached, so the dataset
+holds the states the policy itself drifts into, each with the expert's correction. ``--expert_fraction=B``
+executes the expert's action instead of the policy's on a fraction B of the steps (DAgger's beta; seeded
+by the episode, as the noise). A policy-driven episode is kept by the same rule as an expert one (its
+success), so a DAgger recording usually sets ``--keep_failed=true``: the failures are the states the
+policy needs to learn from, and their labels are the expert's all the same.
 """
 
 import logging
@@ -41,6 +50,7 @@ from pathlib import Path
 
 import numpy as np
 from lerobot.configs import parser
+from lerobot.configs.policies import PreTrainedConfig
 from lerobot.envs.configs import EnvConfig
 from tqdm import tqdm
 
@@ -94,8 +104,25 @@ class RecordConfig:
     # episodes per cycle of the named tasks (the others: 1), e.g. '{reach: 4}' (module docstring)
     task_weights: dict[str, int] = field(default_factory=dict)
     commit_every: int = COMMIT_EVERY  # episodes per durable commit: a kill loses at most the ones in memory
+    # --policy.path=CKPT: a trained policy drives the env and the expert labels every frame (DAgger,
+    # module docstring); None = the expert drives
+    policy: PreTrainedConfig | None = None
+    expert_fraction: float = 0.0  # with --policy.path: share of the steps that execute the expert's action
 
     def __post_init__(self):
+        policy_path = parser.get_path_arg("policy")
+        if policy_path:  # as lerobot-eval loads --policy.path, CLI overrides included
+            overrides = parser.get_cli_overrides("policy") or []
+            self.policy = PreTrainedConfig.from_pretrained(policy_path, cli_overrides=overrides)
+            self.policy.pretrained_path = Path(policy_path)
+        if self.policy is not None and self.policy.pretrained_path is None:
+            raise ValueError("a policy that drives the recording must be trained: give --policy.path=CKPT")
+        if not 0.0 <= self.expert_fraction <= 1.0:
+            raise ValueError(f"--expert_fraction={self.expert_fraction} must be in [0, 1]")
+        if self.expert_fraction > 0 and self.policy is None:
+            raise ValueError(
+                "--expert_fraction mixes the expert into a policy's rollout: give --policy.path too"
+            )
         unknown = sorted(set(self.task_weights) - set(self.env.tasks))
         if unknown:
             raise ValueError(
@@ -108,6 +135,52 @@ class RecordConfig:
             raise ValueError(f"--hold_steps={self.hold_steps} must be >= 0")
         if not 0.0 <= self.action_noise <= 1.0:
             raise ValueError(f"--action_noise={self.action_noise} must be in [0, 1] (action units, 1 = 5 cm)")
+
+    @classmethod
+    def __get_path_fields__(cls) -> list[str]:
+        """Lets LeRobot's parser read ``--policy.path=DIR`` (a checkpoint's config) as for lerobot-eval."""
+        return ["policy"]
+
+
+class PolicyDriver:
+    """A trained policy acting in one env as ``lerobot-eval`` runs it: the env's and the checkpoint's
+    processors around ``select_action``, whose action queue executes a chunk over several steps."""
+
+    def __init__(self, policy_cfg: PreTrainedConfig, env_cfg: EnvConfig):
+        import torch
+        from lerobot.envs import make_env_pre_post_processors
+        from lerobot.policies import make_pre_post_processors
+        from lerobot.policies.factory import get_policy_class
+
+        path = str(policy_cfg.pretrained_path)
+        self.policy = get_policy_class(policy_cfg.type).from_pretrained(path, config=policy_cfg).eval()
+        self.pre, self.post = make_pre_post_processors(
+            policy_cfg,
+            pretrained_path=path,
+            preprocessor_overrides={"device_processor": {"device": str(self.policy.config.device)}},
+        )
+        self.env_pre, self.env_post = make_env_pre_post_processors(env_cfg=env_cfg, policy_cfg=policy_cfg)
+        self._torch = torch
+
+    def reset(self) -> None:
+        for part in (self.policy, self.pre, self.post):
+            part.reset()
+
+    def act(self, obs: dict, task: str) -> np.ndarray:
+        """The policy's action (env units) for one env's unbatched observation."""
+        from lerobot.envs import preprocess_observation
+        from lerobot.processor import policy_output_to_transition, transition_to_policy_action
+
+        batched = {
+            k: {c: v[None] for c, v in x.items()} if isinstance(x, dict) else x[None] for k, x in obs.items()
+        }
+        batch = self.pre(self.env_pre({**preprocess_observation(batched), "task": [task]}))
+        with self._torch.inference_mode():
+            action = transition_to_policy_action(
+                policy_output_to_transition(self.policy.select_action(batch))
+            )
+        action = self.env_post({ACTION: self.post(action)})[ACTION]
+        return action[0].cpu().numpy().astype(np.float64)
 
 
 def dataset_features(envs: list[GstvlaFetchEnv], segmentation: bool, video: bool) -> dict:
@@ -194,6 +267,12 @@ def _settings(cfg: RecordConfig) -> dict:
         "video": cfg.dataset.video,
         "hold_steps": cfg.hold_steps,
         "action_noise": cfg.action_noise,
+        # only when set (also for the policy), so datasets recorded before the flags existed still resume
+        **(
+            {"policy": str(cfg.policy.pretrained_path), "expert_fraction": cfg.expert_fraction}
+            if cfg.policy
+            else {}
+        ),
         # only when set, so datasets recorded before the flag existed still resume
         **({"task_weights": cfg.task_weights} if cfg.task_weights else {}),
     }
@@ -248,15 +327,20 @@ def run_episode(
     n_objects: int,
     hold_steps: int = 0,
     action_noise: float = 0.0,
+    driver: PolicyDriver | None = None,
+    expert_fraction: float = 0.0,
 ):
-    """Roll out the expert from ``reset(seed)``; returns (frames, success) or (None, False) if stopped.
+    """Roll out from ``reset(seed)``; returns (frames, success) or (None, False) if stopped.
 
-    Each frame records the expert's action; the env executes it plus ``action_noise`` on the displacement.
+    Each frame records the expert's action. The env executes it plus ``action_noise`` on the displacement,
+    or, with a ``driver``, the driver's action (the expert's on a share ``expert_fraction`` of the steps).
     After the first success ``hold_steps`` more frames are recorded (the env's termination is ignored
     for them), unless the episode's time limit comes first."""
     expert = make_expert(task)
     rng = np.random.default_rng(seed)
     obs, _ = env.reset(seed=seed)
+    if driver is not None:
+        driver.reset()
     frames, succeeded_at = [], None
     for step in range(env._max_episode_steps):
         if stop.requested:
@@ -264,6 +348,10 @@ def run_episode(
         action = expert.act(env.sim_state())
         frames.append(frame_dict(env, obs, action, expert.phase, seed, segmentation, n_objects))
         executed = action.copy()
+        if driver is not None:
+            policy_action = driver.act(obs, env.task_description)  # every step: the queue keeps its timing
+            if rng.random() >= expert_fraction:
+                executed = policy_action
         if action_noise > 0:
             executed[:3] = np.clip(executed[:3] + rng.normal(0.0, action_noise, 3), -1.0, 1.0)
         obs, _, terminated, truncated, info = env.step(executed)
@@ -289,6 +377,7 @@ def record(cfg: RecordConfig) -> Path:
     cycle = task_cycle(tasks, cfg.task_weights)
     envs = [GstvlaFetchEnv(t, **cfg.env.gym_kwargs) for t in tasks]
     n_objects = max(e.scene.n_objects for e in envs)
+    driver = PolicyDriver(cfg.policy, cfg.env) if cfg.policy is not None else None
     try:
         writer = _open_dataset(cfg, envs, cfg.dataset.root)
         root = Path(writer.ds.root)
@@ -315,6 +404,8 @@ def record(cfg: RecordConfig) -> Path:
                         n_objects,
                         cfg.hold_steps,
                         cfg.action_noise,
+                        driver,
+                        cfg.expert_fraction,
                     )
                     if frames is None:
                         break  # stopped mid-episode: nothing of it was written
