@@ -3,6 +3,13 @@ session, read-only), and a runner for the LeRobot and plugin commands."""
 
 from __future__ import annotations
 
+import os
+
+# Under pytest-xdist (`make test` runs two workers on a 2-core machine) each worker and every command it
+# starts computes on one thread: two OpenMP pools of two threads each on two cores spin against each other.
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+
 import subprocess
 from pathlib import Path
 

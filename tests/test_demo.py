@@ -1,6 +1,6 @@
 """A miniature gstvla-demo: every command of the pipeline (record, annotate, three lerobot-train stages,
-lerobot-eval, DA-CoT accuracy and latency, gstvla-visualize) on a few episodes and steps, so a broken
-link between them fails CI."""
+a DAgger round, lerobot-eval, DA-CoT accuracy and latency, gstvla-visualize) on a few episodes and steps,
+so a broken link between them fails CI."""
 
 import json
 import math
@@ -22,6 +22,9 @@ def test_miniature_demo_runs_every_step_and_writes_the_results(tmp_path):
         "--heldout_episodes=1",
         "--steps=[2,2,2]",
         "--batch_size=2",
+        "--num_workers=0",  # a data worker's spawn costs 20 s of imports per stage, for 2 steps
+        "--dagger_episodes=1",  # one episode driven by stage 3's policy, then 2 steps on the union
+        "--dagger_steps=2",
         "--eval_episodes=1",
         "--episode_length=3",
         "--cot_frames=2",
@@ -33,8 +36,14 @@ def test_miniature_demo_runs_every_step_and_writes_the_results(tmp_path):
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=1200)
     assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
     results = json.loads((out / "results.json").read_text())
-    ev = results["eval"]["GST-VLA"]
-    assert set(ev) == {"reach", "pick_place", "overall"} and ev["overall"]["n_episodes"] == 2
+    assert (
+        list(results["eval"]) == ["GST-VLA", "GST-VLA + DAgger"] and results["policy"] == "GST-VLA + DAgger"
+    )
+    for ev in results["eval"].values():
+        assert set(ev) == {"reach", "pick_place", "overall"} and ev["overall"]["n_episodes"] == 2
+    assert results["checkpoints"]["GST-VLA + DAgger"] == str(
+        out / "train/gstvla_dagger/checkpoints/last/pretrained_model"
+    )
     d = results["dacot_and_latency"]
     assert d["frames"] == 2 and 0 <= d["parse_frames"] <= 2
     # the parse rate counts only frames whose annotation has a thought; with none it is undefined
@@ -45,14 +54,28 @@ def test_miniature_demo_runs_every_step_and_writes_the_results(tmp_path):
     assert all(t["frames"] > 0 and t["flow_loss"] > 0 and t["cot_loss"] > 0 for t in losses.values())
     for stage in (1, 2, 3):
         assert (out / f"train/gstvla_s{stage}/checkpoints/last/pretrained_model/model.safetensors").exists()
-    assert (out / "eval/gst_vla/eval_info.json").exists() and Path(results["picture"]).stat().st_size > 10_000
+    assert (out / "eval/gst_vla/eval_info.json").exists() and (out / "eval/gst_vla_dagger/cot.jsonl").exists()
+    assert Path(results["picture"]).stat().st_size > 10_000
     assert (
         "| GST-VLA |" in (out / "results.md").read_text()
         and "| heldout demonstrations |" in (out / "results.md").read_text()
         and (out / "loss_curves.png").stat().st_size > 10_000
     )
-    assert set(results["training"]) == {"1", "2", "3"} and results["training"]["2"]["final"]["cot_loss"] > 0
+    assert set(results["training"]) == {"1", "2", "3", "3 + DAgger"}
+    assert results["training"]["2"]["final"]["cot_loss"] > 0 and results["training"]["3 + DAgger"][
+        "step"
+    ] == [1, 2]
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    # the DAgger episode: reach (the task cycle's first), driven by stage 3 for at most the episode length,
+    # labelled by the expert, annotated, and trained on after the three recorded demonstrations
+    dagger = LeRobotDataset("local/dagger", root=out / "data" / "dagger")
+    union = LeRobotDataset("local/train_dagger", root=out / "data" / "train_dagger")
+    assert dagger.meta.total_episodes == 1 and 1 <= len(dagger) <= 3
+    assert dagger.meta.episodes[0]["tasks"][0].startswith("move")
+    assert union.meta.total_episodes == 4 and "observation.dacot" in union.meta.features
+    dagger_cfg = out / "train/gstvla_dagger/checkpoints/last/pretrained_model/train_config.json"
+    assert json.loads(dagger_cfg.read_text())["dataset"]["root"] == str(out / "data" / "train_dagger")
 
     stage1 = LeRobotDataset("local/stage1", root=out / "data" / "stage1")
     robot = LeRobotDataset("local/train", root=out / "data" / "train")

@@ -46,21 +46,22 @@ def load_run(run: Path, measure_missing: bool = True) -> dict:
     if not path.is_file():
         raise FileNotFoundError(f"{path}: not a finished gstvla-demo run (it writes results.json last)")
     r = json.loads(path.read_text())
-    if POLICY not in r["eval"]:
-        raise KeyError(f"{path}: no {POLICY} evaluation (eval has {sorted(r['eval'])})")
+    policy = r.get("policy", POLICY)  # "GST-VLA + DAgger" for a run with a DAgger round
+    if policy not in r["eval"]:
+        raise KeyError(f"{path}: no {policy} evaluation (eval has {sorted(r['eval'])})")
     c, d, losses = r["config"], r["dacot_and_latency"], r.get("loss_terms") or {}
     if not losses and measure_missing:
         from lerobot_gstvla.scripts.demo_metrics import loss_terms
 
         logging.info("%s: results.json predates the loss terms; measuring them on its checkpoint", run)
         data = {name: run / "data" / name for name in ("train", "heldout")}
-        losses = loss_terms(Path(r["checkpoints"][POLICY]), data, c.get("loss_frames", 160))
+        losses = loss_terms(Path(r["checkpoints"][policy]), data, c.get("loss_frames", 160))
     return {
         "run": run.name,
         "episodes": c["episodes"],
-        "steps": sum(c["steps"]),
+        "steps": sum(c["steps"]) + (c.get("dagger_steps", 0) if c.get("dagger_episodes") else 0),
         "n_action_steps": c.get("n_action_steps") or _checkpoint_n_action_steps(r),
-        "success": r["eval"][POLICY],
+        "success": r["eval"][policy],
         "parse_rate": d["parse_rate"],
         "c1_cm": d["c1_cm"],
         "flow_train": losses.get("train", {}).get("flow_loss"),

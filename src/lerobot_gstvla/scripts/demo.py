@@ -3,6 +3,8 @@
     record (gstvla-record, all Fetch RGB-D tasks in one dataset, plus held-out episodes)
     -> annotate DA-CoT targets (gstvla-annotate)
     -> lerobot-train stage 1 -> stage 2 -> stage 3 (tiny preset, each from the previous checkpoint)
+    -> with --dagger_episodes: record episodes driven by stage 3's policy and labelled by the expert
+       (gstvla-record --policy.path), annotate them, train stage 3 further on the union (DAgger)
     -> lerobot-eval on held-out seeds of every task
     -> DA-CoT accuracy and control-loop latency on held-out frames
     -> a picture of the Gaussian field (gstvla-visualize)
@@ -21,6 +23,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import re
 import subprocess
 import sys
 import time
@@ -32,7 +35,8 @@ import draccus
 from lerobot_gstvla.keys import OBS_DACOT, OBS_DACOT_VALID, SIM_SEGMENTATION, CameraKeys
 
 REPO_CONFIGS = Path(__file__).resolve().parents[3] / "policies_config"
-DEMO_SEED, HELDOUT_SEED, EVAL_SEED = 0, 50_000, 100_000  # disjoint seed ranges: train / held-out / eval
+# disjoint seed ranges: train / DAgger / held-out / eval
+DEMO_SEED, DAGGER_SEED, HELDOUT_SEED, EVAL_SEED = 0, 20_000, 50_000, 100_000
 
 
 @dataclass
@@ -59,6 +63,9 @@ class DemoConfig:
     # the DA-CoT needs stage 2's 1200 (c1 3.1 cm on held-out frames), L_flow still falls at the end
     steps: list[int] = field(default_factory=lambda: [600, 1200, 600])
     batch_size: int = 16
+    # lerobot-train's data workers: 1 overlaps sample loading with the update; its spawned process costs
+    # about 20 s of imports per stage, which only a run of a few steps (the tests) notices
+    num_workers: int = 1
     # actions executed per inference, for GST-VLA and ACT alike (stored in their checkpoints; lerobot-eval
     # --policy.n_action_steps overrides it). 1 re-plans every control step: on four GST-VLA checkpoints
     # and the same 80 seeds it changed overall success by +5, +11, -3, -1 points (docs/experiments.md),
@@ -66,7 +73,7 @@ class DemoConfig:
     n_action_steps: int = 5
     eval_episodes: int = 20  # per task, on the same seeds for every policy (95% Wilson interval in the table)
     eval_batch_size: int = 5
-    episode_length: int | None = None  # None: each task's own time limit
+    episode_length: int | None = None  # None: each task's own time limit (evaluation and DAgger rollouts)
     cot_frames: int = 40  # held-out frames for DA-CoT accuracy and latency
     loss_frames: int = 160  # frames of the training and of the held-out set for the final loss terms
     baseline: bool = False  # also ACT and the no-DA-CoT / dense-depth ablations
@@ -79,6 +86,13 @@ class DemoConfig:
     # (the paper's no-S1 ablation: stage 2 from random GST and expert).
     scene_fraction: float = 0.0
     scenes: int = 64
+    # one DAgger round after stage 3 (off at 0): this many episodes driven by stage 3's policy, the expert
+    # labelling every frame and executed on a share --expert_fraction of the steps (DAgger's beta),
+    # failures kept; annotated and added to the training demonstrations, on which stage 3 trains
+    # --dagger_steps more steps. The stage-3 checkpoint is evaluated too ("before DAgger")
+    dagger_episodes: int = 0
+    dagger_steps: int = 600
+    expert_fraction: float = 0.5
     resume: bool = True  # reuse finished steps found in output_dir
 
 
@@ -150,18 +164,22 @@ class Demo:
                 ],
             )
         for name in ("train", "heldout"):
-            annotated = self.out / "data" / f"{name}_annotated"
-            self.run(
-                f"annotate_{name}",
-                [
-                    str(self.bin / "gstvla-annotate"),
-                    *self.data(f"{name}_raw"),
-                    f"--output_root={annotated}",
-                    f"--output_repo_id=local/{name}",
-                ],
-                done=annotated / "meta" / "info.json",
-            )
-            self.drop_segmentation(annotated, self.out / "data" / name, f"local/{name}")
+            self.annotate(name)
+
+    def annotate(self, name: str) -> None:
+        """``<name>_raw`` -> DA-CoT targets (gstvla-annotate) -> ``<name>``, without the masks."""
+        annotated = self.out / "data" / f"{name}_annotated"
+        self.run(
+            f"annotate_{name}",
+            [
+                str(self.bin / "gstvla-annotate"),
+                *self.data(f"{name}_raw"),
+                f"--output_root={annotated}",
+                f"--output_repo_id=local/{name}",
+            ],
+            done=annotated / "meta" / "info.json",
+        )
+        self.drop_segmentation(annotated, self.out / "data" / name, f"local/{name}")
 
     def stage1_scenes(self) -> str:
         """The stage-1 dataset: ``train``, or ``stage1`` (train + rendered scenes) with --scene_fraction."""
@@ -218,8 +236,8 @@ class Demo:
         remove_feature(ds, masks, output_dir=dst, repo_id=repo_id)
 
     def train_gstvla(self, tag: str, extra: list[str] = ()) -> Path:
-        """The three stages; returns stage 3's checkpoint. One data worker overlaps sample loading
-        (about 0.6 s per batch of 16 here) with the optimizer step."""
+        """The three stages; returns stage 3's checkpoint. One data worker (--num_workers) overlaps sample
+        loading (about 0.6 s per batch of 16 here) with the optimizer step."""
         prev = None
         stage1_data = self.stage1_scenes()
         for stage, steps in zip((1, 2, 3), self.cfg.steps, strict=True):
@@ -249,13 +267,66 @@ class Demo:
                     f"--batch_size={self.cfg.batch_size}",
                     f"--save_freq={steps}",
                     f"--log_freq={max(steps // 10, 1)}",
-                    "--num_workers=1",
+                    f"--num_workers={self.cfg.num_workers}",
                     f"--output_dir={run_dir}",
                 ],
                 done=run_dir / "checkpoints" / "last" / "pretrained_model" / "model.safetensors",
             )
             prev = run_dir / "checkpoints" / "last" / "pretrained_model"
         return prev
+
+    def dagger(self, ckpt: Path, tag: str = "gstvla") -> Path:
+        """One DAgger round from ``ckpt`` (stage 3's); returns the checkpoint trained on the union."""
+        c = self.cfg
+        data = self.out / "data"
+        self.run(
+            "record_dagger_raw",
+            [
+                str(self.bin / "gstvla-record"),
+                "--env.type=gstvla_fetch",
+                f"--env.task={c.tasks}",
+                f"--env.observation_height={c.image_size}",
+                f"--env.observation_width={c.image_size}",
+                f"--policy.path={ckpt}",
+                f"--expert_fraction={c.expert_fraction}",
+                *([f"--env.episode_length={c.episode_length}"] if c.episode_length else []),
+                "--keep_failed=true",
+                f"--episodes={c.dagger_episodes}",
+                f"--seed={DAGGER_SEED}",
+                "--dataset.video=false",
+                f"--task_weights={json.dumps(c.task_weights)}",
+                *self.data("dagger_raw"),
+            ],
+        )
+        self.annotate("dagger")
+        union = data / "train_dagger"
+        if not (union / "meta" / "info.json").exists():
+            from lerobot.datasets.dataset_tools import merge_datasets
+            from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+            parts = [LeRobotDataset(f"local/{n}", root=data / n) for n in ("train", "dagger")]
+            # one data file per source: packing them into one (pd.concat) fails on the multi-dimensional
+            # array columns (datasets' PandasArrayExtensionDtype under this pandas)
+            merge_datasets(parts, "local/train_dagger", output_dir=union, concatenate_data=False)
+        run_dir = self.out / "train" / f"{tag}_dagger"
+        self.run(
+            f"train_{tag}_dagger",
+            [
+                str(self.bin / "lerobot-train"),
+                f"--config_path={REPO_CONFIGS / 'tiny_stage3.json'}",
+                f"--policy.path={ckpt}",
+                "--policy.stage=3",
+                *self.data("train_dagger"),
+                f"--steps={c.dagger_steps}",
+                f"--batch_size={c.batch_size}",
+                f"--save_freq={c.dagger_steps}",
+                f"--log_freq={max(c.dagger_steps // 10, 1)}",
+                f"--num_workers={self.cfg.num_workers}",
+                f"--output_dir={run_dir}",
+            ],
+            done=run_dir / "checkpoints" / "last" / "pretrained_model" / "model.safetensors",
+        )
+        return run_dir / "checkpoints" / "last" / "pretrained_model"
 
     def train_act(self) -> Path:
         """LeRobot's ACT on the same frames, RGB + state only: ACT reads every image feature as RGB (so no
@@ -296,7 +367,7 @@ class Demo:
                 f"--batch_size={self.cfg.batch_size}",
                 f"--save_freq={steps}",
                 f"--log_freq={max(steps // 10, 1)}",
-                "--num_workers=1",
+                f"--num_workers={self.cfg.num_workers}",
                 "--trackio.enable=false",
                 f"--output_dir={run_dir}",
             ],
@@ -334,12 +405,16 @@ class Demo:
         return json.loads((out / "eval_info.json").read_text())
 
     def training_curves(self, tag: str) -> dict:
-        """Loss terms and step-time split of the three stages of ``tag``, read from lerobot-train's logs."""
-        return {
-            stage: parse_train_log(self.out / "logs" / f"train_{tag}_s{stage}.log")
+        """Loss terms and step-time split of the three stages of ``tag`` (and its DAgger round), read from
+        lerobot-train's logs."""
+        curves = {
+            str(stage): parse_train_log(self.out / "logs" / f"train_{tag}_s{stage}.log")
             for stage, steps in zip((1, 2, 3), self.cfg.steps, strict=True)
             if steps > 0
         }
+        if self.cfg.dagger_episodes and tag == "gstvla":
+            curves["3 + DAgger"] = parse_train_log(self.out / "logs" / f"train_{tag}_dagger.log")
+        return curves
 
     def confidence(self, eval_dir: Path) -> list[dict]:
         """gstvla-confidence on GST-VLA's evaluation: its DA-CoT at reset against success."""
@@ -379,6 +454,10 @@ class Demo:
         c = self.cfg
         self.record()
         ckpts = {"GST-VLA": self.train_gstvla("gstvla", self.cfg.policy_overrides)}
+        main = "GST-VLA"  # the policy the DA-CoT, loss and confidence measurements are of
+        if c.dagger_episodes:
+            main = "GST-VLA + DAgger"
+            ckpts[main] = self.dagger(ckpts["GST-VLA"])
         if c.baseline:
             extra = c.policy_overrides
             ckpts["no DA-CoT (L_CoT = 0)"] = self.train_gstvla(
@@ -388,26 +467,28 @@ class Demo:
                 "dense_depth", [*extra, "--policy.gst.token_type=dense_depth"]
             )
             ckpts["ACT (RGB + state)"] = self.train_act()
-        evals = {name: self.evaluate(_slug(name), path, name == "GST-VLA") for name, path in ckpts.items()}
-        confidence = self.confidence(self.out / "eval" / _slug("GST-VLA"))
+        evals = {name: self.evaluate(_slug(name), path, name == main) for name, path in ckpts.items()}
+        confidence = self.confidence(self.out / "eval" / _slug(main))
         start = time.perf_counter()
         from lerobot_gstvla.scripts.demo_metrics import cot_accuracy_and_latency, loss_terms
 
         cot = cot_accuracy_and_latency(
-            ckpts["GST-VLA"], self.out / "data" / "heldout", "local/heldout", c.cot_frames
+            ckpts[main], self.out / "data" / "heldout", "local/heldout", c.cot_frames
         )
         self.timings["cot_accuracy_and_latency"] = time.perf_counter() - start
         start = time.perf_counter()
+        # the training frames are the recorded demonstrations (without the DAgger episodes)
         losses = loss_terms(
-            ckpts["GST-VLA"], {s: self.out / "data" / s for s in ("train", "heldout")}, c.loss_frames
+            ckpts[main], {s: self.out / "data" / s for s in ("train", "heldout")}, c.loss_frames
         )
         self.timings["loss_terms"] = time.perf_counter() - start
-        png = self.picture(ckpts["GST-VLA"])
+        png = self.picture(ckpts[main])
         curves = self.training_curves("gstvla")
         curves_png = plot_curves(curves, self.out / "loss_curves.png")
         results = {
             "config": asdict(c),
             "output_dir": str(self.out),
+            "policy": main,
             "checkpoints": {k: str(v) for k, v in ckpts.items()},
             "eval": {k: _success_by_task(v) for k, v in evals.items()},
             "dacot_and_latency": cot,
@@ -427,7 +508,8 @@ class Demo:
 
 
 def _slug(name: str) -> str:
-    return "".join(ch if ch.isalnum() else "_" for ch in name.lower()).strip("_")
+    """The eval folder of a policy name: "GST-VLA + DAgger" -> "gst_vla_dagger"."""
+    return re.sub(r"[^0-9a-z]+", "_", name.lower()).strip("_")
 
 
 def _noise(line: str) -> bool:
@@ -604,6 +686,10 @@ def main() -> None:
         raise ValueError(f"--steps={cfg.steps}: only stage 1 can be skipped (0 steps)")
     if not 0.0 <= cfg.scene_fraction < 1.0:
         raise ValueError(f"--scene_fraction={cfg.scene_fraction} must be in [0, 1)")
+    if cfg.dagger_episodes < 0 or (cfg.dagger_episodes and cfg.dagger_steps < 1):
+        raise ValueError(
+            f"--dagger_episodes={cfg.dagger_episodes} must be >= 0 and --dagger_steps={cfg.dagger_steps} >= 1"
+        )
     Demo(cfg).main()
 
 
