@@ -435,10 +435,12 @@ class Demo:
         )
         return json.loads((eval_dir / "confidence.json").read_text())["rows"]
 
-    def picture(self, ckpt: Path) -> Path:
-        png = self.out / "gaussian_field.png"
+    def picture(self, ckpt: Path, name: str) -> Path:
+        """gstvla-visualize of the policy ``name`` on the first held-out frame (one file per policy, so a
+        rerun that adds a DAgger round draws its checkpoint)."""
+        png = self.out / ("gaussian_field.png" if name == "GST-VLA" else f"gaussian_field_{_slug(name)}.png")
         self.run(
-            "visualize",
+            f"visualize_{_slug(name)}",
             [
                 str(self.bin / "gstvla-visualize"),
                 f"--policy.path={ckpt}",
@@ -482,7 +484,7 @@ class Demo:
             ckpts[main], {s: self.out / "data" / s for s in ("train", "heldout")}, c.loss_frames
         )
         self.timings["loss_terms"] = time.perf_counter() - start
-        png = self.picture(ckpts[main])
+        png = self.picture(ckpts[main], main)
         curves = self.training_curves("gstvla")
         curves_png = plot_curves(curves, self.out / "loss_curves.png")
         results = {
