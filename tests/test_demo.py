@@ -61,8 +61,8 @@ def test_miniature_demo_runs_every_step_and_writes_the_results(tmp_path):
         and "| heldout demonstrations |" in (out / "results.md").read_text()
         and (out / "loss_curves.png").stat().st_size > 10_000
     )
-    assert set(results["training"]) == {"1", "2", "3", "3 + DAgger"}
-    assert results["training"]["2"]["final"]["cot_loss"] > 0 and results["training"]["3 + DAgger"][
+    assert set(results["training"]) == {"1", "2", "3", "3 + dagger"}
+    assert results["training"]["2"]["final"]["cot_loss"] > 0 and results["training"]["3 + dagger"][
         "step"
     ] == [1, 2]
     from lerobot.datasets.lerobot_dataset import LeRobotDataset

@@ -90,6 +90,40 @@ def test_the_policy_acts_and_the_expert_labels_every_frame(checkpoint):
         np.testing.assert_allclose(a["sim.ee_pose"], b["sim.ee_pose"], atol=1e-6)
 
 
+def test_recovery_steps_hand_over_to_the_expert_and_record_its_own_episode(checkpoint):
+    from lerobot_gstvla.scripts.interrupt import StopRequest
+
+    driver = PolicyDriver(checkpoint, GstvlaFetchEnvConfig(task="reach"))
+    env = GstvlaFetchEnv("reach", observation_height=SIZE, observation_width=SIZE)
+    try:
+        with StopRequest() as stop:
+            (expert, _), (recovery, ok) = (
+                run_episode(env, "reach", 9, False, stop, 0, **kw)
+                for kw in ({}, {"driver": driver, "recovery_steps": 4})
+            )
+    finally:
+        env.close()
+    handover = np.random.default_rng(9).integers(1, 5)  # the policy's steps, drawn from the episode's seed
+    assert 1 <= handover <= 4 and ok
+    # the recording starts where the untrained policy left the gripper, not at the reset
+    start = recovery[0]["sim.ee_pose"][:3]
+    assert np.linalg.norm(start - expert[0]["sim.ee_pose"][:3]) > 0.005
+    # from there the expert acts: each frame's label is its formula, and the gripper closes in on the goal
+    gaps = [np.linalg.norm(f["sim.goal"] - f["sim.ee_pose"][:3]) for f in recovery]
+    assert all(b < a for a, b in zip(gaps, gaps[1:], strict=False))
+    for f in recovery:
+        np.testing.assert_allclose(f["action"], _reach_label(f), atol=1e-5)
+
+
+def test_recovery_steps_need_a_policy_and_exclude_the_expert_fraction(checkpoint):
+    with pytest.raises(ValueError, match="give --policy.path too"):
+        RecordConfig(env=GstvlaFetchEnvConfig(task="reach"), recovery_steps=3)
+    with pytest.raises(ValueError, match="choose one"):
+        RecordConfig(
+            env=GstvlaFetchEnvConfig(task="reach"), policy=checkpoint, recovery_steps=3, expert_fraction=0.5
+        )
+
+
 def test_the_command_reads_policy_path_and_resumes_with_it(checkpoint, run_cli, tmp_path):
     from paths import BIN
 

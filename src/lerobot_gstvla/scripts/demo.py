@@ -89,10 +89,13 @@ class DemoConfig:
     # one DAgger round after stage 3 (off at 0): this many episodes driven by stage 3's policy, the expert
     # labelling every frame and executed on a share --expert_fraction of the steps (DAgger's beta),
     # failures kept; annotated and added to the training demonstrations, on which stage 3 trains
-    # --dagger_steps more steps. The stage-3 checkpoint is evaluated too ("before DAgger")
+    # --dagger_steps more steps. The stage-3 checkpoint is evaluated too. --recovery_steps=N records
+    # recovery demonstrations instead: the policy acts for the first 1..N steps, then the expert's own
+    # episode from there is recorded (gstvla-record's docs); its folders are named "recovery"
     dagger_episodes: int = 0
     dagger_steps: int = 600
     expert_fraction: float = 0.5
+    recovery_steps: int = 0
     resume: bool = True  # reuse finished steps found in output_dir
 
 
@@ -131,6 +134,18 @@ class Demo:
             if proc.wait() != 0:
                 raise RuntimeError(f"demo step {name!r} failed (exit {proc.returncode}); see {log.name}")
         self.timings[name] = time.perf_counter() - start
+
+    def train_flags(self, steps: int, run_dir: Path) -> list[str]:
+        """The lerobot-train flags every training of the demo shares: one checkpoint at the end, ten
+        log lines."""
+        return [
+            f"--steps={steps}",
+            f"--batch_size={self.cfg.batch_size}",
+            f"--save_freq={steps}",
+            f"--log_freq={max(steps // 10, 1)}",
+            f"--num_workers={self.cfg.num_workers}",
+            f"--output_dir={run_dir}",
+        ]
 
     def data(self, name: str) -> list[str]:
         return [f"--dataset.repo_id=local/{name}", f"--dataset.root={self.out / 'data' / name}"]
@@ -263,24 +278,28 @@ class Demo:
                     str(self.bin / "lerobot-train"),
                     *policy,
                     *self.data(stage1_data if stage == 1 else "train"),
-                    f"--steps={steps}",
-                    f"--batch_size={self.cfg.batch_size}",
-                    f"--save_freq={steps}",
-                    f"--log_freq={max(steps // 10, 1)}",
-                    f"--num_workers={self.cfg.num_workers}",
-                    f"--output_dir={run_dir}",
+                    *self.train_flags(steps, run_dir),
                 ],
-                done=run_dir / "checkpoints" / "last" / "pretrained_model" / "model.safetensors",
+                done=last_checkpoint(run_dir) / "model.safetensors",
             )
-            prev = run_dir / "checkpoints" / "last" / "pretrained_model"
+            prev = last_checkpoint(run_dir)
         return prev
+
+    @property
+    def round_kind(self) -> str:
+        """The name of the round's folders: "dagger" (relabelled rollouts) or "recovery"."""
+        return "recovery" if self.cfg.recovery_steps else "dagger"
 
     def dagger(self, ckpt: Path, tag: str = "gstvla") -> Path:
         """One DAgger round from ``ckpt`` (stage 3's); returns the checkpoint trained on the union."""
-        c = self.cfg
+        c, kind = self.cfg, self.round_kind
         data = self.out / "data"
+        if c.recovery_steps:  # the expert's own episodes after the hand-over: kept when they succeed
+            mode = [f"--recovery_steps={c.recovery_steps}"]
+        else:
+            mode = [f"--expert_fraction={c.expert_fraction}", "--keep_failed=true"]
         self.run(
-            "record_dagger_raw",
+            f"record_{kind}_raw",
             [
                 str(self.bin / "gstvla-record"),
                 "--env.type=gstvla_fetch",
@@ -288,45 +307,39 @@ class Demo:
                 f"--env.observation_height={c.image_size}",
                 f"--env.observation_width={c.image_size}",
                 f"--policy.path={ckpt}",
-                f"--expert_fraction={c.expert_fraction}",
+                *mode,
                 *([f"--env.episode_length={c.episode_length}"] if c.episode_length else []),
-                "--keep_failed=true",
                 f"--episodes={c.dagger_episodes}",
                 f"--seed={DAGGER_SEED}",
                 "--dataset.video=false",
                 f"--task_weights={json.dumps(c.task_weights)}",
-                *self.data("dagger_raw"),
+                *self.data(f"{kind}_raw"),
             ],
         )
-        self.annotate("dagger")
-        union = data / "train_dagger"
+        self.annotate(kind)
+        union = data / f"train_{kind}"
         if not (union / "meta" / "info.json").exists():
             from lerobot.datasets.dataset_tools import merge_datasets
             from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-            parts = [LeRobotDataset(f"local/{n}", root=data / n) for n in ("train", "dagger")]
+            parts = [LeRobotDataset(f"local/{n}", root=data / n) for n in ("train", kind)]
             # one data file per source: packing them into one (pd.concat) fails on the multi-dimensional
             # array columns (datasets' PandasArrayExtensionDtype under this pandas)
-            merge_datasets(parts, "local/train_dagger", output_dir=union, concatenate_data=False)
-        run_dir = self.out / "train" / f"{tag}_dagger"
+            merge_datasets(parts, f"local/train_{kind}", output_dir=union, concatenate_data=False)
+        run_dir = self.out / "train" / f"{tag}_{kind}"
         self.run(
-            f"train_{tag}_dagger",
+            f"train_{tag}_{kind}",
             [
                 str(self.bin / "lerobot-train"),
                 f"--config_path={REPO_CONFIGS / 'tiny_stage3.json'}",
                 f"--policy.path={ckpt}",
                 "--policy.stage=3",
-                *self.data("train_dagger"),
-                f"--steps={c.dagger_steps}",
-                f"--batch_size={c.batch_size}",
-                f"--save_freq={c.dagger_steps}",
-                f"--log_freq={max(c.dagger_steps // 10, 1)}",
-                f"--num_workers={self.cfg.num_workers}",
-                f"--output_dir={run_dir}",
+                *self.data(f"train_{kind}"),
+                *self.train_flags(c.dagger_steps, run_dir),
             ],
-            done=run_dir / "checkpoints" / "last" / "pretrained_model" / "model.safetensors",
+            done=last_checkpoint(run_dir) / "model.safetensors",
         )
-        return run_dir / "checkpoints" / "last" / "pretrained_model"
+        return last_checkpoint(run_dir)
 
     def train_act(self) -> Path:
         """LeRobot's ACT on the same frames, RGB + state only: ACT reads every image feature as RGB (so no
@@ -363,17 +376,12 @@ class Demo:
                 "--policy.optimizer_lr=1e-4",
                 "--policy.optimizer_lr_backbone=1e-4",
                 *self.data("train_rgb"),
-                f"--steps={steps}",
-                f"--batch_size={self.cfg.batch_size}",
-                f"--save_freq={steps}",
-                f"--log_freq={max(steps // 10, 1)}",
-                f"--num_workers={self.cfg.num_workers}",
                 "--trackio.enable=false",
-                f"--output_dir={run_dir}",
+                *self.train_flags(steps, run_dir),
             ],
-            done=run_dir / "checkpoints" / "last" / "pretrained_model" / "model.safetensors",
+            done=last_checkpoint(run_dir) / "model.safetensors",
         )
-        return run_dir / "checkpoints" / "last" / "pretrained_model"
+        return last_checkpoint(run_dir)
 
     def evaluate(self, tag: str, ckpt: Path, cot_log: bool = False) -> dict:
         """lerobot-eval on the evaluation seeds; ``cot_log`` also logs every generated DA-CoT (cot.jsonl)."""
@@ -413,7 +421,9 @@ class Demo:
             if steps > 0
         }
         if self.cfg.dagger_episodes and tag == "gstvla":
-            curves["3 + DAgger"] = parse_train_log(self.out / "logs" / f"train_{tag}_dagger.log")
+            curves[f"3 + {self.round_kind}"] = parse_train_log(
+                self.out / "logs" / f"train_{tag}_{self.round_kind}.log"
+            )
         return curves
 
     def confidence(self, eval_dir: Path) -> list[dict]:
@@ -458,7 +468,7 @@ class Demo:
         ckpts = {"GST-VLA": self.train_gstvla("gstvla", self.cfg.policy_overrides)}
         main = "GST-VLA"  # the policy the DA-CoT, loss and confidence measurements are of
         if c.dagger_episodes:
-            main = "GST-VLA + DAgger"
+            main = "GST-VLA + DAgger" if self.round_kind == "dagger" else "GST-VLA + recovery"
             ckpts[main] = self.dagger(ckpts["GST-VLA"])
         if c.baseline:
             extra = c.policy_overrides
@@ -507,6 +517,11 @@ class Demo:
         (self.out / "results.md").write_text(table + "\n")
         print("\n" + table)
         return results
+
+
+def last_checkpoint(run_dir: Path) -> Path:
+    """The final checkpoint of a lerobot-train ``--output_dir``."""
+    return run_dir / "checkpoints" / "last" / "pretrained_model"
 
 
 def _slug(name: str) -> str:
@@ -688,6 +703,8 @@ def main() -> None:
         raise ValueError(f"--steps={cfg.steps}: only stage 1 can be skipped (0 steps)")
     if not 0.0 <= cfg.scene_fraction < 1.0:
         raise ValueError(f"--scene_fraction={cfg.scene_fraction} must be in [0, 1)")
+    if cfg.recovery_steps < 0:
+        raise ValueError(f"--recovery_steps={cfg.recovery_steps} must be >= 0")
     if cfg.dagger_episodes < 0 or (cfg.dagger_episodes and cfg.dagger_steps < 1):
         raise ValueError(
             f"--dagger_episodes={cfg.dagger_episodes} must be >= 0 and --dagger_steps={cfg.dagger_steps} >= 1"

@@ -41,6 +41,14 @@ executes the expert's action instead of the policy's on a fraction B of the step
 by the episode, as the noise). A policy-driven episode is kept by the same rule as an expert one (its
 success), so a DAgger recording usually sets ``--keep_failed=true``: the failures are the states the
 policy needs to learn from, and their labels are the expert's all the same.
+
+``--recovery_steps=N`` (with ``--policy.path``) records recovery demonstrations instead: the policy acts
+alone for the first k steps of an episode (k drawn from 1..N, seeded by the episode), unrecorded, then the
+expert takes over and the episode is recorded from there. Every frame then shows a state the policy
+drove to, and the actions after it are the expert's own, so an action chunk of the data is a plan the
+expert follows from that state; the relabelled rollouts above pair each frame with the expert's labels
+at the states the mixed rollout reached next, which no single plan connects. An episode the policy ends
+(success or time limit) before the hand-over records nothing.
 """
 
 import logging
@@ -108,6 +116,8 @@ class RecordConfig:
     # module docstring); None = the expert drives
     policy: PreTrainedConfig | None = None
     expert_fraction: float = 0.0  # with --policy.path: share of the steps that execute the expert's action
+    # with --policy.path: the policy acts for the first 1..N steps, then the expert's recovery is recorded
+    recovery_steps: int = 0
 
     def __post_init__(self):
         policy_path = parser.get_path_arg("policy")
@@ -122,6 +132,16 @@ class RecordConfig:
         if self.expert_fraction > 0 and self.policy is None:
             raise ValueError(
                 "--expert_fraction mixes the expert into a policy's rollout: give --policy.path too"
+            )
+        if self.recovery_steps < 0 or (self.recovery_steps and self.policy is None):
+            raise ValueError(
+                f"--recovery_steps={self.recovery_steps} must be >= 0, and > 0 needs the policy that acts "
+                "before the hand-over: give --policy.path too"
+            )
+        if self.recovery_steps and self.expert_fraction:
+            raise ValueError(
+                "--recovery_steps records the expert after a hand-over, --expert_fraction relabels the mixed "
+                "rollout: choose one"
             )
         unknown = sorted(set(self.task_weights) - set(self.env.tasks))
         if unknown:
@@ -269,7 +289,11 @@ def _settings(cfg: RecordConfig) -> dict:
         "action_noise": cfg.action_noise,
         # only when set (also for the policy), so datasets recorded before the flags existed still resume
         **(
-            {"policy": str(cfg.policy.pretrained_path), "expert_fraction": cfg.expert_fraction}
+            {
+                "policy": str(cfg.policy.pretrained_path),
+                "expert_fraction": cfg.expert_fraction,
+                "recovery_steps": cfg.recovery_steps,
+            }
             if cfg.policy
             else {}
         ),
@@ -329,15 +353,19 @@ def run_episode(
     action_noise: float = 0.0,
     driver: PolicyDriver | None = None,
     expert_fraction: float = 0.0,
+    recovery_steps: int = 0,
 ):
     """Roll out from ``reset(seed)``; returns (frames, success) or (None, False) if stopped.
 
     Each frame records the expert's action. The env executes it plus ``action_noise`` on the displacement,
     or, with a ``driver``, the driver's action (the expert's on a share ``expert_fraction`` of the steps).
-    After the first success ``hold_steps`` more frames are recorded (the env's termination is ignored
-    for them), unless the episode's time limit comes first."""
+    With ``recovery_steps`` the driver acts alone and unrecorded for the first 1..recovery_steps steps,
+    then the expert; an episode that ends before the hand-over gives ([], False). After the first success
+    ``hold_steps`` more frames are recorded (the env's termination is ignored for them), unless the
+    episode's time limit comes first."""
     expert = make_expert(task)
     rng = np.random.default_rng(seed)
+    handover = int(rng.integers(1, recovery_steps + 1)) if driver is not None and recovery_steps else 0
     obs, _ = env.reset(seed=seed)
     if driver is not None:
         driver.reset()
@@ -345,10 +373,17 @@ def run_episode(
     for step in range(env._max_episode_steps):
         if stop.requested:
             return None, False
-        action = expert.act(env.sim_state())
+        action = expert.act(
+            env.sim_state()
+        )  # also before the hand-over: the expert's phase follows the scene
+        if step < handover:  # the policy acts; nothing is recorded
+            obs, _, terminated, truncated, _ = env.step(driver.act(obs, env.task_description))
+            if terminated or truncated:
+                return [], False
+            continue
         frames.append(frame_dict(env, obs, action, expert.phase, seed, segmentation, n_objects))
         executed = action.copy()
-        if driver is not None:
+        if driver is not None and not handover:
             policy_action = driver.act(obs, env.task_description)  # every step: the queue keeps its timing
             if rng.random() >= expert_fraction:
                 executed = policy_action
@@ -406,10 +441,13 @@ def record(cfg: RecordConfig) -> Path:
                         cfg.action_noise,
                         driver,
                         cfg.expert_fraction,
+                        cfg.recovery_steps,
                     )
                     if frames is None:
                         break  # stopped mid-episode: nothing of it was written
-                    if success or cfg.keep_failed:
+                    if frames and (
+                        success or cfg.keep_failed
+                    ):  # []: the policy ended it before the hand-over
                         writer.write_episode(frames, seed)
                         bar.update(1)
                         n_frames += len(frames)
