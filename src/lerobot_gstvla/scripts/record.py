@@ -48,7 +48,8 @@ expert takes over and the episode is recorded from there. Every frame then shows
 drove to, and the actions after it are the expert's own, so an action chunk of the data is a plan the
 expert follows from that state; the relabelled rollouts above pair each frame with the expert's labels
 at the states the mixed rollout reached next, which no single plan connects. An episode the policy ends
-(success or time limit) before the hand-over records nothing.
+(success or time limit) before the hand-over records nothing, and one the expert finishes in a single
+step is not kept (LeRobot cannot aggregate a 1-frame episode's statistics).
 """
 
 import logging
@@ -85,6 +86,7 @@ from lerobot_gstvla.scripts.interrupt import StopRequest
 from lerobot_gstvla.writer import COMMIT_EVERY, EpisodeWriter, camera_features
 
 PROGRESS_FILE = "meta/gstvla_record.json"
+MIN_EPISODE_FRAMES = 2  # a 1-frame episode's statistics have other shapes than LeRobot aggregates
 MAX_GRIPPER_WIDTH = 0.1  # two Fetch fingers of 0.05 m travel each
 ACTION_NAMES = ["dx_world", "dy_world", "dz_world", "gripper"]
 KEYS = CameraKeys(CAMERA)
@@ -373,9 +375,8 @@ def run_episode(
     for step in range(env._max_episode_steps):
         if stop.requested:
             return None, False
-        action = expert.act(
-            env.sim_state()
-        )  # also before the hand-over: the expert's phase follows the scene
+        # the expert acts before the hand-over too (its action unused), so its phase follows the scene
+        action = expert.act(env.sim_state())
         if step < handover:  # the policy acts; nothing is recorded
             obs, _, terminated, truncated, _ = env.step(driver.act(obs, env.task_description))
             if terminated or truncated:
@@ -445,9 +446,9 @@ def record(cfg: RecordConfig) -> Path:
                     )
                     if frames is None:
                         break  # stopped mid-episode: nothing of it was written
-                    if frames and (
-                        success or cfg.keep_failed
-                    ):  # []: the policy ended it before the hand-over
+                    # shorter episodes are not kept: [] when the policy ended the episode before the
+                    # hand-over, and LeRobot cannot aggregate the statistics of a 1-frame episode
+                    if len(frames) >= MIN_EPISODE_FRAMES and (success or cfg.keep_failed):
                         writer.write_episode(frames, seed)
                         bar.update(1)
                         n_frames += len(frames)
