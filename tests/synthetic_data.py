@@ -108,3 +108,18 @@ def synthetic_dataset(root: Path, episodes: int = 2, frames: int = 12, chunk: in
         depth_output_unit="m",
         delta_timestamps={"action": [i / FPS for i in range(chunk)]},
     )
+
+
+def save_untrained_checkpoint(cfg, ds, out: Path) -> Path:
+    """A checkpoint folder of ``cfg``'s policy with seeded untrained weights and its processors fitted to
+    ``ds`` (statistics; one training batch sets the reference depth), as lerobot-train writes one."""
+    import torch
+    from lerobot.policies.factory import make_policy, make_pre_post_processors
+
+    torch.manual_seed(0)
+    policy = make_policy(cfg, ds_meta=ds.meta)
+    pre, post = make_pre_post_processors(cfg, dataset_stats=ds.meta.stats)
+    pre(next(iter(torch.utils.data.DataLoader(ds, batch_size=2))))
+    for part in (policy, pre, post):
+        part.save_pretrained(out)
+    return out

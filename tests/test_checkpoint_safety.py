@@ -9,8 +9,8 @@ import json
 import pytest
 import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
-from lerobot.policies.factory import make_policy, make_pre_post_processors
-from synthetic_data import make_dataset
+from lerobot.policies.factory import make_pre_post_processors
+from synthetic_data import make_dataset, save_untrained_checkpoint
 
 import lerobot_policy_gstvla  # noqa: F401
 from lerobot_gstvla.configuration_gstvla import GSTVLAConfig
@@ -22,16 +22,7 @@ def checkpoint(tmp_path_factory):
     make_dataset(root, episodes=1, frames=4)
     ds = LeRobotDataset("local/synthetic_rgbd", root=root, depth_output_unit="m")
     cfg = GSTVLAConfig.tiny(device="cpu", push_to_hub=False)
-    torch.manual_seed(0)
-    policy = make_policy(cfg, ds_meta=ds.meta)
-    pre, post = make_pre_post_processors(cfg, dataset_stats=ds.meta.stats)
-    pre(
-        next(iter(torch.utils.data.DataLoader(ds, batch_size=2)))
-    )  # a training batch sets the reference depth
-    out = tmp_path_factory.mktemp("ckpt")
-    policy.save_pretrained(out)
-    pre.save_pretrained(out)
-    post.save_pretrained(out)
+    out = save_untrained_checkpoint(cfg, ds, tmp_path_factory.mktemp("ckpt"))
     return cfg, out
 
 

@@ -5,6 +5,7 @@ import json
 
 import numpy as np
 import pytest
+from synthetic_data import save_untrained_checkpoint
 
 pytest.importorskip("mujoco")
 
@@ -29,9 +30,6 @@ SIZE = 64
 def checkpoint(tmp_path_factory, tiny_config):
     """A tiny GST-VLA checkpoint (untrained weights, processors fitted to a one-episode reach recording):
     what is tested is who acts and who labels, not how well the policy acts."""
-    import torch
-    from lerobot.policies.factory import make_policy, make_pre_post_processors
-
     root = tmp_path_factory.mktemp("ds") / "reach"
     record(
         RecordConfig(
@@ -42,16 +40,8 @@ def checkpoint(tmp_path_factory, tiny_config):
         )
     )
     ds = LeRobotDataset("local/reach", root=root, depth_output_unit="m")
-    torch.manual_seed(0)
     cfg = tiny_config()
-    policy = make_policy(cfg, ds_meta=ds.meta)
-    pre, post = make_pre_post_processors(cfg, dataset_stats=ds.meta.stats)
-    pre(
-        next(iter(torch.utils.data.DataLoader(ds, batch_size=2)))
-    )  # a training batch sets the reference depth
-    out = tmp_path_factory.mktemp("ckpt")
-    for part in (policy, pre, post):
-        part.save_pretrained(out)
+    out = save_untrained_checkpoint(cfg, ds, tmp_path_factory.mktemp("ckpt"))
     cfg.pretrained_path = out
     return cfg
 
