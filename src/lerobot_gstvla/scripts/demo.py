@@ -135,6 +135,16 @@ class Demo:
                 raise RuntimeError(f"demo step {name!r} failed (exit {proc.returncode}); see {log.name}")
         self.timings[name] = time.perf_counter() - start
 
+    def env_flags(self) -> list[str]:
+        """The simulator every command of the demo records, evaluates or replays: the tasks, at the image size."""
+        c = self.cfg
+        return [
+            "--env.type=gstvla_fetch",
+            f"--env.task={c.tasks}",
+            f"--env.observation_height={c.image_size}",
+            f"--env.observation_width={c.image_size}",
+        ]
+
     def train_flags(self, steps: int, run_dir: Path) -> list[str]:
         """The lerobot-train flags every training of the demo shares: one checkpoint at the end, ten
         log lines."""
@@ -154,7 +164,6 @@ class Demo:
 
     def record(self) -> None:
         c = self.cfg
-        size = [f"--env.observation_height={c.image_size}", f"--env.observation_width={c.image_size}"]
         coverage = [
             f"--hold_steps={c.hold_steps}",
             f"--action_noise={c.action_noise}",
@@ -168,9 +177,7 @@ class Demo:
                 f"record_{name}",
                 [
                     str(self.bin / "gstvla-record"),
-                    "--env.type=gstvla_fetch",
-                    f"--env.task={c.tasks}",
-                    *size,
+                    *self.env_flags(),
                     f"--episodes={episodes}",
                     f"--seed={seed}",
                     "--dataset.video=false",
@@ -302,10 +309,7 @@ class Demo:
             f"record_{kind}_raw",
             [
                 str(self.bin / "gstvla-record"),
-                "--env.type=gstvla_fetch",
-                f"--env.task={c.tasks}",
-                f"--env.observation_height={c.image_size}",
-                f"--env.observation_width={c.image_size}",
+                *self.env_flags(),
                 f"--policy.path={ckpt}",
                 *mode,
                 *([f"--env.episode_length={c.episode_length}"] if c.episode_length else []),
@@ -397,10 +401,7 @@ class Demo:
             [
                 str(self.bin / "lerobot-eval"),
                 f"--policy.path={ckpt}",
-                "--env.type=gstvla_fetch",
-                f"--env.task={c.tasks}",
-                f"--env.observation_height={c.image_size}",
-                f"--env.observation_width={c.image_size}",
+                *self.env_flags(),
                 *length,
                 f"--eval.n_episodes={c.eval_episodes}",
                 f"--eval.batch_size={min(c.eval_batch_size, c.eval_episodes)}",
@@ -434,10 +435,7 @@ class Demo:
             [
                 str(self.bin / "gstvla-confidence"),
                 f"--eval_dir={eval_dir}",
-                "--env.type=gstvla_fetch",
-                f"--env.task={c.tasks}",
-                f"--env.observation_height={c.image_size}",
-                f"--env.observation_width={c.image_size}",
+                *self.env_flags(),
                 f"--seed={EVAL_SEED}",
                 f"--batch_size={min(c.eval_batch_size, c.eval_episodes)}",
             ],
