@@ -16,6 +16,7 @@ pytest.importorskip("gymnasium_robotics")
 
 from gstvla_contract_policy import save_contract_checkpoint  # noqa: E402  (tests/ is on sys.path)
 
+from lerobot_gstvla.envs.configs import STATE_DIM, GstvlaFetchEnvConfig  # noqa: E402
 from lerobot_gstvla.envs.experts import make_expert  # noqa: E402
 from lerobot_gstvla.envs.fetch import GstvlaFetchEnv  # noqa: E402
 from lerobot_gstvla.envs.poses import (  # noqa: E402
@@ -121,7 +122,29 @@ def test_state_is_the_gripper_in_the_camera_frame(color_env):
     np.testing.assert_allclose(
         obs["agent_pos"][:3], camera_from_world(s["ee_pos"], s["world_from_camera"]), atol=1e-6
     )
-    assert obs["agent_pos"].shape == (8,) and obs["agent_pos"].dtype == np.float32
+    assert obs["agent_pos"].shape == (4,) and obs["agent_pos"].dtype == np.float32
+    assert obs["agent_pos"][3] == np.float32(s["gripper_width"])
+    assert color_env.state_names == ("ee_x", "ee_y", "ee_z", "gripper_width")
+
+
+def test_state_velocity_adds_the_rates_in_the_camera_frame():
+    env = GstvlaFetchEnv("reach", obs_type="agent_pos", state_velocity=True)
+    try:
+        env.reset(seed=1)
+        for _ in range(3):  # +x in the world at full speed, fingers opening
+            obs, *_ = env.step(np.array([1.0, 0.0, 0.0, 1.0]))
+        s = env.sim_state()
+        R = s["world_from_camera"][:3, :3]
+        v = obs["agent_pos"]
+        assert v.shape == (8,) and env.state_names[3:6] == ("ee_vx", "ee_vy", "ee_vz")
+        np.testing.assert_allclose(v[3:6], R.T @ s["ee_vel"], atol=1e-6)
+        np.testing.assert_allclose(R @ v[3:6], s["ee_vel"], atol=1e-6)  # back in the world: moving along +x
+        assert s["ee_vel"][0] > 0.1 and abs(s["ee_vel"][0]) > 5 * np.abs(s["ee_vel"][1:]).max()
+        assert v[6] == np.float32(s["gripper_width"]) and v[7] == np.float32(s["gripper_width_vel"])
+    finally:
+        env.close()
+    assert GstvlaFetchEnvConfig(task="reach").features["agent_pos"].shape == (4,)
+    assert GstvlaFetchEnvConfig(task="reach", state_velocity=True).features["agent_pos"].shape == (8,)
 
 
 def test_instruction_names_the_target_cube(color_env):
@@ -167,7 +190,7 @@ def test_lerobot_eval_runs_every_task_with_batched_envs(tmp_path):
     env = dict(os.environ, MUJOCO_GL="egl", HF_HUB_OFFLINE="1", PYTHONPATH=str(REPO / "tests"))
     cmd = [
         str(Path(sys.executable).parent / "lerobot-eval"),
-        f"--policy.path={save_contract_checkpoint(tmp_path / 'policy', 'front', 224, 224, 8, 4)}",
+        f"--policy.path={save_contract_checkpoint(tmp_path / 'policy', 'front', 224, 224, STATE_DIM, 4)}",
         "--env.discover_packages_path=gstvla_contract_policy",
         "--env.type=gstvla_fetch",
         f"--env.task={','.join(sorted(TASKS))}",

@@ -148,3 +148,90 @@ def test_the_command_reads_policy_path_and_resumes_with_it(checkpoint, run_cli, 
 def test_expert_fraction_needs_a_policy():
     with pytest.raises(ValueError, match="give --policy.path too"):
         RecordConfig(env=GstvlaFetchEnvConfig(task="reach"), expert_fraction=0.5)
+
+
+class _Spy:
+    """Wraps a driver: counts its calls and keeps the observations it was given."""
+
+    def __init__(self, driver=None):
+        self.driver, self.seen = driver, []
+
+    def reset(self):
+        if self.driver is not None:
+            self.driver.reset()
+
+    def act(self, obs, task):
+        self.seen.append(obs)
+        return self.driver.act(obs, task) if self.driver is not None else np.zeros(4)
+
+
+def test_handover_runs_the_expert_first_then_the_policy(checkpoint):
+    from lerobot_gstvla.scripts.handover import rollout
+
+    env = GstvlaFetchEnv("reach", observation_height=SIZE, observation_width=SIZE, episode_length=10)
+    try:
+        # the expert for every step: the expert's success, and the policy is never asked
+        spy = _Spy(PolicyDriver(checkpoint, GstvlaFetchEnvConfig(task="reach")))
+        assert rollout(env, spy, 5, 50, False) and spy.seen == []
+        env.reset(seed=5)
+        after_expert = env.step(make_expert_action(env))[0]["agent_pos"]
+        # K = 1: the policy's first observation is the state the expert's first step reached
+        spy = _Spy(PolicyDriver(checkpoint, GstvlaFetchEnvConfig(task="reach")))
+        rollout(env, spy, 5, 1, False)
+        np.testing.assert_array_equal(spy.seen[0]["agent_pos"], after_expert)
+        assert 1 <= len(spy.seen) <= 9  # every later step, until the episode ends
+    finally:
+        env.close()
+
+
+def make_expert_action(env):
+    from lerobot_gstvla.envs.experts import make_expert
+
+    return make_expert(env.task).act(env.sim_state())
+
+
+def test_handover_hides_the_velocities_of_the_8d_state():
+    from lerobot_gstvla.scripts.handover import VELOCITY_DIMS, rollout
+
+    env = GstvlaFetchEnv("reach", obs_type="agent_pos", state_velocity=True, episode_length=4)
+    try:
+        spy = _Spy()  # holds still: what is checked is the state it is shown
+        assert not rollout(env, spy, 3, 2, True)
+        shown = spy.seen[0]["agent_pos"]
+        env.reset(seed=3)
+        for _ in range(2):
+            state = env.step(make_expert_action(env))[0]["agent_pos"]
+    finally:
+        env.close()
+    assert np.abs(state[[3, 4, 5]]).max() > 0.1  # after two expert steps the gripper moves...
+    assert (shown[list(VELOCITY_DIMS)] == 0).all()  # ...but the policy is shown it at rest
+    np.testing.assert_array_equal(shown[[0, 1, 2, 6]], state[[0, 1, 2, 6]])
+    assert len(spy.seen) == 2  # steps 2 and 3 of the 4
+
+
+def test_handover_command_writes_the_table(checkpoint, run_cli, tmp_path):
+    from paths import BIN
+
+    out = tmp_path / "handover.json"
+    run_cli(
+        [
+            BIN / "gstvla-handover",
+            "--env.type=gstvla_fetch",
+            "--env.task=reach",
+            f"--env.observation_height={SIZE}",
+            f"--env.observation_width={SIZE}",
+            "--env.episode_length=6",
+            f"--policy.path={checkpoint.pretrained_path}",
+            "--expert_steps=[50]",
+            "--episodes=2",
+            f"--out={out}",
+        ]
+    )
+    table = json.loads(out.read_text())["success"]["50"]
+    # the expert acts throughout: both episodes succeed, as the scripted expert does on every seed
+    assert table["reach"]["n_episodes"] == 2 and table["reach"]["pc_success"] == 100.0
+    assert table["overall"]["pc_success"] == 100.0 and table["reach"]["pc_success_ci95"][1] == 100.0
+    with pytest.raises(ValueError, match="give --env.state_velocity=true"):
+        from lerobot_gstvla.scripts.handover import HandoverConfig
+
+        HandoverConfig(env=GstvlaFetchEnvConfig(task="reach"), policy=checkpoint, hide_velocity=True)

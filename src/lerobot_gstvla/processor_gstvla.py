@@ -153,7 +153,8 @@ class GSTVLAObservationCheckStep(ObservationProcessorStep):
         if self.state_dim is not None and state.shape[-1] != self.state_dim:
             raise ValueError(
                 f"{OBS_STATE}: width {state.shape[-1]} but the policy was trained with "
-                f"{self.state_dim} (shape {tuple(state.shape)}); give the same proprioception"
+                f"{self.state_dim} (shape {tuple(state.shape)}); give the same proprioception (gstvla_fetch: "
+                "--env.state_velocity=true gives the 8-D state with velocities of earlier checkpoints)"
             )
         finite = torch.isfinite(state).reshape(state.shape[0], -1)
         if no_robot is not None:  # rows without a robot are not read (GSTVLAModel.forward)

@@ -26,8 +26,9 @@ import torch
 
 from lerobot_gstvla.bench.cli import section_main
 from lerobot_gstvla.bench.timing import time_ms
+from lerobot_gstvla.envs.configs import STATE_DIM
 
-SIZE, STATE_DIM, ACTION_DIM, CHUNK = 128, 8, 4, 10
+SIZE, ACTION_DIM, CHUNK = 128, 4, 10  # gstvla_fetch at the demo's image size
 COT_TOKENS = 60
 INSTRUCTION = "pick up the red cube and place it on the purple target"
 

@@ -104,7 +104,7 @@ def rgbd_env_processors() -> tuple[PolicyProcessorPipeline, PolicyProcessorPipel
     return PolicyProcessorPipeline(steps=[RGBDFeaturesStep()]), PolicyProcessorPipeline(steps=[])
 
 
-STATE_DIM = 8  # lerobot_gstvla.envs.fetch.STATE_NAMES
+STATE_DIM = 4  # len(lerobot_gstvla.envs.fetch.STATE_NAMES); 8 with --env.state_velocity=true
 GYM_NAMESPACE = "gstvla_fetch"
 
 
@@ -123,6 +123,8 @@ class GstvlaFetchEnvConfig(EnvConfig):
     observation_height: int = 224  # rendered image height, pixels
     observation_width: int = 224  # rendered image width, pixels
     render_mode: str = "rgb_array"  # render() returns the front RGB
+    # the end-effector and finger velocities in the state as well (the 8-D state of earlier checkpoints)
+    state_velocity: bool = False
     features: dict[str, PolicyFeature] = field(
         default_factory=lambda: {
             ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(4,)),
@@ -140,6 +142,7 @@ class GstvlaFetchEnvConfig(EnvConfig):
             )
         if self.obs_type not in ("pixels_depth_agent_pos", "agent_pos"):
             raise ValueError(f"--env.obs_type={self.obs_type!r}; use 'pixels_depth_agent_pos' or 'agent_pos'")
+        self.features["agent_pos"] = PolicyFeature(type=FeatureType.STATE, shape=(self.state_dim,))
         if self.obs_type == "pixels_depth_agent_pos":
             hw = (self.observation_height, self.observation_width)
             self.features[f"pixels/{CAMERA}"] = PolicyFeature(type=FeatureType.VISUAL, shape=(*hw, 3))
@@ -149,6 +152,10 @@ class GstvlaFetchEnvConfig(EnvConfig):
     @property
     def tasks(self) -> list[str]:
         return [t.strip() for t in self.task.split(",") if t.strip()]
+
+    @property
+    def state_dim(self) -> int:
+        return 2 * STATE_DIM if self.state_velocity else STATE_DIM
 
     @property
     def package_name(self) -> str:
@@ -170,6 +177,7 @@ class GstvlaFetchEnvConfig(EnvConfig):
             "observation_width": self.observation_width,
             "episode_length": self.episode_length,
             "render_mode": self.render_mode,
+            "state_velocity": self.state_velocity,
         }
 
     def sim_settings(self) -> dict[str, Any]:
@@ -178,7 +186,9 @@ class GstvlaFetchEnvConfig(EnvConfig):
                 "--env.obs_type=agent_pos renders nothing and is for gstvla-record's experts; "
                 "lerobot-eval needs --env.obs_type=pixels_depth_agent_pos"
             )
-        features = rgbd_sim_features(CAMERA, self.observation_height, self.observation_width, STATE_DIM, 4)
+        features = rgbd_sim_features(
+            CAMERA, self.observation_height, self.observation_width, self.state_dim, 4
+        )
         return envhub_settings(self, "fetch", {"tasks": self.tasks, **self.gym_kwargs}, features)
 
     def get_env_processors(self):

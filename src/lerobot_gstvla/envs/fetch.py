@@ -3,7 +3,7 @@
 Observation (``obs_type="pixels_depth_agent_pos"``, the LeRobot-facing layout)::
 
     {"pixels": {"front": (H, W, 3) uint8},
-     "agent_pos": (8,) float32,          # STATE_NAMES, camera frame
+     "agent_pos": (4,) float32,          # STATE_NAMES, camera frame (8 with state_velocity=True)
      "depth.front": (1, H, W) float32,   # z-depth in metres, OpenCV camera; 0 where nothing is hit
      "intrinsics.front": (3, 3) float32} # pinhole K of that image (pixel centres at j + 0.5)
 
@@ -11,6 +11,11 @@ Observation (``obs_type="pixels_depth_agent_pos"``, the LeRobot-facing layout)::
 ``(dx, dy, dz, gripper)`` in [-1, 1]: end-effector displacement in the *world* frame, 5 cm per unit,
 and +1 opens / -1 closes the fingers. An episode terminates on success and truncates after
 ``episode_length`` steps. :meth:`GstvlaFetchEnv.sim_state` gives the simulator ground truth.
+
+The state holds positions only: with the end-effector's velocity in it, a policy cloned from the
+scripted experts learns to continue the motion it observes (at reset the velocity is zero and it has to
+read the scene; measured in docs/experiments.md, "What limits control: the velocity in the state").
+``state_velocity=True`` gives the earlier 8-D state (VELOCITY_STATE_NAMES) for checkpoints trained on it.
 """
 
 import gymnasium as gym
@@ -23,7 +28,22 @@ from lerobot_gstvla.envs.tasks import CUBE_HALF, FPS, task_spec
 from lerobot_gstvla.model.geometry import intrinsics_from_fovy
 
 CAMERA = "front"
-STATE_NAMES = ("ee_x", "ee_y", "ee_z", "ee_vx", "ee_vy", "ee_vz", "gripper_width", "gripper_width_vel")
+STATE_NAMES = ("ee_x", "ee_y", "ee_z", "gripper_width")
+VELOCITY_STATE_NAMES = (
+    "ee_x",
+    "ee_y",
+    "ee_z",
+    "ee_vx",
+    "ee_vy",
+    "ee_vz",
+    "gripper_width",
+    "gripper_width_vel",
+)
+
+
+def state_names(velocity: bool = False) -> tuple[str, ...]:
+    """The names of the policy's state vector: positions, and with ``velocity`` their rates too."""
+    return VELOCITY_STATE_NAMES if velocity else STATE_NAMES
 
 
 class GstvlaFetchEnv(gym.Env):
@@ -39,6 +59,7 @@ class GstvlaFetchEnv(gym.Env):
         observation_width: int = 224,
         episode_length: int | None = None,
         render_mode: str = "rgb_array",
+        state_velocity: bool = False,
     ):
         if obs_type not in ("pixels_depth_agent_pos", "agent_pos"):
             raise ValueError(f"obs_type={obs_type!r}; use 'pixels_depth_agent_pos' or 'agent_pos'")
@@ -46,11 +67,15 @@ class GstvlaFetchEnv(gym.Env):
         self.spec_task = task_spec(task)
         self.obs_type = obs_type
         self.render_mode = render_mode
+        self.state_velocity = state_velocity
+        self.state_names = state_names(state_velocity)
         self.height, self.width = observation_height, observation_width
         self._max_episode_steps = episode_length or self.spec_task.episode_length
         self.scene = FetchScene(self.spec_task.scene, width=self.width, height=self.height)
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
-        spaces = {"agent_pos": gym.spaces.Box(-np.inf, np.inf, shape=(len(STATE_NAMES),), dtype=np.float32)}
+        spaces = {
+            "agent_pos": gym.spaces.Box(-np.inf, np.inf, shape=(len(self.state_names),), dtype=np.float32)
+        }
         if obs_type == "pixels_depth_agent_pos":
             hw = (self.height, self.width)
             spaces["pixels"] = gym.spaces.Dict(
@@ -124,10 +149,13 @@ class GstvlaFetchEnv(gym.Env):
         }
 
     def agent_pos(self, state: dict | None = None) -> np.ndarray:
-        """The policy's state vector (STATE_NAMES): end-effector position and velocity in the camera frame."""
+        """The policy's state vector (``self.state_names``): end-effector position in the camera frame and
+        finger opening; with ``state_velocity`` their velocities too."""
         st = state or self.sim_state()
         T = st["world_from_camera"]
         pos = camera_from_world(st["ee_pos"], T)
+        if not self.state_velocity:
+            return np.concatenate([pos, [st["gripper_width"]]]).astype(np.float32)
         vel = T[:3, :3].T @ st["ee_vel"]
         return np.concatenate([pos, vel, [st["gripper_width"], st["gripper_width_vel"]]]).astype(np.float32)
 

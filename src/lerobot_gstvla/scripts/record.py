@@ -66,7 +66,7 @@ from tqdm import tqdm
 import lerobot_gstvla  # noqa: F401  (registers --env.type=gstvla_fetch)
 from lerobot_gstvla.envs.configs import GstvlaFetchEnvConfig
 from lerobot_gstvla.envs.experts import make_expert
-from lerobot_gstvla.envs.fetch import CAMERA, STATE_NAMES, GstvlaFetchEnv
+from lerobot_gstvla.envs.fetch import CAMERA, GstvlaFetchEnv
 from lerobot_gstvla.envs.tasks import FPS
 from lerobot_gstvla.keys import (
     ACTION,
@@ -210,7 +210,11 @@ def dataset_features(envs: list[GstvlaFetchEnv], segmentation: bool, video: bool
     h, w, n = envs[0].height, envs[0].width, max(e.scene.n_objects for e in envs)
     feats = {
         **camera_features(CAMERA, h, w, video),
-        OBS_STATE: {"dtype": "float32", "shape": (len(STATE_NAMES),), "names": list(STATE_NAMES)},
+        OBS_STATE: {
+            "dtype": "float32",
+            "shape": (len(envs[0].state_names),),
+            "names": list(envs[0].state_names),
+        },
         ACTION: {"dtype": "float32", "shape": (4,), "names": ACTION_NAMES},
         SIM_EE_POSE: {"dtype": "float32", "shape": (7,), "names": ["x", "y", "z", "qw", "qx", "qy", "qz"]},
         KEYS.extrinsics: {"dtype": "float32", "shape": (4, 4), "names": None},
