@@ -12,7 +12,7 @@ from lerobot_gstvla.dacot.schema import DACOT_DIM, DaCoT
 
 FPS = 10
 SIZE = 64
-STATE_DIM, ACTION_DIM = 4, 4  # as the gstvla_fetch env, so policies trained here can be evaluated there
+STATE_DIM, ACTION_DIM = 8, 4  # as the gstvla_fetch env, so policies trained here can be evaluated there
 K = np.array([[80.0, 0, SIZE / 2], [0, 80.0, SIZE / 2], [0, 0, 1]], dtype=np.float32)
 TASKS = ("pick up the red cube", "push the blue block to the left")
 REPO_ID = "local/synthetic_rgbd"

@@ -122,29 +122,32 @@ def test_state_is_the_gripper_in_the_camera_frame(color_env):
     np.testing.assert_allclose(
         obs["agent_pos"][:3], camera_from_world(s["ee_pos"], s["world_from_camera"]), atol=1e-6
     )
-    assert obs["agent_pos"].shape == (4,) and obs["agent_pos"].dtype == np.float32
-    assert obs["agent_pos"][3] == np.float32(s["gripper_width"])
-    assert color_env.state_names == ("ee_x", "ee_y", "ee_z", "gripper_width")
+    assert obs["agent_pos"].shape == (8,) and obs["agent_pos"].dtype == np.float32
+    assert color_env.state_names[3:6] == ("ee_vx", "ee_vy", "ee_vz")
 
 
-def test_state_velocity_adds_the_rates_in_the_camera_frame():
-    env = GstvlaFetchEnv("reach", obs_type="agent_pos", state_velocity=True)
+def test_state_velocity_is_the_gripper_motion_in_the_camera_frame_and_can_be_left_out():
+    env, still = (GstvlaFetchEnv("reach", obs_type="agent_pos", state_velocity=v) for v in (True, False))
     try:
-        env.reset(seed=1)
-        for _ in range(3):  # +x in the world at full speed, fingers opening
-            obs, *_ = env.step(np.array([1.0, 0.0, 0.0, 1.0]))
-        s = env.sim_state()
-        R = s["world_from_camera"][:3, :3]
-        v = obs["agent_pos"]
-        assert v.shape == (8,) and env.state_names[3:6] == ("ee_vx", "ee_vy", "ee_vz")
-        np.testing.assert_allclose(v[3:6], R.T @ s["ee_vel"], atol=1e-6)
-        np.testing.assert_allclose(R @ v[3:6], s["ee_vel"], atol=1e-6)  # back in the world: moving along +x
-        assert s["ee_vel"][0] > 0.1 and abs(s["ee_vel"][0]) > 5 * np.abs(s["ee_vel"][1:]).max()
-        assert v[6] == np.float32(s["gripper_width"]) and v[7] == np.float32(s["gripper_width_vel"])
+        for e in (env, still):
+            e.reset(seed=1)
+            for _ in range(3):  # +x in the world at full speed, fingers opening
+                obs, *_ = e.step(np.array([1.0, 0.0, 0.0, 1.0]))
+            if e is env:
+                v, s = obs["agent_pos"], e.sim_state()
+        p = obs["agent_pos"]
     finally:
         env.close()
-    assert GstvlaFetchEnvConfig(task="reach").features["agent_pos"].shape == (4,)
-    assert GstvlaFetchEnvConfig(task="reach", state_velocity=True).features["agent_pos"].shape == (8,)
+        still.close()
+    R = s["world_from_camera"][:3, :3]
+    np.testing.assert_allclose(v[3:6], R.T @ s["ee_vel"], atol=1e-6)
+    assert s["ee_vel"][0] > 0.1 and s["ee_vel"][0] > 5 * np.abs(s["ee_vel"][1:]).max()  # along +x
+    assert v[6] == np.float32(s["gripper_width"]) and v[7] == np.float32(s["gripper_width_vel"])
+    # without the velocities: the same positions, in the same order
+    assert p.shape == (4,) and still.state_names == ("ee_x", "ee_y", "ee_z", "gripper_width")
+    np.testing.assert_array_equal(p, v[[0, 1, 2, 6]])
+    assert GstvlaFetchEnvConfig(task="reach").features["agent_pos"].shape == (8,)
+    assert GstvlaFetchEnvConfig(task="reach", state_velocity=False).features["agent_pos"].shape == (4,)
 
 
 def test_instruction_names_the_target_cube(color_env):

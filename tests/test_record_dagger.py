@@ -190,10 +190,10 @@ def make_expert_action(env):
     return make_expert(env.task).act(env.sim_state())
 
 
-def test_handover_hides_the_velocities_of_the_8d_state():
+def test_handover_hides_the_velocities_of_the_state():
     from lerobot_gstvla.scripts.handover import VELOCITY_DIMS, rollout
 
-    env = GstvlaFetchEnv("reach", obs_type="agent_pos", state_velocity=True, episode_length=4)
+    env = GstvlaFetchEnv("reach", obs_type="agent_pos", episode_length=4)
     try:
         spy = _Spy()  # holds still: what is checked is the state it is shown
         assert not rollout(env, spy, 3, 2, True)
@@ -231,7 +231,11 @@ def test_handover_command_writes_the_table(checkpoint, run_cli, tmp_path):
     # the expert acts throughout: both episodes succeed, as the scripted expert does on every seed
     assert table["reach"]["n_episodes"] == 2 and table["reach"]["pc_success"] == 100.0
     assert table["overall"]["pc_success"] == 100.0 and table["reach"]["pc_success_ci95"][1] == 100.0
-    with pytest.raises(ValueError, match="give --env.state_velocity=true"):
+    with pytest.raises(ValueError, match="--env.state_velocity=false leaves out"):
         from lerobot_gstvla.scripts.handover import HandoverConfig
 
-        HandoverConfig(env=GstvlaFetchEnvConfig(task="reach"), policy=checkpoint, hide_velocity=True)
+        HandoverConfig(
+            env=GstvlaFetchEnvConfig(task="reach", state_velocity=False),
+            policy=checkpoint,
+            hide_velocity=True,
+        )

@@ -154,7 +154,7 @@ class GSTVLAObservationCheckStep(ObservationProcessorStep):
             raise ValueError(
                 f"{OBS_STATE}: width {state.shape[-1]} but the policy was trained with "
                 f"{self.state_dim} (shape {tuple(state.shape)}); give the same proprioception (gstvla_fetch: "
-                "--env.state_velocity=true gives the 8-D state with velocities of earlier checkpoints)"
+                "8-D with velocities by default, 4-D positions with --env.state_velocity=false)"
             )
         finite = torch.isfinite(state).reshape(state.shape[0], -1)
         if no_robot is not None:  # rows without a robot are not read (GSTVLAModel.forward)

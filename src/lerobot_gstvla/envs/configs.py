@@ -104,7 +104,7 @@ def rgbd_env_processors() -> tuple[PolicyProcessorPipeline, PolicyProcessorPipel
     return PolicyProcessorPipeline(steps=[RGBDFeaturesStep()]), PolicyProcessorPipeline(steps=[])
 
 
-STATE_DIM = 4  # len(lerobot_gstvla.envs.fetch.STATE_NAMES); 8 with --env.state_velocity=true
+STATE_DIM = 8  # len(lerobot_gstvla.envs.fetch.STATE_NAMES); 4 with --env.state_velocity=false
 GYM_NAMESPACE = "gstvla_fetch"
 
 
@@ -123,8 +123,8 @@ class GstvlaFetchEnvConfig(EnvConfig):
     observation_height: int = 224  # rendered image height, pixels
     observation_width: int = 224  # rendered image width, pixels
     render_mode: str = "rgb_array"  # render() returns the front RGB
-    # the end-effector and finger velocities in the state as well (the 8-D state of earlier checkpoints)
-    state_velocity: bool = False
+    # the end-effector and finger velocities in the state (8-D); false: positions only (4-D)
+    state_velocity: bool = True
     features: dict[str, PolicyFeature] = field(
         default_factory=lambda: {
             ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(4,)),
@@ -155,7 +155,7 @@ class GstvlaFetchEnvConfig(EnvConfig):
 
     @property
     def state_dim(self) -> int:
-        return 2 * STATE_DIM if self.state_velocity else STATE_DIM
+        return STATE_DIM if self.state_velocity else STATE_DIM // 2
 
     @property
     def package_name(self) -> str:

@@ -3,7 +3,7 @@
 Observation (``obs_type="pixels_depth_agent_pos"``, the LeRobot-facing layout)::
 
     {"pixels": {"front": (H, W, 3) uint8},
-     "agent_pos": (4,) float32,          # STATE_NAMES, camera frame (8 with state_velocity=True)
+     "agent_pos": (8,) float32,          # STATE_NAMES, camera frame (4 with state_velocity=False)
      "depth.front": (1, H, W) float32,   # z-depth in metres, OpenCV camera; 0 where nothing is hit
      "intrinsics.front": (3, 3) float32} # pinhole K of that image (pixel centres at j + 0.5)
 
@@ -12,10 +12,10 @@ Observation (``obs_type="pixels_depth_agent_pos"``, the LeRobot-facing layout)::
 and +1 opens / -1 closes the fingers. An episode terminates on success and truncates after
 ``episode_length`` steps. :meth:`GstvlaFetchEnv.sim_state` gives the simulator ground truth.
 
-The state holds positions only: with the end-effector's velocity in it, a policy cloned from the
-scripted experts learns to continue the motion it observes (at reset the velocity is zero and it has to
-read the scene; measured in docs/experiments.md, "What limits control: the velocity in the state").
-``state_velocity=True`` gives the earlier 8-D state (VELOCITY_STATE_NAMES) for checkpoints trained on it.
+The state is the end-effector's position and velocity and the finger opening and its rate (STATE_NAMES);
+``state_velocity=False`` keeps the positions only (POSITION_STATE_NAMES). A policy cloned from the
+scripted experts leans on the motion it observes: it fails from rest and succeeds once moving, and
+without the velocities it does no better (docs/experiments.md, "What limits control: the first step").
 """
 
 import gymnasium as gym
@@ -28,8 +28,8 @@ from lerobot_gstvla.envs.tasks import CUBE_HALF, FPS, task_spec
 from lerobot_gstvla.model.geometry import intrinsics_from_fovy
 
 CAMERA = "front"
-STATE_NAMES = ("ee_x", "ee_y", "ee_z", "gripper_width")
-VELOCITY_STATE_NAMES = (
+POSITION_STATE_NAMES = ("ee_x", "ee_y", "ee_z", "gripper_width")
+STATE_NAMES = (
     "ee_x",
     "ee_y",
     "ee_z",
@@ -41,9 +41,9 @@ VELOCITY_STATE_NAMES = (
 )
 
 
-def state_names(velocity: bool = False) -> tuple[str, ...]:
+def state_names(velocity: bool = True) -> tuple[str, ...]:
     """The names of the policy's state vector: positions, and with ``velocity`` their rates too."""
-    return VELOCITY_STATE_NAMES if velocity else STATE_NAMES
+    return STATE_NAMES if velocity else POSITION_STATE_NAMES
 
 
 class GstvlaFetchEnv(gym.Env):
@@ -59,7 +59,7 @@ class GstvlaFetchEnv(gym.Env):
         observation_width: int = 224,
         episode_length: int | None = None,
         render_mode: str = "rgb_array",
-        state_velocity: bool = False,
+        state_velocity: bool = True,
     ):
         if obs_type not in ("pixels_depth_agent_pos", "agent_pos"):
             raise ValueError(f"obs_type={obs_type!r}; use 'pixels_depth_agent_pos' or 'agent_pos'")

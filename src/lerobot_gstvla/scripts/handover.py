@@ -6,11 +6,10 @@ task): the expert acts for the first K steps, then the policy runs as ``lerobot-
 and the checkpoint's processors, ``select_action``'s action queue, which starts empty at the hand-over).
 K = 0 is the plain evaluation. A success rate that jumps with K = 1 says that the policy fails at rest,
 where the scene alone has to tell it where to go, and not once it is moving (docs/experiments.md, "What
-limits control: the velocity in the state").
+limits control: the first step").
 
-``--hide_velocity=true`` (for a checkpoint trained on ``--env.state_velocity=true``) zeroes the
-end-effector and finger velocities in every observation the policy gets, as they are at rest: how much
-of the policy's control comes from the motion it observes. The table (success with its 95 % Wilson
+``--hide_velocity=true`` zeroes the end-effector and finger velocities in every observation the policy
+gets, as they are at rest: how much of the policy's control comes from the motion it observes. The table (success with its 95 % Wilson
 interval, LeRobot's ``success_summary``) is printed and written to ``--out`` as JSON.
 """
 
@@ -31,7 +30,7 @@ from lerobot_gstvla.envs.experts import make_expert
 from lerobot_gstvla.envs.fetch import GstvlaFetchEnv
 from lerobot_gstvla.scripts.record import PolicyDriver
 
-VELOCITY_DIMS = (3, 4, 5, 7)  # ee_vx, ee_vy, ee_vz, gripper_width_vel of VELOCITY_STATE_NAMES
+VELOCITY_DIMS = (3, 4, 5, 7)  # ee_vx, ee_vy, ee_vz, gripper_width_vel of STATE_NAMES
 
 
 @dataclass
@@ -43,9 +42,7 @@ class HandoverConfig:
     )  # K: the expert's steps before the policy
     episodes: int = 20  # per task and K, on seeds seed .. seed + episodes - 1 (the same for every K)
     seed: int = 100000  # the demo's evaluation seeds
-    hide_velocity: bool = (
-        False  # zero the state's velocities for the policy (needs --env.state_velocity=true)
-    )
+    hide_velocity: bool = False  # zero the state's velocities in what the policy is shown
     out: str | None = None  # JSON of the table
 
     def __post_init__(self):
@@ -65,7 +62,7 @@ class HandoverConfig:
             raise ValueError(f"--expert_steps={self.expert_steps} must list step counts >= 0")
         if self.hide_velocity and not self.env.state_velocity:
             raise ValueError(
-                "--hide_velocity=true zeroes the velocities of the 8-D state: give --env.state_velocity=true"
+                "--hide_velocity=true zeroes the state's velocities, which --env.state_velocity=false leaves out"
             )
 
     @classmethod
