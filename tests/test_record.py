@@ -326,3 +326,34 @@ def test_writer_commits_in_batches_and_tells_what_a_kill_lost(tmp_path):
     assert values == [0, 0, 1, 1, 2, 2, 3, 3, 4, 4]
     with pytest.raises(ValueError, match="commit at least every episode"):
         EpisodeWriter(None, root / "meta/p.json", {}, {}, commit_every=0)
+
+
+def test_a_positions_only_recording_has_the_4d_state_and_resumes_only_with_it(tmp_path):
+    from lerobot_gstvla.envs.poses import camera_from_world
+
+    root = tmp_path / "still"
+
+    def cfg(**env_kw):
+        return RecordConfig(
+            env=GstvlaFetchEnvConfig(task="reach", observation_height=32, observation_width=32, **env_kw),
+            dataset=RecordDatasetConfig(repo_id="local/still", root=str(root), video=False),
+            episodes=1,
+            segmentation=False,
+        )
+
+    record(cfg(state_velocity=False))
+    ds = LeRobotDataset("local/still", root=root, depth_output_unit="m")
+    assert ds.meta.features["observation.state"]["names"] == ["ee_x", "ee_y", "ee_z", "gripper_width"]
+    for i in range(len(ds)):  # the gripper in the camera frame, then the finger opening (shut in reach)
+        f = ds[i]
+        T = f["sim.camera_extrinsics.front"].numpy().astype(np.float64)
+        expected = camera_from_world(f["sim.ee_pose"].numpy()[:3].astype(np.float64), T)
+        np.testing.assert_allclose(f["observation.state"][:3].numpy(), expected, atol=1e-5)
+        assert f["observation.state"].shape == (4,) and 0 <= float(f["observation.state"][3]) < 0.01
+    assert json.loads((root / PROGRESS_FILE).read_text())["settings"]["env"]["state_velocity"] is False
+    with pytest.raises(ValueError, match="pass the same settings to resume"):
+        record(cfg())  # the default 8-D state would mix two layouts in one dataset
+    # the default is left out of the settings, so datasets recorded before the flag existed still resume
+    from lerobot_gstvla.scripts.record import _settings
+
+    assert "state_velocity" not in _settings(cfg())["env"] and "task" in _settings(cfg())["env"]

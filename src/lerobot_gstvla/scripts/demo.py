@@ -57,6 +57,9 @@ class DemoConfig:
     # this budget 5 hold steps with 0.2 noise lowered success from 20 % to 12.5 % (docs/experiments.md, measured)
     hold_steps: int = 0
     action_noise: float = 0.0
+    # the env's state with the gripper's velocities (8-D); false: positions only (4-D). Measured
+    # (docs/experiments.md, "What limits control: the first step"): 17.5 % without, within the 8-D runs
+    state_velocity: bool = True
     image_size: int = 128  # recorded resolution (the tiny preset's model resolution); RGB stored as PNG
     # frames, not video: random access to video frames costs more than a training step here
     # optimizer steps of stages 1, 2, 3: 0.43-0.49 s each at batch 16 on a 2-core CPU (about 19 min in all);
@@ -143,6 +146,7 @@ class Demo:
             f"--env.task={c.tasks}",
             f"--env.observation_height={c.image_size}",
             f"--env.observation_width={c.image_size}",
+            f"--env.state_velocity={str(c.state_velocity).lower()}",
         ]
 
     def train_flags(self, steps: int, run_dir: Path) -> list[str]:

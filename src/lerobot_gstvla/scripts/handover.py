@@ -37,9 +37,8 @@ VELOCITY_DIMS = (3, 4, 5, 7)  # ee_vx, ee_vy, ee_vz, gripper_width_vel of STATE_
 class HandoverConfig:
     env: EnvConfig = field(default_factory=GstvlaFetchEnvConfig)
     policy: PreTrainedConfig | None = None  # --policy.path=CKPT
-    expert_steps: list[int] = field(
-        default_factory=lambda: [0, 1, 3]
-    )  # K: the expert's steps before the policy
+    # K: how many steps the expert acts before the policy takes over, one table row each
+    expert_steps: list[int] = field(default_factory=lambda: [0, 1, 3])
     episodes: int = 20  # per task and K, on seeds seed .. seed + episodes - 1 (the same for every K)
     seed: int = 100000  # the demo's evaluation seeds
     hide_velocity: bool = False  # zero the state's velocities in what the policy is shown

@@ -284,6 +284,8 @@ def _settings(cfg: RecordConfig) -> dict:
     env = asdict(cfg.env)
     env.pop("features", None)
     env.pop("features_map", None)
+    if env.get("state_velocity", False):  # the default: datasets recorded before the flag existed resume
+        env.pop("state_velocity")
     return {
         "env_type": cfg.env.type,
         "env": env,
