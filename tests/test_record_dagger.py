@@ -204,7 +204,9 @@ def test_handover_hides_the_velocities_of_the_state():
     finally:
         env.close()
     assert np.abs(state[[3, 4, 5]]).max() > 0.1  # after two expert steps the gripper moves...
-    assert (shown[list(VELOCITY_DIMS)] == 0).all()  # ...but the policy is shown it at rest
+    assert (
+        VELOCITY_DIMS == [3, 4, 5, 7] and (shown[VELOCITY_DIMS] == 0).all()
+    )  # ...but the policy is shown it at rest
     np.testing.assert_array_equal(shown[[0, 1, 2, 6]], state[[0, 1, 2, 6]])
     assert len(spy.seen) == 2  # steps 2 and 3 of the 4
 

@@ -9,8 +9,9 @@ where the scene alone has to tell it where to go, and not once it is moving (doc
 limits control: the first step").
 
 ``--hide_velocity=true`` zeroes the end-effector and finger velocities in every observation the policy
-gets, as they are at rest: how much of the policy's control comes from the motion it observes. The table (success with its 95 % Wilson
-interval, LeRobot's ``success_summary``) is printed and written to ``--out`` as JSON.
+gets, as they are at rest: how much of the policy's control comes from the motion it observes. The
+table (success with its 95 % Wilson interval, LeRobot's ``success_summary``) is printed and written to
+``--out`` as JSON.
 """
 
 import json
@@ -27,10 +28,11 @@ from tqdm import tqdm
 import lerobot_gstvla  # noqa: F401  (registers --env.type=gstvla_fetch)
 from lerobot_gstvla.envs.configs import GstvlaFetchEnvConfig
 from lerobot_gstvla.envs.experts import make_expert
-from lerobot_gstvla.envs.fetch import GstvlaFetchEnv
+from lerobot_gstvla.envs.fetch import POSITION_STATE_NAMES, STATE_NAMES, GstvlaFetchEnv
 from lerobot_gstvla.scripts.record import PolicyDriver
 
-VELOCITY_DIMS = (3, 4, 5, 7)  # ee_vx, ee_vy, ee_vz, gripper_width_vel of STATE_NAMES
+# ee_vx, ee_vy, ee_vz, gripper_width_vel: the entries of the 8-D state that the positions-only one leaves out
+VELOCITY_DIMS = [i for i, name in enumerate(STATE_NAMES) if name not in POSITION_STATE_NAMES]
 
 
 @dataclass
@@ -81,7 +83,7 @@ def rollout(
         if step >= expert_steps:
             if hide_velocity:
                 state = obs["agent_pos"].copy()
-                state[list(VELOCITY_DIMS)] = 0.0
+                state[VELOCITY_DIMS] = 0.0
                 obs = {**obs, "agent_pos": state}
             action = driver.act(obs, env.task_description)
         obs, _, terminated, truncated, _ = env.step(action)
