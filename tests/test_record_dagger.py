@@ -12,7 +12,7 @@ pytest.importorskip("mujoco")
 from lerobot.datasets.lerobot_dataset import LeRobotDataset  # noqa: E402
 
 from lerobot_gstvla.envs.configs import GstvlaFetchEnvConfig  # noqa: E402
-from lerobot_gstvla.envs.experts import STEP_M  # noqa: E402
+from lerobot_gstvla.envs.experts import STEP_M, make_expert  # noqa: E402
 from lerobot_gstvla.envs.fetch import GstvlaFetchEnv  # noqa: E402
 from lerobot_gstvla.scripts.record import (  # noqa: E402
     PROGRESS_FILE,
@@ -24,6 +24,12 @@ from lerobot_gstvla.scripts.record import (  # noqa: E402
 )
 
 SIZE = 64
+ENV_FLAGS = [
+    "--env.type=gstvla_fetch",
+    "--env.task=reach",
+    f"--env.observation_height={SIZE}",
+    f"--env.observation_width={SIZE}",
+]
 
 
 @pytest.fixture(scope="module")
@@ -121,10 +127,7 @@ def test_the_command_reads_policy_path_and_resumes_with_it(checkpoint, run_cli, 
     run_cli(
         [
             BIN / "gstvla-record",
-            "--env.type=gstvla_fetch",
-            "--env.task=reach",
-            f"--env.observation_height={SIZE}",
-            f"--env.observation_width={SIZE}",
+            *ENV_FLAGS,
             "--env.episode_length=6",  # the untrained policy would wander for 50 steps
             f"--policy.path={checkpoint.pretrained_path}",
             "--expert_fraction=0.5",
@@ -171,12 +174,13 @@ def test_handover_runs_the_expert_first_then_the_policy(checkpoint):
     env = GstvlaFetchEnv("reach", observation_height=SIZE, observation_width=SIZE, episode_length=10)
     try:
         # the expert for every step: the expert's success, and the policy is never asked
-        spy = _Spy(PolicyDriver(checkpoint, GstvlaFetchEnvConfig(task="reach")))
+        driver = PolicyDriver(checkpoint, GstvlaFetchEnvConfig(task="reach"))
+        spy = _Spy(driver)
         assert rollout(env, spy, 5, 50, False) and spy.seen == []
         env.reset(seed=5)
         after_expert = env.step(make_expert_action(env))[0]["agent_pos"]
         # K = 1: the policy's first observation is the state the expert's first step reached
-        spy = _Spy(PolicyDriver(checkpoint, GstvlaFetchEnvConfig(task="reach")))
+        spy = _Spy(driver)
         rollout(env, spy, 5, 1, False)
         np.testing.assert_array_equal(spy.seen[0]["agent_pos"], after_expert)
         assert 1 <= len(spy.seen) <= 9  # every later step, until the episode ends
@@ -185,8 +189,6 @@ def test_handover_runs_the_expert_first_then_the_policy(checkpoint):
 
 
 def make_expert_action(env):
-    from lerobot_gstvla.envs.experts import make_expert
-
     return make_expert(env.task).act(env.sim_state())
 
 
@@ -218,10 +220,7 @@ def test_handover_command_writes_the_table(checkpoint, run_cli, tmp_path):
     run_cli(
         [
             BIN / "gstvla-handover",
-            "--env.type=gstvla_fetch",
-            "--env.task=reach",
-            f"--env.observation_height={SIZE}",
-            f"--env.observation_width={SIZE}",
+            *ENV_FLAGS,
             "--env.episode_length=6",
             f"--policy.path={checkpoint.pretrained_path}",
             "--expert_steps=[50]",
