@@ -312,15 +312,19 @@ def depth_render_loss(
     """
     depth, K = downsample_depth(depth, K, cfg.target_downsample)
     B, _, H, W = depth.shape
-    dirs = F.normalize(pixel_rays(K, H, W).reshape(B, H * W, 3), dim=-1)  # (B, HW, 3)
+    rays = pixel_rays(K, H, W).reshape(B, H * W, 3)  # z = 1, (B, HW, 3)
     target = depth.reshape(B, H * W)
     valid = valid_depth_mask(target)
     if cfg.num_rays is not None and cfg.num_rays < H * W:
-        # Uniform sample of valid pixels: random keys, invalid pixels pushed to the end.
+        # Uniform sample of valid pixels: the num_rays smallest random keys, invalid pixels pushed to the end
+        # (topk instead of a full argsort: 2 ms instead of 13 ms for 16 images of 128 x 128).
         keys = torch.rand(B, H * W, generator=generator, device=depth.device) + (~valid).to(depth.dtype) * 2
-        idx = keys.argsort(dim=-1)[:, : cfg.num_rays]  # (B, R)
-        dirs = torch.gather(dirs, 1, idx[..., None].expand(-1, -1, 3))
+        idx = keys.topk(cfg.num_rays, dim=-1, largest=False).indices  # (B, R)
+        rays = torch.gather(rays, 1, idx[..., None].expand(-1, -1, 3))
         target, valid = torch.gather(target, 1, idx), torch.gather(valid, 1, idx)
+    # Unit rays, normalised after the sampling and on a contiguous copy: pixel_rays' einsum output is
+    # strided, and the norm over its last axis took 40 ms of a 370 ms training step (16 images, 128 px).
+    dirs = F.normalize(rays.contiguous(), dim=-1)  # (B, R, 3)
     target = torch.where(valid, target, torch.ones_like(target))
     rendered, _ = render_rays(field, dirs, cfg)
     loss = silog_loss(rendered, target, valid, cfg.silog_lambda, cfg.min_depth)
