@@ -132,3 +132,33 @@ def test_paper_preset_builds_from_configs_with_the_documented_widths():
 
     assert 400e6 < count(m.semantic_encoder) < 430e6  # SigLIP So400m vision tower
     assert 5e6 < count(m.gst) < 7e6
+
+
+def test_state_dropout_hides_the_state_in_training_only(model):
+    """loss.state_dropout=1 trains as if every state were zero (the normalised mean); 0 and eval mode use
+    the state as given."""
+    x, zeroed = batch(model), batch(model)
+    zeroed.state = torch.zeros_like(x.state)
+    old = model.cfg.loss
+
+    def loss_of(inputs, p):
+        model.cfg.loss = replace(old, state_dropout=p)
+        try:
+            torch.manual_seed(3)
+            return model(inputs)[1]["flow_loss"]
+        finally:
+            model.cfg.loss = old
+
+    model.train()
+    assert torch.equal(loss_of(x, 1.0), loss_of(zeroed, 1.0))  # every state dropped: the two batches agree
+    assert not torch.allclose(loss_of(x, 0.0), loss_of(zeroed, 0.0))  # without dropout the state matters
+    model.cfg.loss = replace(old, state_dropout=1.0)
+    try:
+        assert torch.count_nonzero(model.drop_state(x.state)) == 0
+        model.eval()
+        assert torch.equal(model.drop_state(x.state), x.state)  # never at inference
+    finally:
+        model.cfg.loss = old
+        model.train()
+    with pytest.raises(ValueError, match="state_dropout"):
+        replace(old, state_dropout=1.5)

@@ -242,6 +242,15 @@ class LossConfig:
     flow_weight: float = 1.0
     cot_weight: float = 0.5
     depth_weight: float = 0.1
+    # Not in the paper (0 = off): the probability that a training frame's proprio state is shown to the
+    # reasoning and the expert as zeros (the normalised dataset mean), so that on those frames the scene
+    # alone must say where to go. Against the copycat shortcut measured in docs/experiments.md: with the
+    # state, every frame but the first of an episode can be predicted from the motion so far.
+    state_dropout: float = 0.0
+
+    def __post_init__(self):
+        if not 0.0 <= self.state_dropout <= 1.0:
+            raise ValueError(f"loss.state_dropout={self.state_dropout}: a probability in [0, 1]")
 
 
 @dataclass

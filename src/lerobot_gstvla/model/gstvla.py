@@ -169,6 +169,7 @@ class GSTVLAModel(nn.Module):
         zero = p.gst.pooled.new_zeros(())
         use_cot = self.cfg.reasoning.use_cot and x.cot_ids is not None and w.cot_weight > 0
         robot = ~x.action_is_pad.all(dim=1)  # (B,) frames with at least one action target
+        state = self.drop_state(x.state)
         flow = cot = balance = balance_loss = zero
         if robot.any():
             keep = None if robot.all() else robot
@@ -184,14 +185,14 @@ class GSTVLAModel(nn.Module):
                 rows(g.raw_mask),
                 rows(x.instruction_ids),
                 rows(x.instruction_mask),
-                rows(x.state),
+                rows(state),
                 cot_ids=rows(x.cot_ids) if use_cot else None,
                 cot_mask=rows(x.cot_mask) if use_cot else None,
             )
             flow, aux = self.expert.loss(
                 rows(x.actions),
                 rows(x.action_is_pad),
-                rows(x.state),
+                rows(state),
                 r.hidden,
                 r.hidden_mask,
                 r.action_tokens,
@@ -210,6 +211,15 @@ class GSTVLAModel(nn.Module):
             "load_balance": balance,
         }
         return total, terms
+
+    def drop_state(self, state: Tensor) -> Tensor:
+        """``loss.state_dropout``: in training, each frame's state is zeroed with that probability (one
+        draw per frame, the same for the reasoning and the expert); the state itself otherwise."""
+        p = self.cfg.loss.state_dropout
+        if not self.training or p <= 0:
+            return state
+        keep = torch.rand(state.shape[0], device=state.device) >= p
+        return state * keep.view(-1, *([1] * (state.dim() - 1))).to(state.dtype)
 
     # ---- inference -------------------------------------------------------------------------------
 
