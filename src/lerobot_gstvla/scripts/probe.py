@@ -1,0 +1,211 @@
+"""``gstvla-probe``: is the task object's position readable from one frame's Gaussian tokens?
+
+    gstvla-probe --policy.path=<run>/checkpoints/last/pretrained_model \\
+        --train.repo_id=local/starts --train.root=DIR --heldout.repo_id=local/starts_heldout \\
+        --heldout.root=DIR [--frames='[48,96,0]'] [--reset_only=true] [--out=outputs/probe.json]
+
+The checkpoint's frozen encoder and GST turn each frame (with ``--reset_only``, the first frame of each
+episode, where the gripper is at its start pose and the scene alone shows the object) into its raw Gaussian
+tokens. Two small probes learn the annotated DA-CoT centroid c1 (``observation.dacot``, gstvla-annotate)
+from them on the training frames and are scored on the held-out frames, median distance in cm:
+
+- soft-argmax: a score per token, the answer the score-weighted mean of the Gaussians' means plus a
+  bounded offset, so it can only point at where the tokens' Gaussians are;
+- attention pool: one learned query attends over the tokens, an MLP maps the result to xyz.
+
+Beside them, the error of always answering the training frames' mean c1. One table row per entry of
+``--frames`` (the first N training frames; 0 = all). When the probes find the object on unseen scenes and
+the policy's own DA-CoT does not (``gstvla-confidence``'s c1 error at reset), the position is in the tokens
+and what fails is the policy reading it out (docs/experiments.md, "What limits control: the first step").
+"""
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+import torch
+from lerobot.configs import parser
+from torch import Tensor, nn
+from tqdm import tqdm
+
+import lerobot_gstvla  # noqa: F401  (registers the policy config)
+from lerobot_gstvla.bench.table import format_table
+from lerobot_gstvla.dacot.schema import SLICES
+from lerobot_gstvla.keys import OBS_DACOT, OBS_DACOT_VALID, CameraKeys
+from lerobot_gstvla.scripts.cli_args import CheckpointArg, LocalDatasetArg
+
+MAX_OFFSET_M = 0.05  # the soft-argmax's correction of the weighted Gaussian mean
+
+
+@dataclass
+class ProbeConfig(CheckpointArg):
+    train: LocalDatasetArg = field(default_factory=LocalDatasetArg)
+    heldout: LocalDatasetArg = field(default_factory=LocalDatasetArg)
+    frames: list[int] = field(default_factory=lambda: [0])  # training frames of each row; 0 = all
+    reset_only: bool = True  # the first frame of each episode only
+    steps: int = 3000
+    batch_size: int = 64
+    lr: float = 1e-3
+    seed: int = 0
+    out: str | None = None  # JSON of the table
+
+    def validate(self) -> None:
+        self.require_checkpoint()
+        if self.train.root is None or self.heldout.root is None:
+            raise ValueError("give both datasets: --train.root=DIR and --heldout.root=DIR (annotated)")
+        if not self.frames or min(self.frames) < 0:
+            raise ValueError(f"--frames={self.frames} must list frame counts >= 0 (0 = all)")
+        if self.steps < 1 or self.batch_size < 1:
+            raise ValueError(f"--steps={self.steps} and --batch_size={self.batch_size} must be >= 1")
+
+
+class Tokens(NamedTuple):
+    tokens: Tensor  # (F, N, d) raw Gaussian tokens
+    mask: Tensor  # (F, N) valid tokens
+    means: Tensor  # (F, N, 3) Gaussian means, camera frame (m)
+    c1: Tensor  # (F, 3) annotated centroid, camera frame (m)
+
+    def head(self, n: int) -> "Tokens":
+        return Tokens(*(t[:n] for t in self)) if n else self
+
+
+def frame_tokens(policy, ds, reset_only: bool) -> Tokens:
+    """The raw tokens, their Gaussians' means and the annotated c1 of the frames with a valid c1."""
+    from lerobot_gstvla.processor_gstvla import camera_step
+
+    if OBS_DACOT not in ds.meta.features:
+        raise KeyError(f"{OBS_DACOT} is not in {ds.root}: annotate it with gstvla-annotate")
+    keys = CameraKeys(policy.config.camera_name)
+    camera = camera_step(policy.config, depth_unit="m")  # the dataset is read in metres
+    frame_index = np.asarray(ds.hf_dataset["frame_index"]).reshape(-1)
+    indices = np.flatnonzero(frame_index == 0) if reset_only else np.arange(len(ds))
+    rows = []
+    for i in tqdm(indices, desc=f"tokens of {Path(ds.root).name}", unit="frame"):
+        frame = ds[int(i)]
+        if not bool(frame[OBS_DACOT_VALID][SLICES["centroid"]].all()):
+            continue  # the object is not seen in this frame (no annotated c1)
+        obs = camera.observation({k: frame[k][None] for k in (keys.image, keys.depth, keys.intrinsics)})
+        with torch.no_grad():
+            g = policy.model.perceive(obs[keys.image], obs[keys.intrinsics], obs[keys.depth]).gst
+        if g.field is None:
+            raise ValueError(
+                "the checkpoint's tokens carry no Gaussian field (an ablation): nothing to probe"
+            )
+        rows.append((g.raw_tokens[0], g.raw_mask[0], g.field.means[0], frame[OBS_DACOT][SLICES["centroid"]]))
+    if not rows:
+        raise ValueError(f"no frame of {ds.root} has a valid c1 ({OBS_DACOT_VALID}): nothing to probe")
+    tokens, mask, means, c1 = (torch.stack(column) for column in zip(*rows, strict=True))
+    return Tokens(tokens.float(), mask.bool(), means.float(), c1.float())
+
+
+class SoftArgmaxProbe(nn.Module):
+    """Points at tokens: sum_i softmax(score_i) (mu_i + m tanh(offset_i))."""
+
+    def __init__(self, dim: int, hidden: int = 128):
+        super().__init__()
+        self.score = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(), nn.Linear(hidden, 1))
+        self.offset = nn.Linear(dim, 3)
+
+    def forward(self, x: Tokens) -> Tensor:
+        w = self.score(x.tokens).squeeze(-1).masked_fill(~x.mask, float("-inf")).softmax(-1)
+        return (w[..., None] * (x.means + MAX_OFFSET_M * torch.tanh(self.offset(x.tokens)))).sum(1)
+
+
+class AttentionPoolProbe(nn.Module):
+    """One learned query attends over the tokens; an MLP maps it to xyz around the training mean."""
+
+    def __init__(self, dim: int, center: Tensor, hidden: int = 128, heads: int = 4):
+        super().__init__()
+        self.query = nn.Parameter(torch.randn(1, 1, dim) * 0.02)
+        self.attend = nn.MultiheadAttention(dim, heads, batch_first=True)
+        self.head = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(), nn.Linear(hidden, 3))
+        self.register_buffer("center", center.clone())
+
+    def forward(self, x: Tokens) -> Tensor:
+        pooled, _ = self.attend(
+            self.query.expand(len(x.tokens), -1, -1), x.tokens, x.tokens, key_padding_mask=~x.mask
+        )
+        return self.center + self.head(pooled[:, 0])
+
+
+PROBES = ("soft-argmax", "attention pool")
+
+
+def make_probe(name: str, dim: int, center: Tensor) -> nn.Module:
+    return SoftArgmaxProbe(dim) if name == "soft-argmax" else AttentionPoolProbe(dim, center)
+
+
+def median_cm(pred: Tensor, c1: Tensor) -> float:
+    return float(np.median((pred - c1).norm(dim=-1).numpy())) * 100  # numpy's: the middle two averaged
+
+
+def fit(probe: nn.Module, train: Tokens, steps: int, batch_size: int, lr: float, seed: int) -> nn.Module:
+    """AdamW on the mean distance to c1 over random batches of the training frames."""
+    g = torch.Generator().manual_seed(seed)
+    opt = torch.optim.AdamW(probe.parameters(), lr=lr, weight_decay=0.01)
+    for _ in range(steps):
+        i = torch.randint(0, len(train.c1), (batch_size,), generator=g)
+        batch = Tokens(*(t[i] for t in train))
+        loss = (probe(batch) - batch.c1).norm(dim=-1).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return probe.eval()
+
+
+def probe_rows(cfg: ProbeConfig, train: Tokens, heldout: Tokens) -> list[dict]:
+    rows = []
+    for n in cfg.frames:
+        part = train.head(n)
+        center = part.c1.mean(0)
+        row = {"training frames": len(part.c1), "held-out frames": len(heldout.c1)}
+        row["mean c1 (cm)"] = median_cm(center.expand_as(heldout.c1), heldout.c1)
+        dim = part.tokens.shape[-1]
+        for name in PROBES:
+            torch.manual_seed(cfg.seed)  # the same initial weights in every row
+            net = fit(make_probe(name, dim, center), part, cfg.steps, cfg.batch_size, cfg.lr, cfg.seed)
+            with torch.no_grad():
+                row[f"{name}, training (cm)"] = median_cm(net(part), part.c1)
+                row[f"{name}, held-out (cm)"] = median_cm(net(heldout), heldout.c1)
+        rows.append(row)
+    return rows
+
+
+def probe(cfg: ProbeConfig) -> list[dict]:
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_gstvla.modeling_gstvla import GSTVLAPolicy
+
+    cfg.validate()
+    policy = GSTVLAPolicy.from_pretrained(cfg.policy.pretrained_path, config=cfg.policy).eval()
+    data = {
+        name: frame_tokens(
+            policy, LeRobotDataset(d.repo_id, root=d.root, depth_output_unit="m"), cfg.reset_only
+        )
+        for name, d in (("train", cfg.train), ("heldout", cfg.heldout))
+    }
+    rows = probe_rows(cfg, data["train"], data["heldout"])
+    print(format_table(rows, columns={k: k for k in rows[0]}))
+    if cfg.out:
+        Path(cfg.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(cfg.out).write_text(
+            json.dumps(
+                {"checkpoint": str(cfg.policy.pretrained_path), "reset_only": cfg.reset_only, "rows": rows},
+                indent=2,
+            )
+        )
+    return rows
+
+
+@parser.wrap()
+def main_config(cfg: ProbeConfig):
+    return probe(cfg)
+
+
+def main():
+    from lerobot.utils.utils import init_logging
+
+    init_logging()
+    main_config()
