@@ -32,7 +32,7 @@ def test_the_mean_baseline_and_probes_that_fit_their_frames(
     checkpoint, synthetic_root, synthetic_train, tmp_path
 ):
     out = tmp_path / "probe.json"
-    (row,) = probe(config(checkpoint, synthetic_root, reset_only=False, steps=300, out=str(out)))
+    (row,), own = probe(config(checkpoint, synthetic_root, reset_only=False, steps=300, out=str(out)))
     c1 = c1_of(synthetic_train)  # every synthetic frame has a valid c1 (the box centre)
     assert row["training frames"] == row["held-out frames"] == len(c1) == 24
     mean_cm = 100 * np.median(np.linalg.norm(c1 - c1.mean(0), axis=1))
@@ -42,11 +42,15 @@ def test_the_mean_baseline_and_probes_that_fit_their_frames(
     for name in ("soft-argmax", "attention pool"):
         assert row[f"{name}, training (cm)"] == row[f"{name}, held-out (cm)"] < mean_cm
     assert row["attention pool, training (cm)"] < 0.5 * mean_cm
-    assert json.loads(out.read_text())["rows"] == [row]
+    saved = json.loads(out.read_text())
+    assert saved["rows"] == [row] and saved["policy_dacot"] == own
+    # the untrained policy's chains: the count that gave a c1 back, and an error only if one did
+    assert 0 <= own["parsed"] <= 24 and (own["parsed"] > 0) == (own["c1 (cm)"] is not None)
 
 
 def test_reset_only_reads_the_first_frame_of_each_episode(checkpoint, synthetic_root, synthetic_train):
-    rows = probe(config(checkpoint, synthetic_root, frames=[1, 0], steps=5))
+    rows, own = probe(config(checkpoint, synthetic_root, frames=[1, 0], steps=5, policy_cot=False))
+    assert own is None
     assert [r["training frames"] for r in rows] == [1, 2] and rows[0]["held-out frames"] == 2
     first = c1_of(synthetic_train)[[0, 12]]  # frames 0 of the two 12-frame episodes
     assert rows[1]["mean c1 (cm)"] == pytest.approx(100 * np.linalg.norm(first[0] - first[1]) / 2, rel=1e-5)

@@ -23,13 +23,14 @@ from lerobot_gstvla.keys import OBS_DACOT, OBS_DACOT_VALID
 THOUGHT_OF = {f.name: f.thought for f in FIELDS}
 
 
-def _load(ckpt: Path):
-    """The checkpoint's policy (eval mode) and its preprocessor (registered steps only)."""
+def load_policy(ckpt: Path, config=None):
+    """The checkpoint's policy (eval mode) and its preprocessor (registered steps only); ``config``: the
+    checkpoint's config as a command parsed it (with its ``--policy.*`` overrides), else the saved one."""
     import lerobot_policy_gstvla  # noqa: F401
     from lerobot_gstvla.modeling_gstvla import GSTVLAPolicy
     from lerobot_gstvla.processor_gstvla import make_gstvla_pre_post_processors_from_pretrained
 
-    policy = GSTVLAPolicy.from_pretrained(ckpt).eval()
+    policy = GSTVLAPolicy.from_pretrained(ckpt, config=config).eval()
     pre, _ = make_gstvla_pre_post_processors_from_pretrained(policy.config, ckpt)
     return policy, pre
 
@@ -37,7 +38,7 @@ def _load(ckpt: Path):
 def cot_accuracy_and_latency(ckpt: Path, root: Path, repo_id: str, n_frames: int) -> dict:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    policy, pre = _load(ckpt)
+    policy, pre = load_policy(ckpt)
     ds = LeRobotDataset(repo_id, root=root, depth_output_unit="m")
     thoughts = set(policy.config.reasoning.thoughts)
     rows, parsed_ok, phases, tokens = (
@@ -95,7 +96,7 @@ def loss_terms(ckpt: Path, datasets: dict[str, Path], n_frames: int = 160, repea
     reports; on held-out demonstrations the difference is what the policy memorised."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 
-    policy, pre = _load(ckpt)
+    policy, pre = load_policy(ckpt)
     out = {}
     for name, root in datasets.items():
         fps = LeRobotDatasetMetadata(f"local/{name}", root=root).fps

@@ -32,7 +32,7 @@ from tqdm import tqdm
 
 import lerobot_gstvla  # noqa: F401  (registers the policy config)
 from lerobot_gstvla.bench.table import format_table
-from lerobot_gstvla.dacot.schema import SLICES
+from lerobot_gstvla.dacot.schema import SLICES, parse
 from lerobot_gstvla.keys import OBS_DACOT, OBS_DACOT_VALID, CameraKeys
 from lerobot_gstvla.scripts.cli_args import CheckpointArg, LocalDatasetArg
 
@@ -49,6 +49,8 @@ class ProbeConfig(CheckpointArg):
     batch_size: int = 64
     lr: float = 1e-3
     seed: int = 0
+    # also the policy's own DA-CoT on the held-out frames: its generated c1 against the annotation
+    policy_cot: bool = True
     out: str | None = None  # JSON of the table
 
     def validate(self) -> None:
@@ -61,6 +63,19 @@ class ProbeConfig(CheckpointArg):
             raise ValueError(f"--steps={self.steps} and --batch_size={self.batch_size} must be >= 1")
 
 
+def probed_frames(ds, reset_only: bool) -> list[int]:
+    """Dataset indices of the probed frames: those with a valid c1, the first of each episode only with
+    ``reset_only`` (elsewhere the object is not seen, or hidden by the gripper)."""
+    if OBS_DACOT not in ds.meta.features:
+        raise KeyError(f"{OBS_DACOT} is not in {ds.root}: annotate it with gstvla-annotate")
+    frame_index = np.asarray(ds.hf_dataset["frame_index"]).reshape(-1)
+    valid = np.stack([np.asarray(v) for v in ds.hf_dataset[OBS_DACOT_VALID]])[:, SLICES["centroid"]].all(-1)
+    keep = valid & (frame_index == 0) if reset_only else valid
+    if not keep.any():
+        raise ValueError(f"no frame of {ds.root} has a valid c1 ({OBS_DACOT_VALID}): nothing to probe")
+    return np.flatnonzero(keep).tolist()
+
+
 class Tokens(NamedTuple):
     tokens: Tensor  # (F, N, d) raw Gaussian tokens
     mask: Tensor  # (F, N) valid tokens
@@ -71,21 +86,15 @@ class Tokens(NamedTuple):
         return Tokens(*(t[:n] for t in self)) if n else self
 
 
-def frame_tokens(policy, ds, reset_only: bool) -> Tokens:
-    """The raw tokens, their Gaussians' means and the annotated c1 of the frames with a valid c1."""
+def frame_tokens(policy, ds, indices: list[int]) -> Tokens:
+    """The raw tokens, their Gaussians' means and the annotated c1 of these frames."""
     from lerobot_gstvla.processor_gstvla import camera_step
 
-    if OBS_DACOT not in ds.meta.features:
-        raise KeyError(f"{OBS_DACOT} is not in {ds.root}: annotate it with gstvla-annotate")
     keys = CameraKeys(policy.config.camera_name)
     camera = camera_step(policy.config, depth_unit="m")  # the dataset is read in metres
-    frame_index = np.asarray(ds.hf_dataset["frame_index"]).reshape(-1)
-    indices = np.flatnonzero(frame_index == 0) if reset_only else np.arange(len(ds))
     rows = []
     for i in tqdm(indices, desc=f"tokens of {Path(ds.root).name}", unit="frame"):
-        frame = ds[int(i)]
-        if not bool(frame[OBS_DACOT_VALID][SLICES["centroid"]].all()):
-            continue  # the object is not seen in this frame (no annotated c1)
+        frame = ds[i]
         obs = camera.observation({k: frame[k][None] for k in (keys.image, keys.depth, keys.intrinsics)})
         with torch.no_grad():
             g = policy.model.perceive(obs[keys.image], obs[keys.intrinsics], obs[keys.depth]).gst
@@ -94,10 +103,22 @@ def frame_tokens(policy, ds, reset_only: bool) -> Tokens:
                 "the checkpoint's tokens carry no Gaussian field (an ablation): nothing to probe"
             )
         rows.append((g.raw_tokens[0], g.raw_mask[0], g.field.means[0], frame[OBS_DACOT][SLICES["centroid"]]))
-    if not rows:
-        raise ValueError(f"no frame of {ds.root} has a valid c1 ({OBS_DACOT_VALID}): nothing to probe")
     tokens, mask, means, c1 = (torch.stack(column) for column in zip(*rows, strict=True))
     return Tokens(tokens.float(), mask.bool(), means.float(), c1.float())
+
+
+def policy_c1_cm(policy, pre, ds, indices: list[int]) -> dict:
+    """The policy's own DA-CoT on these frames (as at inference: its preprocessor, greedy generation):
+    the median distance of its generated c1 to the annotated one, and how many chains gave a c1 back."""
+    errors = []
+    for i in tqdm(indices, desc="policy DA-CoT", unit="frame"):
+        frame = ds[i]
+        policy.reset()
+        policy.predict_action_chunk(pre(dict(frame.items())))
+        c1 = parse(policy.last_cot[0]).record.centroid
+        if c1 is not None:
+            errors.append(100 * float(np.linalg.norm(np.subtract(c1, frame[OBS_DACOT][SLICES["centroid"]]))))
+    return {"c1 (cm)": float(np.median(errors)) if errors else None, "parsed": len(errors)}
 
 
 class SoftArgmaxProbe(nn.Module):
@@ -173,30 +194,42 @@ def probe_rows(cfg: ProbeConfig, train: Tokens, heldout: Tokens) -> list[dict]:
     return rows
 
 
-def probe(cfg: ProbeConfig) -> list[dict]:
+def probe(cfg: ProbeConfig) -> tuple[list[dict], dict | None]:
+    """The probes' table rows and, with ``policy_cot``, the policy's own c1 error on the held-out frames."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from lerobot_gstvla.modeling_gstvla import GSTVLAPolicy
+    from lerobot_gstvla.scripts.demo_metrics import load_policy
 
     cfg.validate()
-    policy = GSTVLAPolicy.from_pretrained(cfg.policy.pretrained_path, config=cfg.policy).eval()
-    data = {
-        name: frame_tokens(
-            policy, LeRobotDataset(d.repo_id, root=d.root, depth_output_unit="m"), cfg.reset_only
-        )
-        for name, d in (("train", cfg.train), ("heldout", cfg.heldout))
-    }
+    policy, pre = load_policy(cfg.policy.pretrained_path, cfg.policy)
+    sets = {}
+    for name, d in (("train", cfg.train), ("heldout", cfg.heldout)):
+        ds = LeRobotDataset(d.repo_id, root=d.root, depth_output_unit="m")
+        sets[name] = (ds, probed_frames(ds, cfg.reset_only))
+    data = {name: frame_tokens(policy, ds, indices) for name, (ds, indices) in sets.items()}
     rows = probe_rows(cfg, data["train"], data["heldout"])
     print(format_table(rows, columns={k: k for k in rows[0]}))
+    own = policy_c1_cm(policy, pre, *sets["heldout"]) if cfg.policy_cot else None
+    if own is not None:
+        error = "no chain gave a c1" if own["c1 (cm)"] is None else f"median c1 error {own['c1 (cm)']:.1f} cm"
+        print(
+            f"the policy's own DA-CoT on the {len(data['heldout'].c1)} held-out frames: {error} "
+            f"({own['parsed']} chains gave a c1)"
+        )
     if cfg.out:
         Path(cfg.out).parent.mkdir(parents=True, exist_ok=True)
         Path(cfg.out).write_text(
             json.dumps(
-                {"checkpoint": str(cfg.policy.pretrained_path), "reset_only": cfg.reset_only, "rows": rows},
+                {
+                    "checkpoint": str(cfg.policy.pretrained_path),
+                    "reset_only": cfg.reset_only,
+                    "rows": rows,
+                    "policy_dacot": own,
+                },
                 indent=2,
             )
         )
-    return rows
+    return rows, own
 
 
 @parser.wrap()
