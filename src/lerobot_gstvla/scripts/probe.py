@@ -32,7 +32,7 @@ from tqdm import tqdm
 
 import lerobot_gstvla  # noqa: F401  (registers the policy config)
 from lerobot_gstvla.bench.table import format_table
-from lerobot_gstvla.dacot.schema import SLICES, parse
+from lerobot_gstvla.dacot.schema import SLICES, DaCoT, median_errors, parse, thought_errors
 from lerobot_gstvla.keys import OBS_DACOT, OBS_DACOT_VALID, CameraKeys
 from lerobot_gstvla.scripts.cli_args import CheckpointArg, LocalDatasetArg
 
@@ -110,15 +110,15 @@ def frame_tokens(policy, ds, indices: list[int]) -> Tokens:
 def policy_c1_cm(policy, pre, ds, indices: list[int]) -> dict:
     """The policy's own DA-CoT on these frames (as at inference: its preprocessor, greedy generation):
     the median distance of its generated c1 to the annotated one, and how many chains gave a c1 back."""
-    errors = []
+    rows = []
     for i in tqdm(indices, desc="policy DA-CoT", unit="frame"):
         frame = ds[i]
         policy.reset()
         policy.predict_action_chunk(pre(dict(frame.items())))
-        c1 = parse(policy.last_cot[0]).record.centroid
-        if c1 is not None:
-            errors.append(100 * float(np.linalg.norm(np.subtract(c1, frame[OBS_DACOT][SLICES["centroid"]]))))
-    return {"c1 (cm)": float(np.median(errors)) if errors else None, "parsed": len(errors)}
+        truth = DaCoT.from_vector(frame[OBS_DACOT].numpy(), frame[OBS_DACOT_VALID].numpy())
+        rows.append(thought_errors(parse(policy.last_cot[0]).record, truth))
+    med = median_errors(rows)  # over the chains that gave a c1 back
+    return {"c1 (cm)": med["median_c1_cm"] if med["n_c1_cm"] else None, "parsed": med["n_c1_cm"]}
 
 
 class SoftArgmaxProbe(nn.Module):
