@@ -10,6 +10,7 @@ from lerobot_gstvla.model.geometry import (
     patch_anchors,
     patch_normals,
     resize_intrinsics,
+    shift_views,
 )
 
 
@@ -38,6 +39,31 @@ def test_resize_intrinsics_round_trips_pixel_coordinates():
     assert torch.allclose(uv2, uv * torch.tensor([3.5, 2.0]), atol=1e-5)
     back = resize_intrinsics(K2, (96, 224), (48, 64))
     assert torch.allclose(back, K, atol=1e-6)
+
+
+def test_shift_views_keeps_every_pixel_on_its_3d_point():
+    """A shift by (dx, dy) = (3, -2): pixel (row 10, col 20) moves to (row 8, col 23), K's c moves by
+    (3, -2), and the moved pixel back-projects to the point the original did; the columns and the row
+    shifted in have no depth and repeat the border colour."""
+    K = K_of().expand(2, 3, 3)
+    g = torch.Generator().manual_seed(0)
+    images = torch.rand(2, 3, 48, 64, generator=g)
+    depth = 0.5 + torch.rand(2, 1, 48, 64, generator=g)
+    shifts = torch.tensor([[3, -2], [0, 0]])
+    im2, d2, K2 = shift_views(images, depth, K, shifts)
+    assert K2[0, 0, 2].item() == 35.0 and K2[0, 1, 2].item() == 22.0 and torch.equal(K2[1], K[1])
+    assert torch.equal(im2[0, :, 8, 23], images[0, :, 10, 20]) and d2[0, 0, 8, 23] == depth[0, 0, 10, 20]
+    before, _ = backproject(depth, K)
+    after, valid = backproject(d2, K2)
+    assert torch.allclose(after[0, 8, 23], before[0, 10, 20], atol=1e-6)
+    # the 3 columns entering on the left and the 2 rows entering at the bottom: no depth, border colour
+    assert not valid[0, :, :3].any() and not valid[0, -2:, :].any()
+    assert valid[0].sum().item() == (64 - 3) * (48 - 2)
+    assert torch.equal(im2[0, :, 5, 0], images[0, :, 7, 0])  # column 0 repeats the old column 0
+    assert torch.equal(im2[1], images[1]) and torch.equal(d2[1], depth[1])  # a zero shift changes nothing
+    # no shift at all returns the inputs; depth may be absent (the depth expert's case)
+    same = shift_views(images, None, K, torch.zeros(2, 2, dtype=torch.long))
+    assert same[0] is images and same[1] is None
 
 
 def test_backprojected_fronto_parallel_plane_has_constant_z():

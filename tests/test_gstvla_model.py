@@ -7,6 +7,8 @@ import pytest
 import torch
 
 from lerobot_gstvla.dacot.schema import DACOT_DIM, render_text
+from lerobot_gstvla.model.encoders import FrozenFeatureCache
+from lerobot_gstvla.model.geometry import shift_views
 from lerobot_gstvla.model.gstvla import LOSS_KEYS, GSTVLAModel, ModelInputs
 from lerobot_gstvla.model.presets import paper_model_config, tiny_model_config
 from lerobot_gstvla.model.text import encode_cot, encode_instructions
@@ -162,3 +164,32 @@ def test_state_dropout_hides_the_state_in_training_only(model):
         model.train()
     with pytest.raises(ValueError, match="state_dropout"):
         replace(old, state_dropout=1.5)
+
+
+def test_random_shift_moves_the_views_in_training_only(model):
+    """loss.random_shift=4: each training frame is geometry.shift_views of its inputs by a shift within
+    +-4 px (read back from K's principal point), the feature cache is bypassed, and the loss is still a
+    finite sum of its terms; eval mode sees the inputs as given."""
+    x = batch(model)
+    x.frame_ids = torch.arange(B)
+    old, old_cache = model.cfg.loss, model.feature_cache
+    model.cfg.loss = replace(old, random_shift=4)
+    model.feature_cache = FrozenFeatureCache(1 << 26)
+    try:
+        model.train()
+        torch.manual_seed(5)
+        images, depth, K, ids = model.augment_views(x)
+        shifts = (K[:, :2, 2] - x.intrinsics[:, :2, 2]).round().long()
+        assert ids is None and (shifts.abs() <= 4).all() and shifts.abs().sum() > 0
+        ref_images, ref_depth, _ = shift_views(x.images, x.depth, x.intrinsics, shifts)
+        assert torch.equal(images, ref_images) and torch.equal(depth, ref_depth)
+        loss, terms = model(x)
+        assert torch.isfinite(loss) and terms["depth_loss"] > 0
+        assert model.feature_cache.hits + model.feature_cache.misses == 0  # shifted frames are not cached
+        model.eval()
+        assert model.augment_views(x)[0] is x.images
+    finally:
+        model.cfg.loss, model.feature_cache = old, old_cache
+        model.train()
+    with pytest.raises(ValueError, match="random_shift"):
+        replace(old, random_shift=-1)

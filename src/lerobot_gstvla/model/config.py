@@ -247,10 +247,18 @@ class LossConfig:
     # alone must say where to go. Against the copycat shortcut measured in docs/experiments.md: with the
     # state, every frame but the first of an episode can be predicted from the motion so far.
     state_dropout: float = 0.0
+    # Not in the paper (0 = off): in training, each frame's RGB and depth are translated by a random whole
+    # number of pixels in [-random_shift, random_shift] per axis with K's principal point moved along
+    # (geometry.shift_views), so the camera-frame geometry is unchanged and only where the scene falls on
+    # the patch grid varies: DrQ's random shift, against memorising the patch tokens of a few layouts. The
+    # frozen features are then recomputed every step (the feature cache is bypassed).
+    random_shift: int = 0
 
     def __post_init__(self):
         if not 0.0 <= self.state_dropout <= 1.0:
             raise ValueError(f"loss.state_dropout={self.state_dropout}: a probability in [0, 1]")
+        if self.random_shift < 0:
+            raise ValueError(f"loss.random_shift={self.random_shift}: a number of pixels >= 0")
 
 
 @dataclass

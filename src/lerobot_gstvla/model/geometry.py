@@ -30,6 +30,33 @@ def resize_intrinsics(K: torch.Tensor, old_hw: tuple[int, int], new_hw: tuple[in
     return K * scale[:, None]  # rows 0 and 1 scaled: fx, cx by sx; fy, cy by sy
 
 
+def shift_views(
+    images: torch.Tensor, depth: torch.Tensor | None, K: torch.Tensor, shifts: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
+    """Translate each view in its image plane by whole pixels, with K's principal point moved along.
+
+    images (B, C, H, W), depth (B, 1, H, W) or None, K (B, 3, 3), shifts (B, 2) long (dx, dy): the pixel
+    at (u, v) moves to (u + dx, v + dy) and c becomes (cx + dx, cy + dy), so every pixel that stays in
+    view back-projects to the same camera-frame point as before (the camera itself does not move).
+    Pixels shifted in from outside repeat the border colour and have no depth (0, invalid).
+    """
+    _, _, H, W = images.shape
+    s = int(shifts.abs().max()) if shifts.numel() else 0
+    if s == 0:
+        return images, depth, K
+    rgb = F.pad(images, (s, s, s, s), mode="replicate")
+    dep = None if depth is None else F.pad(depth, (s, s, s, s), value=0.0)
+    out_rgb, out_dep = [], []
+    for b, (dx, dy) in enumerate(shifts.tolist()):
+        rows, cols = slice(s - dy, s - dy + H), slice(s - dx, s - dx + W)
+        out_rgb.append(rgb[b, :, rows, cols])
+        if dep is not None:
+            out_dep.append(dep[b, :, rows, cols])
+    K = K.clone()
+    K[:, :2, 2] += shifts.to(K.dtype)
+    return torch.stack(out_rgb), None if dep is None else torch.stack(out_dep), K
+
+
 def pixel_grid(height: int, width: int, device=None, dtype=torch.float32) -> torch.Tensor:
     """Homogeneous pixel centres (H, W, 3): [j + 0.5, i + 0.5, 1]."""
     v, u = torch.meshgrid(

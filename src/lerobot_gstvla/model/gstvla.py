@@ -21,6 +21,7 @@ from torch import Tensor, nn
 from .action_expert import FlowMatchingActionExpert
 from .config import GSTVLAModelConfig
 from .encoders import FrozenFeatureCache, build_depth_expert, build_semantic_encoder
+from .geometry import shift_views
 from .gst import GaussianSpatialTokenizer, GSTOutput
 from .reasoning import ReasoningCore, ReasoningOutput
 from .render import depth_render_loss
@@ -165,7 +166,8 @@ class GSTVLAModel(nn.Module):
         if x.actions is None or x.action_is_pad is None:
             raise ValueError("training needs actions and action_is_pad")
         w = self.cfg.loss
-        p = self.perceive(x.images, x.intrinsics, x.depth, x.frame_ids)
+        images, depth_in, K, frame_ids = self.augment_views(x)
+        p = self.perceive(images, K, depth_in, frame_ids)
         zero = p.gst.pooled.new_zeros(())
         use_cot = self.cfg.reasoning.use_cot and x.cot_ids is not None and w.cot_weight > 0
         robot = ~x.action_is_pad.all(dim=1)  # (B,) frames with at least one action target
@@ -201,7 +203,7 @@ class GSTVLAModel(nn.Module):
             cot = r.cot_loss if use_cot else zero
         depth = zero  # after the expert: its noise and times are drawn first, whatever the depth settings
         if p.gst.field is not None and w.depth_weight > 0:
-            depth, _ = depth_render_loss(p.gst.field, p.depth, x.intrinsics, self.cfg.render)
+            depth, _ = depth_render_loss(p.gst.field, p.depth, K, self.cfg.render)
         total = w.flow_weight * flow + w.cot_weight * cot + w.depth_weight * depth + balance_loss
         terms = {
             "loss": total,
@@ -211,6 +213,17 @@ class GSTVLAModel(nn.Module):
             "load_balance": balance,
         }
         return total, terms
+
+    def augment_views(self, x: ModelInputs) -> tuple[Tensor, Tensor | None, Tensor, Tensor | None]:
+        """``loss.random_shift``: in training, the images, depth and K of each frame shifted together by
+        a random whole number of pixels (geometry.shift_views), with no frame ids for the feature cache
+        (a shifted image has other features); the inputs themselves otherwise."""
+        s = self.cfg.loss.random_shift
+        if not self.training or s <= 0:
+            return x.images, x.depth, x.intrinsics, x.frame_ids
+        shifts = torch.randint(-s, s + 1, (x.images.shape[0], 2), device=x.images.device)
+        images, depth, K = shift_views(x.images, x.depth, x.intrinsics, shifts)
+        return images, depth, K, None
 
     def drop_state(self, state: Tensor) -> Tensor:
         """``loss.state_dropout``: in training, each frame's state is zeroed with that probability (one
