@@ -191,6 +191,26 @@ class GstvlaFetchEnv(gym.Env):
         is_geom = seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM)
         return np.where(is_geom, lut[np.clip(seg[..., 0], 0, None)], 0).astype(np.int32)
 
+    def visible_pixels(self) -> dict[str, int]:
+        """How many pixels of the front camera show the purple goal marker (``"target"``) and the cube the
+        instruction names (``"object"``, 0 for reach, which has none), and whether the goal's centre
+        projects inside the image (``"target_in_frame"``, 0 or 1): does the scene show where to go."""
+        r = self._ensure_renderer()
+        r.update_scene(self.scene.data, camera=MJ_CAMERA)
+        r.enable_segmentation_rendering()
+        seg = r.render()
+        r.disable_segmentation_rendering()
+        site, geom = int(mujoco.mjtObj.mjOBJ_SITE), int(mujoco.mjtObj.mjOBJ_GEOM)
+        target = int(((seg[..., 1] == site) & (seg[..., 0] == self.scene.target_site)).sum())
+        obj = 0
+        if self.scene.n_objects:
+            gid = self.scene.object_geom_ids[self.scene.target_object]
+            obj = int(((seg[..., 1] == geom) & (seg[..., 0] == gid)).sum())
+        p = camera_from_world(self.scene.goal, self.world_from_camera())
+        u, v = (self.intrinsics @ p)[:2] / p[2]
+        in_frame = int(p[2] > 0 and 0 <= u < self.width and 0 <= v < self.height)
+        return {"target": target, "object": obj, "target_in_frame": in_frame}
+
     def segmentation_labels(self) -> dict[str, list[str]]:
         """Instruction -> names of the segmentation ids 1..n (:meth:`render_segmentation`), for every
         instruction this task gives: what the annotator matches the instruction's phrases against."""

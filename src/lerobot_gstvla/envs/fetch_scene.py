@@ -110,7 +110,7 @@ class FetchScene(MujocoFetchEnv):
         joints = [named(mujoco.mjtObj.mjOBJ_JOINT, f"object{i}:joint") for i in range(self.n_objects)]
         self._object_qpos_adr = [int(self.model.jnt_qposadr[j]) for j in joints]
         self.object_geom_ids = [named(mujoco.mjtObj.mjOBJ_GEOM, f"object{i}") for i in range(self.n_objects)]
-        self._target_site = named(mujoco.mjtObj.mjOBJ_SITE, "target0")
+        self.target_site = named(mujoco.mjtObj.mjOBJ_SITE, "target0")
         mocap = named(mujoco.mjtObj.mjOBJ_BODY, "robot0:mocap")
         self.model.geom_group[self.model.geom_bodyid == mocap] = HIDDEN_GROUP  # the mocap's axis markers
         super()._env_setup(initial_qpos)
@@ -170,8 +170,8 @@ class FetchScene(MujocoFetchEnv):
     # --- state read by the env, the experts and the recorder ----------------------------------
     def place_target_marker(self) -> None:
         """Move the target site to the goal (the parent body sits at ``data.xpos``)."""
-        parent = self.model.site_bodyid[self._target_site]
-        self.model.site_pos[self._target_site] = self.goal - self.data.xpos[parent]
+        parent = self.model.site_bodyid[self.target_site]
+        self.model.site_pos[self.target_site] = self.goal - self.data.xpos[parent]
         self._mujoco.mj_forward(self.model, self.data)
 
     def grip_pos(self) -> np.ndarray:
