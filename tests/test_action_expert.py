@@ -252,6 +252,24 @@ def test_sample_is_an_euler_integration_with_the_configured_steps():
     assert expert.sample(*cond, noise=noise, num_steps=1).shape == (2, 6, A)
 
 
+def test_sample_noise_scale_scales_the_starting_noise():
+    """sample_noise_scale=0.5 starts the ODE from 0.5 x the same standard normal draw; 0 starts it from
+    zeros, so two samples of one observation are the same chunk."""
+    torch.manual_seed(0)
+    cond = conditioning(2)
+    half = FlowMatchingActionExpert(tiny_cfg(sample_noise_scale=0.5), A, S, C)
+    torch.manual_seed(1)
+    drawn = torch.randn(2, 6, A)
+    torch.manual_seed(1)
+    torch.testing.assert_close(half.sample(*cond), half.sample(*cond, noise=0.5 * drawn))
+    zero = FlowMatchingActionExpert(tiny_cfg(sample_noise_scale=0.0), A, S, C)
+    first, second = zero.sample(*cond), zero.sample(*cond)
+    torch.testing.assert_close(first, second)
+    torch.testing.assert_close(first, zero.sample(*cond, noise=torch.zeros(2, 6, A)))
+    plain = FlowMatchingActionExpert(tiny_cfg(), A, S, C)
+    assert not torch.allclose(plain.sample(*cond), plain.sample(*cond))  # a fresh draw each call
+
+
 def test_beta_time_sampling_puts_mass_near_noise():
     expert = FlowMatchingActionExpert(tiny_cfg(), A, S, C)
     torch.manual_seed(0)

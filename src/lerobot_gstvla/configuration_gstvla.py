@@ -37,6 +37,7 @@ NOT_ARCHITECTURE = (
     "reasoning.lora_dropout",
     "reasoning.decode",
     "expert.num_inference_steps",
+    "expert.sample_noise_scale",
     "expert.temporal_ensemble_coeff",
     "expert.load_balance_weight",
     "expert.time_sampling",

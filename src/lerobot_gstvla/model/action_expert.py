@@ -267,11 +267,9 @@ class FlowMatchingActionExpert(nn.Module):
         b = state.shape[0]
         steps = self.cfg.num_inference_steps if num_steps is None else num_steps
         shape = (b, self.cfg.chunk_size, self.action_dim)
-        x = (
-            torch.randn(shape, device=state.device, dtype=context.dtype)
-            if noise is None
-            else noise.to(context.dtype)
-        )
+        if noise is None:
+            noise = self.cfg.sample_noise_scale * torch.randn(shape, device=state.device)
+        x = noise.to(context.dtype)
         field = self.velocity_field(state, context, context_mask, action_tokens)
         if integrate is not None:
             return integrate(field, x, steps)

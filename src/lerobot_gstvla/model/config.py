@@ -218,6 +218,10 @@ class ActionExpertConfig:
     # Chunk length L_act and Euler steps of the ODE at inference.
     chunk_size: int = 10
     num_inference_steps: int = 10
+    # Not in the paper (1 = the standard Gaussian it trains from): at inference the ODE starts from
+    # sample_noise_scale * N(0, I). Below 1 the sample moves towards the flow's mode; 0 is deterministic
+    # (one fixed chunk per observation). An evaluation knob only: training does not read it.
+    sample_noise_scale: float = 1.0
     # Flow time sampling during training: "beta" (Beta(1.5, 1), LeRobot's VLAs) or "uniform".
     time_sampling: str = "beta"
     # Beta(alpha, beta) of the noise level 1 - t (t = 1 is data), squeezed into [time_min, 1]: LeRobot's values.
