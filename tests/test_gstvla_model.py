@@ -186,6 +186,9 @@ def test_random_shift_moves_the_views_in_training_only(model):
         loss, terms = model(x)
         assert torch.isfinite(loss) and terms["depth_loss"] > 0
         assert model.feature_cache.hits + model.feature_cache.misses == 0  # shifted frames are not cached
+        x.depth = None  # the depth expert's case: refused, its depth of the shifted-in border is not measured
+        with pytest.raises(ValueError, match="random_shift"):
+            model.augment_views(x)
         model.eval()
         assert model.augment_views(x)[0] is x.images
     finally:

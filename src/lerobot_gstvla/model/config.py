@@ -255,7 +255,8 @@ class LossConfig:
     # number of pixels in [-random_shift, random_shift] per axis with K's principal point moved along
     # (geometry.shift_views), so the camera-frame geometry is unchanged and only where the scene falls on
     # the patch grid varies: DrQ's random shift, against memorising the patch tokens of a few layouts. The
-    # frozen features are then recomputed every step (the feature cache is bypassed).
+    # frozen features are then recomputed every step (the feature cache is bypassed). Depth must come from
+    # the observation (the shifted-in border has no measured depth).
     random_shift: int = 0
 
     def __post_init__(self):

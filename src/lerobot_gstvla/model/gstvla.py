@@ -221,6 +221,11 @@ class GSTVLAModel(nn.Module):
         s = self.cfg.loss.random_shift
         if not self.training or s <= 0:
             return x.images, x.depth, x.intrinsics, x.frame_ids
+        if x.depth is None:  # the depth expert would give the repeated border pixels a depth of their own
+            raise ValueError(
+                "loss.random_shift needs the depth from the observation (encoder.depth_source='observation'): "
+                "the border it shifts in has no measured depth; set --policy.loss.random_shift=0"
+            )
         shifts = torch.randint(-s, s + 1, (x.images.shape[0], 2), device=x.images.device)
         images, depth, K = shift_views(x.images, x.depth, x.intrinsics, shifts)
         return images, depth, K, None
