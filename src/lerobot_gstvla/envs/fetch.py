@@ -178,13 +178,18 @@ class GstvlaFetchEnv(gym.Env):
         depth[~np.isfinite(depth) | (depth >= 0.999 * self._far)] = 0.0
         return rgb, depth[None]
 
-    def render_segmentation(self) -> np.ndarray:
-        """Object ids (H, W) int32 of the front camera: 0 background, i + 1 for cube i."""
+    def _render_ids(self) -> np.ndarray:
+        """MuJoCo's segmentation of the front camera: (H, W, 2) of (object id, object type)."""
         r = self._ensure_renderer()
         r.update_scene(self.scene.data, camera=MJ_CAMERA)
         r.enable_segmentation_rendering()
         seg = r.render()
         r.disable_segmentation_rendering()
+        return seg
+
+    def render_segmentation(self) -> np.ndarray:
+        """Object ids (H, W) int32 of the front camera: 0 background, i + 1 for cube i."""
+        seg = self._render_ids()
         lut = np.zeros(self.scene.model.ngeom + 1, dtype=np.int32)
         for i, gid in enumerate(self.scene.object_geom_ids):
             lut[gid] = i + 1
@@ -195,11 +200,7 @@ class GstvlaFetchEnv(gym.Env):
         """How many pixels of the front camera show the purple goal marker (``"target"``) and the cube the
         instruction names (``"object"``, 0 for reach, which has none), and whether the goal's centre
         projects inside the image (``"target_in_frame"``, 0 or 1): does the scene show where to go."""
-        r = self._ensure_renderer()
-        r.update_scene(self.scene.data, camera=MJ_CAMERA)
-        r.enable_segmentation_rendering()
-        seg = r.render()
-        r.disable_segmentation_rendering()
+        seg = self._render_ids()
         site, geom = int(mujoco.mjtObj.mjOBJ_SITE), int(mujoco.mjtObj.mjOBJ_GEOM)
         target = int(((seg[..., 1] == site) & (seg[..., 0] == self.scene.target_site)).sum())
         obj = 0

@@ -14,9 +14,10 @@ from them on the training frames and are scored on the held-out frames, median d
 - attention pool: one learned query attends over the tokens, an MLP maps the result to xyz.
 
 Beside them, the error of always answering the training frames' mean c1. One table row per entry of
-``--frames`` (the first N training frames; 0 = all). When the probes find the object on unseen scenes and
-the policy's own DA-CoT does not (``gstvla-confidence``'s c1 error at reset), the position is in the tokens
-and what fails is the policy reading it out (docs/experiments.md, "What limits control: the first step").
+``--frames`` (the first N training frames; 0 = all), and with ``--policy_cot`` (on by default) the policy's
+own DA-CoT generated on the same held-out frames. When the probes find the object on unseen scenes and the
+policy's DA-CoT does not, the position is in the tokens and what fails is the policy reading it out
+(docs/experiments.md, "What limits control: the first step").
 """
 
 import json
