@@ -29,7 +29,7 @@ size = 128
 config = GSTVLAConfig.tiny(device="cpu", push_to_hub=False)
 config.input_features = {
     "observation.images.front": PolicyFeature(FeatureType.VISUAL, (3, size, size)),
-    "observation.depth.front": PolicyFeature(FeatureType.VISUAL, (1, size, size)),
+    "observation.images.front_depth": PolicyFeature(FeatureType.VISUAL, (1, size, size)),
     "observation.intrinsics.front": PolicyFeature(FeatureType.STATE, (3, 3)),
     "observation.state": PolicyFeature(FeatureType.STATE, (8,)),
 }

@@ -42,7 +42,7 @@ def features() -> dict:
     image = {"shape": (SIZE, SIZE, 3), "names": ["height", "width", "channels"]}
     return {
         "observation.images.front": {"dtype": "image", **image},
-        "observation.depth.front": {
+        "observation.images.front_depth": {
             "dtype": "image",
             "shape": (SIZE, SIZE, 1),
             "names": image["names"],
@@ -150,7 +150,7 @@ def make_dataset(root: str | Path, episodes: int = 2, frames: int = 8, seed: int
             ds.add_frame(
                 {
                     "observation.images.front": rgb,
-                    "observation.depth.front": depth,
+                    "observation.images.front_depth": depth,
                     "observation.intrinsics.front": K.copy(),
                     "observation.state": np.array([*to_camera(path[t]), gripper], np.float32),
                     "action": np.array([*velocity, gripper], np.float32),

@@ -25,7 +25,7 @@ def features(with_dacot: bool = True) -> dict:
             "shape": (SIZE, SIZE, 3),
             "names": ["height", "width", "channels"],
         },
-        "observation.depth.front": {
+        "observation.images.front_depth": {
             "dtype": "image",
             "shape": (SIZE, SIZE, 1),
             "names": ["height", "width", "channels"],
@@ -54,7 +54,7 @@ def frame(rng: np.random.Generator, episode: int, t: int, with_dacot: bool = Tru
     action = np.array([0.1 * np.cos(t), 0.1 * np.sin(t), -0.05, 1.0 if t < 6 else -1.0], dtype=np.float32)
     out = {
         "observation.images.front": rgb,
-        "observation.depth.front": depth,
+        "observation.images.front_depth": depth,
         "observation.intrinsics.front": K.copy(),
         "observation.state": state,
         "action": action + rng.normal(0, 0.01, ACTION_DIM).astype(np.float32),

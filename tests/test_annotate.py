@@ -135,7 +135,7 @@ def test_centroid_from_masks_within_1cm_of_the_simulator(annotated):
     for i in (0, 20, 40):
         f = ds[i]
         points, ok = backproject_depth(
-            f["observation.depth.front"][0].double().numpy(),
+            f["observation.images.front_depth"][0].double().numpy(),
             f["observation.intrinsics.front"].double().numpy(),
         )
         mask = (f["sim.segmentation.front"].numpy() == 1) & ok
@@ -184,7 +184,7 @@ def test_dataset_without_depth_k_or_masks_gets_depth_k_and_no_fabricated_thought
     bare = tmp_path / "bare"
     remove_feature(
         LeRobotDataset("local/pp", root=recorded),
-        ["observation.depth.front", "observation.intrinsics.front", "sim.segmentation.front"],
+        ["observation.images.front_depth", "observation.intrinsics.front", "sim.segmentation.front"],
         output_dir=bare,
         repo_id="local/pp",
     )
@@ -204,13 +204,13 @@ def test_dataset_without_depth_k_or_masks_gets_depth_k_and_no_fabricated_thought
     assert "c1, c2 and c3 are marked invalid on every frame" in caplog.text
     ds = LeRobotDataset("local/pp", root=out, depth_output_unit="m")
     assert (
-        ds.meta.depth_keys == ["observation.depth.front"]
-        and ds.meta.info["features"]["observation.depth.front"]["info"]["depth_unit"] == "m"
+        ds.meta.depth_keys == ["observation.images.front_depth"]
+        and ds.meta.info["features"]["observation.images.front_depth"]["info"]["depth_unit"] == "m"
     )
     f = ds[5]
-    assert f["observation.depth.front"].shape == (1, SIZE, SIZE)
-    assert (f["observation.depth.front"] > 0).all() and (
-        f["observation.depth.front"] <= 20
+    assert f["observation.images.front_depth"].shape == (1, SIZE, SIZE)
+    assert (f["observation.images.front_depth"] > 0).all() and (
+        f["observation.images.front_depth"] <= 20
     ).all()  # sigmoid * 20 m
     np.testing.assert_allclose(
         f["observation.intrinsics.front"].numpy(), intrinsics_from_fovy(43.3, SIZE, SIZE)
@@ -381,7 +381,7 @@ def test_detector_boxes_on_the_depth_map_give_the_centroid_within_1cm(annotated)
     ds = LeRobotDataset("local/pp", root=annotated[0], depth_output_unit="m")
     n = int(ds.meta.episodes["length"][0])
     frames = [ds[i] for i in range(n)]
-    depth = np.stack([f["observation.depth.front"][0].double().numpy() for f in frames])
+    depth = np.stack([f["observation.images.front_depth"][0].double().numpy() for f in frames])
     K = np.stack([f["observation.intrinsics.front"].double().numpy() for f in frames])
     masks = []
     for t, f in enumerate(frames):

@@ -20,7 +20,11 @@ from synthetic_data import SIZE, K, make_dataset, synthetic_dataset
 import lerobot_policy_gstvla  # noqa: F401
 from lerobot_gstvla.configuration_gstvla import GSTVLAConfig
 
-IMG, DEPTH, KEY_K = "observation.images.front", "observation.depth.front", "observation.intrinsics.front"
+IMG, DEPTH, KEY_K = (
+    "observation.images.front",
+    "observation.images.front_depth",
+    "observation.intrinsics.front",
+)
 
 
 @pytest.fixture(scope="module")
@@ -95,7 +99,12 @@ ERRORS = [
     ("depth one valid pixel", set_(DEPTH, _one_valid), ValueError, "carries no geometry"),
     ("depth x10", set_(DEPTH, lambda d: d * 10), ValueError, "of the data this policy was trained on"),
     ("depth x0.1", set_(DEPTH, lambda d: d * 0.1), ValueError, "of the data this policy was trained on"),
-    ("depth in mm read as m", set_(DEPTH, lambda d: d * 1000), ValueError, "depth_output_unit=m"),
+    (
+        "float millimetres stored as metres (LeRobot multiplies by 1000 on read)",
+        set_(DEPTH, lambda d: d * 1e6),
+        ValueError,
+        "1000 x too far for millimetres",
+    ),
     (
         "depth normalised to 0-1 (16-bit PNG / 65535)",
         set_(DEPTH, lambda d: d * 1000 / 65535),
@@ -197,6 +206,13 @@ def test_handled_inputs_have_their_one_meaning(built, raw):
     assert out[IMG].dtype == torch.float32 and torch.allclose(out[IMG], ref[IMG], atol=0.5 / 255)
     as_f64 = pre({**raw, IMG: raw[IMG].double(), DEPTH: raw[DEPTH].double()})
     assert as_f64[IMG].dtype == torch.float32 and torch.allclose(as_f64[IMG], ref[IMG])
+    as_mm = pre({**raw, DEPTH: raw[DEPTH] * 1000})  # LeRobot's default decoding: millimetres
+    assert torch.allclose(as_mm[DEPTH], ref[DEPTH])
+    invalid = raw[DEPTH].clone()
+    invalid[:, :, 10:20] = 0.01  # LeRobot's decoded invalid return (its codec's lowest code)
+    out = pre({**raw, DEPTH: invalid})[DEPTH]
+    r = out.shape[-1] // raw[DEPTH].shape[-1]  # the preprocessor resizes to the model resolution
+    assert (out[:, :, 10 * r : 20 * r] == 0).all() and (out[:, :, 20 * r :] > 0.5).all()
     for one in (raw["task"][0], raw["task"][:1]):  # one instruction for the whole batch
         tokens = pre({**raw, "task": one})["observation.language.tokens"]
         assert torch.equal(tokens[1], ref["observation.language.tokens"][0])

@@ -111,7 +111,7 @@ def test_sampling_returns_a_chunk_and_a_parsable_cot(model):
 def test_missing_depth_without_a_depth_expert_is_a_clear_error(model):
     x = batch(model)
     x.depth = None
-    with pytest.raises(ValueError, match="observation.depth"):
+    with pytest.raises(ValueError, match="_depth"):
         model(x)
 
 

@@ -40,7 +40,7 @@ def test_training_only_dacot_targets_are_not_input_features(dataset):
     assert (
         OBS_DACOT not in policy.config.input_features and OBS_DACOT_VALID not in policy.config.input_features
     )
-    assert "observation.depth.front" in policy.config.input_features  # real inputs stay
+    assert "observation.images.front_depth" in policy.config.input_features  # real inputs stay
 
 
 def test_checkpoint_passes_lerobot_evals_check_on_an_env_of_another_resolution(dataset):
@@ -58,7 +58,7 @@ def test_checkpoint_passes_lerobot_evals_check_on_an_env_of_another_resolution(d
         pre, post = env_cfg.get_env_processors()
         validate_checkpoint(descriptor, policy.config, {}, env_preprocessor=pre, env_postprocessor=post)
         with pytest.raises(
-            ValueError, match="observation.depth.front"
+            ValueError, match="observation.images.front_depth"
         ):  # without it, depth must match exactly
             validate_checkpoint(descriptor, policy.config, {})
     finally:

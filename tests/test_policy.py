@@ -89,8 +89,10 @@ def test_values_reaching_the_model_equal_the_dataset_values(built, dataset):
     scale = torch.tensor([2.0, 2.0, 1.0])[:, None]
     assert torch.allclose(b["observation.intrinsics.front"], torch.as_tensor(K) * scale)
     # depth: metric metres, nearest-resized, invalid band kept at 0
-    assert torch.equal(b["observation.depth.front"][:, :, ::2, ::2], raw["observation.depth.front"])
-    assert b["observation.depth.front"][:, :, :4].abs().max() == 0
+    assert torch.equal(
+        b["observation.images.front_depth"][:, :, ::2, ::2], raw["observation.images.front_depth"]
+    )
+    assert b["observation.images.front_depth"][:, :, :4].abs().max() == 0
     # DA-CoT vectors untouched; their text is tokenised
     assert torch.equal(b["observation.dacot"], raw["observation.dacot"]) and OBS_DACOT_TOKENS in b
     # only the state is normalised (mean/std of the dataset)
@@ -226,7 +228,7 @@ def test_constant_intrinsics_from_the_config_and_a_clear_error_without_any(datas
     step = GSTVLACameraProcessorStep(camera="front", image_size=SIZE, intrinsics=K.tolist())
     obs = {
         "observation.images.front": torch.rand(1, 3, SIZE, SIZE),
-        "observation.depth.front": torch.ones(1, 1, SIZE, SIZE),
+        "observation.images.front_depth": torch.ones(1, 1, SIZE, SIZE),
     }
     out = step.observation(dict(obs))
     assert torch.equal(out["observation.intrinsics.front"][0], torch.as_tensor(K))
@@ -247,24 +249,37 @@ def _features(dataset):
 def test_boundary_errors_name_the_key():
     step = GSTVLACameraProcessorStep(camera="front", image_size=SIZE, intrinsics=K.tolist())
     img = torch.rand(1, 3, SIZE, SIZE)
-    with pytest.raises(ValueError, match="observation.depth.front is"):
+    with pytest.raises(ValueError, match="observation.images.front_depth is"):
         step.observation(
-            {"observation.images.front": img, "observation.depth.front": torch.ones(1, 1, 32, 32)}
+            {"observation.images.front": img, "observation.images.front_depth": torch.ones(1, 1, 32, 32)}
         )
-    with pytest.raises(KeyError, match="observation.depth.front missing"):
+    with pytest.raises(KeyError, match="observation.images.front_depth missing"):
         step.observation({"observation.images.front": img})
-    with pytest.raises(ValueError, match="depth_output_unit=m"):  # millimetres read as metres
-        step.observation(
-            {
-                "observation.images.front": img,
-                "observation.depth.front": torch.full((1, 1, SIZE, SIZE), 800.0),
-            }
-        )
-    mm = GSTVLACameraProcessorStep(camera="front", image_size=SIZE, intrinsics=K.tolist(), depth_unit="mm")
-    out = mm.observation(
-        {"observation.images.front": img, "observation.depth.front": torch.full((1, 1, SIZE, SIZE), 800.0)}
+    mm_depth = {
+        "observation.images.front": img,
+        "observation.images.front_depth": torch.full((1, 1, SIZE, SIZE), 800.0),
+    }
+    out = step.observation(dict(mm_depth))  # "auto": 800 is no scene in metres, 0.8 m in millimetres
+    assert torch.allclose(out["observation.images.front_depth"], torch.full((1, 1, SIZE, SIZE), 0.8))
+    assert step.trained_depth_unit == "mm" and step.reference_median_m == pytest.approx(0.8)
+    declared_m = GSTVLACameraProcessorStep(
+        camera="front", image_size=SIZE, intrinsics=K.tolist(), depth_unit="m"
     )
-    assert torch.allclose(out["observation.depth.front"], torch.full((1, 1, SIZE, SIZE), 0.8))
+    with pytest.raises(
+        ValueError, match="implausible in the declared unit --policy.depth_unit=m .they are mm"
+    ):
+        declared_m.observation(dict(mm_depth))  # millimetres declared as metres
+    declared_mm = GSTVLACameraProcessorStep(
+        camera="front", image_size=SIZE, intrinsics=K.tolist(), depth_unit="mm"
+    )
+    metres = {
+        "observation.images.front": img,
+        "observation.images.front_depth": torch.full((1, 1, SIZE, SIZE), 0.8),
+    }
+    with pytest.raises(ValueError, match="declared unit --policy.depth_unit=mm .they are m:"):
+        declared_mm.observation(dict(metres))  # metres declared as millimetres
+    out = declared_mm.observation(dict(mm_depth))
+    assert torch.allclose(out["observation.images.front_depth"], torch.full((1, 1, SIZE, SIZE), 0.8))
 
 
 def test_non_finite_depth_is_masked_not_propagated():
@@ -272,9 +287,9 @@ def test_non_finite_depth_is_masked_not_propagated():
     depth = torch.ones(1, 1, SIZE, SIZE)
     depth[0, 0, 0, :3] = torch.tensor([float("nan"), float("inf"), -1.0])
     out = step.observation(
-        {"observation.images.front": torch.rand(1, 3, SIZE, SIZE), "observation.depth.front": depth}
+        {"observation.images.front": torch.rand(1, 3, SIZE, SIZE), "observation.images.front_depth": depth}
     )
-    d = out["observation.depth.front"]
+    d = out["observation.images.front_depth"]
     assert torch.isfinite(d).all() and d[0, 0, 0, :3].tolist() == [0.0, 0.0, 0.0] and d[0, 0, 1, 0] == 1.0
 
 
@@ -317,12 +332,12 @@ def test_depth_resize_is_centred_on_pixels_like_the_rescaled_K():
     obs = step.observation(
         {
             "observation.images.front": torch.zeros(1, 3, H, W),
-            "observation.depth.front": plane_depth(K, H, W)[None, None],
+            "observation.images.front_depth": plane_depth(K, H, W)[None, None],
             "observation.intrinsics.front": K[None],
         }
     )
     expected = plane_depth(obs["observation.intrinsics.front"][0], 224, 224)
-    got = obs["observation.depth.front"][0, 0]
+    got = obs["observation.images.front_depth"][0, 0]
     # half a source pixel of the plane's depth gradient bounds the error of the centred rule
     du = (plane_depth(K, H, W)[:, 1:] - plane_depth(K, H, W)[:, :-1]).abs().max()
     dv = (plane_depth(K, H, W)[1:] - plane_depth(K, H, W)[:-1]).abs().max()

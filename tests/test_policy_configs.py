@@ -26,7 +26,8 @@ def test_files_match_the_generator():
 @pytest.mark.parametrize("path", sorted(CONFIGS.glob("*.json")), ids=lambda p: p.name)
 def test_each_file_parses_as_a_train_config(path):
     cfg = draccus.parse(TrainPipelineConfig, config_path=path, args=["--dataset.repo_id=local/x"])
-    assert cfg.dataset.depth_output_unit == "m" and cfg.steps > 0 and cfg.batch_size > 0
+    assert cfg.dataset.depth_output_unit == "mm" and cfg.steps > 0 and cfg.batch_size > 0  # LeRobot's default
+    assert cfg.policy is None or cfg.policy.depth_unit == "auto"
     if "_stage2" in path.name or "_stage3" in path.name:
         assert cfg.policy is None  # stages 2 and 3 take the policy from --policy.path
     else:

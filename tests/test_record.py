@@ -14,6 +14,7 @@ pytest.importorskip("mujoco")
 
 from lerobot.datasets.lerobot_dataset import LeRobotDataset  # noqa: E402
 
+from lerobot_gstvla.depth import metric_depth  # noqa: E402
 from lerobot_gstvla.envs.configs import GstvlaFetchEnvConfig  # noqa: E402
 from lerobot_gstvla.envs.fetch import GstvlaFetchEnv  # noqa: E402
 from lerobot_gstvla.scripts.record import PROGRESS_FILE, RecordConfig, RecordDatasetConfig, record  # noqa: E402
@@ -35,20 +36,25 @@ def recorded(tmp_path_factory):
 def test_dataset_reloads_with_metric_depth_and_intrinsics(recorded):
     cfg, ds = recorded
     assert ds.meta.total_episodes == 2
-    assert ds.meta.features["observation.depth.front"]["info"]["is_depth_map"]
+    info = ds.meta.features["observation.images.front_depth"]["info"]
+    # as LeRobot's recorder writes a RealSense: uint16 millimetres in its 12-bit depth video
+    assert info["is_depth_map"] and info["depth_unit"] == "mm" and info["video.pix_fmt"] == "gray12le"
     env = GstvlaFetchEnv("pick_color", observation_height=96, observation_width=128)
     try:
         obs, _ = env.reset(seed=7)
         first = ds[0]
-        # Depth is stored losslessly: the first frame equals the live render to the bit.
-        np.testing.assert_array_equal(first["observation.depth.front"].numpy(), obs["depth.front"])
+        # The live render to the millimetre and the codec's log step (1.5 mm at 1 m, (d + 3.5 m) x 3.3e-4):
+        # invalid pixels stay invalid (0 once LeRobot's decoded 0.01 m is read as invalid), no new ones.
+        stored, live = metric_depth(first["observation.images.front_depth"].numpy()), obs["depth.front"]
+        assert np.array_equal(stored == 0, live == 0) and (live > 0).mean() > 0.5
+        assert np.abs(stored - live).max() < 0.5e-3 + 0.5 * (live.max() + 3.5) * 3.3e-4
         np.testing.assert_array_equal(first["observation.intrinsics.front"].numpy(), env.intrinsics)
         assert first["task"] == env.task_description
         np.testing.assert_array_equal(first["sim.segmentation.front"].numpy(), env.render_segmentation())
     finally:
         env.close()
     assert first["observation.images.front"].shape == (3, 96, 128)
-    assert first["observation.depth.front"].shape == (1, 96, 128)
+    assert first["observation.images.front_depth"].shape == (1, 96, 128)
     # K of a 96 px high image of the 43.3 deg camera: f = 48 / tan(21.65 deg).
     assert abs(first["observation.intrinsics.front"][0, 0].item() - 48 / np.tan(np.deg2rad(21.65))) < 1e-3
 
@@ -69,7 +75,7 @@ def test_ground_truth_keys_are_not_policy_inputs(recorded):
         "sim.seed",
         "sim.segmentation.front",
     }
-    assert ds.meta.camera_keys == ["observation.images.front", "observation.depth.front"]
+    assert ds.meta.camera_keys == ["observation.images.front", "observation.images.front_depth"]
 
 
 def test_segmentation_ids_are_named_per_instruction(recorded):

@@ -30,7 +30,7 @@ def test_warmup_observation_is_geometric():
     values = warmup_values(features()[0])
     K = values["observation.intrinsics.front"]
     np.testing.assert_allclose(K, [[SIZE, 0, SIZE / 2], [0, SIZE, SIZE / 2], [0, 0, 1]])
-    assert np.linalg.det(K) > 0 and (values["observation.depth.front"] == 1.0).all()
+    assert np.linalg.det(K) > 0 and (values["observation.images.front_depth"] == 1.0).all()
     assert values["observation.images.front"].dtype == np.uint8 and not values["observation.state"].any()
 
 
@@ -48,7 +48,7 @@ def features():
 
     return (
         spec("observation.images.front", (SIZE, SIZE, 3), "uint8", "rgb"),
-        spec("observation.depth.front", (1, SIZE, SIZE), "float32"),
+        spec("observation.images.front_depth", (1, SIZE, SIZE), "float32"),
         spec("observation.intrinsics.front", (3, 3), "float32"),
         spec("observation.state", (STATE_DIM,), "float32"),
     ), spec("action", (ACTION_DIM,), "float32")
@@ -144,7 +144,7 @@ def observation(rng) -> dict:
     depth[:, 20:30, 20:30] = 0.7
     return {
         "observation.images.front": rng.integers(0, 255, (SIZE, SIZE, 3), dtype=np.uint8),
-        "observation.depth.front": depth,
+        "observation.images.front_depth": depth,
         "observation.intrinsics.front": K.copy(),
         "observation.state": rng.standard_normal(STATE_DIM).astype(np.float32),
     }
@@ -162,8 +162,8 @@ def test_client_gets_chunks_and_a_malformed_observation_is_rejected_while_servin
         )  # n_action_steps = 5 per chunk
 
         bad = observation(rng)
-        bad["observation.depth.front"] = np.zeros((1, SIZE, SIZE // 2), np.float32)  # wrong shape
-        with pytest.raises(Exception, match="observation.depth.front"):
+        bad["observation.images.front_depth"] = np.zeros((1, SIZE, SIZE // 2), np.float32)  # wrong shape
+        with pytest.raises(Exception, match="observation.images.front_depth"):
             client.infer(request(client, bad))
 
         again = torch.as_tensor(client.infer(request(client, observation(rng))).canonical_actions)

@@ -158,7 +158,7 @@ def test_capture_keeps_the_field_of_the_model_and_the_image_intrinsics(checkpoin
         f = policy.model.perceive(
             batch["observation.images.front"],
             batch["observation.intrinsics.front"],
-            batch["observation.depth.front"],
+            batch["observation.images.front_depth"],
         ).gst.field
     assert np.allclose(view.means, f.means[0].numpy()) and np.array_equal(view.valid, f.valid[0].numpy())
     assert view.grid == (8, 8) and view.attention.shape == (32, 64)
@@ -234,7 +234,7 @@ def test_cli_draws_a_live_fetch_step(monkeypatch, tmp_path):
     cfg = GSTVLAConfig.tiny(device="cpu", push_to_hub=False)
     cfg.input_features = {
         "observation.images.front": PolicyFeature(FeatureType.VISUAL, (3, 96, 96)),
-        "observation.depth.front": PolicyFeature(FeatureType.VISUAL, (1, 96, 96)),
+        "observation.images.front_depth": PolicyFeature(FeatureType.VISUAL, (1, 96, 96)),
         "observation.intrinsics.front": PolicyFeature(FeatureType.STATE, (3, 3)),
         "observation.state": PolicyFeature(FeatureType.STATE, (8,)),
     }

@@ -13,6 +13,7 @@ CPU preset.
 from __future__ import annotations
 
 import json
+import logging
 import math
 from dataclasses import asdict, dataclass, field
 
@@ -22,10 +23,24 @@ from lerobot.optim.optimizers import AdamWConfig
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 from lerobot.policies.rtc.configuration_rtc import RTCConfig
 
-from .keys import ACTION, OBS_DACOT, OBS_DEPTH, OBS_STATE, TRAINING_ONLY_KEYS, CameraKeys
+from .keys import (
+    ACTION,
+    DEPTH_SUFFIX,
+    INFO_DEPTH_SCALE,
+    INFO_INTRINSICS,
+    OBS_DACOT,
+    OBS_IMAGES,
+    OBS_STATE,
+    TRAINING_ONLY_KEYS,
+    CameraKeys,
+)
 from .model.config import GSTVLAModelConfig, ModelSections
 from .model.presets import TINY_POLICY, tiny_model_config
 
+DEPTH_UNITS = ("auto", "m", "mm")
+# A principal point this far from the image centre (as a fraction of the image size) is a K made for
+# images of another resolution: every real camera has its principal point within a few percent of it.
+MAX_PRINCIPAL_POINT_OFFSET = 0.25
 # Written next to model.safetensors: the settings that define what the weights compute (architecture()).
 ARCHITECTURE_FILE = "gstvla_architecture.json"
 # Settings of the model config that do not change what trained weights compute: training-only terms
@@ -85,17 +100,24 @@ class GSTVLAConfig(PreTrainedConfig, ModelSections):
     # --- LeRobot plumbing ---
     # Chunk length comes from expert.chunk_size (L_act = 10); actions executed per inference:
     n_action_steps: int = 1
-    # The RGB camera the model reads (its depth is observation.depth.<camera>, its K
-    # observation.intrinsics.<camera>); None picks the only RGB camera of the input features.
+    # The RGB camera the model reads: its depth is LeRobot's observation.images.<camera>_depth, its K
+    # observation.intrinsics.<camera> (per frame), the dataset's camera.intrinsics (gstvla-intrinsics) or
+    # --policy.intrinsics. None picks the only RGB camera of the input features.
     camera: str | None = None
     # Constant pinhole K per camera, [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] in pixels of the image as
-    # stored in the dataset, for datasets and envs without observation.intrinsics.<cam> (LIBERO, Open X).
+    # stored in the dataset, for datasets and envs without per-frame K. lerobot-train fills it from the
+    # dataset's camera.intrinsics, so the checkpoint carries K to a robot, whose cameras give none.
     intrinsics: dict[str, list[list[float]]] = field(default_factory=dict)
+    # Metres per raw depth unit of a camera whose sensor does not count millimetres, as LeRobot assumes
+    # for integer depth (RealSense D405: 0.0001); filled from the dataset's camera.depth_scale.
+    depth_scale: dict[str, float] = field(default_factory=dict)
     # Real-time chunking (LeRobot's RTC guidance of the flow); lerobot-rollout --inference.type=rtc sets it.
     rtc_config: RTCConfig | None = None
-    # Depth unit of observation.depth.* as it reaches the policy. LeRobot datasets read depth back in
-    # millimetres unless --dataset.depth_output_unit=m; the simulated envs give metres.
-    depth_unit: str = "m"
+    # Unit of the depth maps as they reach the policy: "auto" reads each image as metres or millimetres,
+    # whichever gives a plausible scene depth (LeRobot decodes datasets to mm unless
+    # --dataset.depth_output_unit=m, robots give raw mm, the simulated envs metres); "m" or "mm" declare
+    # it, and depth in the other unit is then an error.
+    depth_unit: str = "auto"
     normalization_mapping: dict[str, NormalizationMode] = field(
         default_factory=lambda: {
             "VISUAL": NormalizationMode.IDENTITY,  # encoders normalise RGB themselves; depth is metric
@@ -130,8 +152,14 @@ class GSTVLAConfig(PreTrainedConfig, ModelSections):
                     f"--policy.intrinsics[{cam!r}]={K!r}: give a finite 3 x 3 K, "
                     f"[[fx, 0, cx], [0, fy, cy], [0, 0, 1]] in pixels"
                 )
-        if self.depth_unit not in ("m", "mm"):
-            raise ValueError(f"depth_unit={self.depth_unit!r}; expected 'm' or 'mm'")
+        if self.depth_unit not in DEPTH_UNITS:
+            raise ValueError(f"depth_unit={self.depth_unit!r}; expected one of {DEPTH_UNITS}")
+        for cam, scale in self.depth_scale.items():
+            if not (isinstance(scale, (int, float)) and 0 < scale < 1):
+                raise ValueError(
+                    f"--policy.depth_scale[{cam!r}]={scale!r}: give the metres per raw depth unit of that "
+                    "camera (a RealSense D405: 0.0001, a D435: 0.001)"
+                )
 
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path, **kwargs) -> GSTVLAConfig:
@@ -194,11 +222,12 @@ class GSTVLAConfig(PreTrainedConfig, ModelSections):
         )
 
     def rgb_camera_keys(self) -> list[str]:
-        return [
-            k
-            for k, f in self.input_features.items()
-            if f.type is FeatureType.VISUAL and not k.startswith(OBS_DEPTH)
-        ]
+        """The RGB cameras among the input features: visual features with three channels (a
+        single-channel one is a depth map, as LeRobot's ``hw_to_dataset_features`` flags it)."""
+        return [k for k, f in self.input_features.items() if f.type is FeatureType.VISUAL and f.shape[0] != 1]
+
+    def depth_map_keys(self) -> list[str]:
+        return [k for k, f in self.input_features.items() if f.type is FeatureType.VISUAL and f.shape[0] == 1]
 
     @property
     def camera_name(self) -> str:
@@ -210,11 +239,32 @@ class GSTVLAConfig(PreTrainedConfig, ModelSections):
             raise ValueError(f"RGB cameras {cams}: set --policy.camera=<name> to pick the one GST-VLA reads")
         return CameraKeys.camera_of(cams[0])
 
+    def adopt_depth_tensor_key(self) -> None:
+        """Datasets and checkpoints of GST-VLA before it took LeRobot's depth key hold the depth of
+        ``<cam>`` as ``observation.depth.<cam>``: read as ``observation.images.<cam>_depth`` (the camera
+        step renames it in every batch)."""
+        for key in [
+            k for k in self.input_features if CameraKeys.is_depth(k) and not k.startswith(OBS_IMAGES)
+        ]:
+            new = CameraKeys(CameraKeys.camera_of(key)).depth
+            logging.warning("%s is GST-VLA's former depth key: read as LeRobot's %s", key, new)
+            self.input_features = {new if k == key else k: f for k, f in self.input_features.items()}
+
     def validate_features(self) -> None:
         """Checks the inputs GST-VLA needs, and removes the training-only DA-CoT targets from the input
         features (the text processor reads them from the batch when a dataset has them)."""
         for key in TRAINING_ONLY_KEYS:
             self.input_features.pop(key, None)
+        self.adopt_depth_tensor_key()
+        for key in self.depth_map_keys():
+            rgb = key.removesuffix(DEPTH_SUFFIX)
+            if not key.endswith(DEPTH_SUFFIX) or rgb not in self.input_features:
+                raise ValueError(
+                    f"depth map {key} has no RGB camera: GST-VLA lifts the RGB of <cam> with the depth "
+                    f"observation.images.<cam>{DEPTH_SUFFIX}, and {rgb if key.endswith(DEPTH_SUFFIX) else key} "
+                    f"is not an RGB input (RGB cameras: {self.rgb_camera_keys()}); record the camera's colour "
+                    "stream too, or drop the depth map from the dataset"
+                )
         cam = self.camera_name
         keys = CameraKeys(cam)
         image_key = keys.image
@@ -226,18 +276,26 @@ class GSTVLAConfig(PreTrainedConfig, ModelSections):
             raise ValueError(f"GST-VLA needs {OBS_STATE} (proprioception); the dataset/env has none")
         if self.encoder.depth_source == "observation" and keys.depth not in self.input_features:
             raise ValueError(
-                f"encoder.depth_source='observation' but {keys.depth} is not an input feature; record depth, "
-                f"add it with gstvla-annotate, or set --policy.encoder.depth_source=expert"
+                f"encoder.depth_source='observation' but the data has no depth of camera {cam!r} "
+                f"({keys.depth}, LeRobot's depth-camera key); record the camera with depth (a RealSense with "
+                "use_depth: true), or set --policy.encoder.depth_source=expert to predict it"
             )
         if keys.intrinsics not in self.input_features and cam not in self.intrinsics:
             raise ValueError(
-                f"no intrinsics for camera {cam!r}: the data has no {keys.intrinsics} and "
-                f"--policy.intrinsics has no entry {cam!r}; give K as --policy.intrinsics='{{{cam}: [[fx,0,cx],[0,fy,cy],[0,0,1]]}}'"
+                f"no intrinsics for camera {cam!r}: the data has no {keys.intrinsics} and no "
+                f"{INFO_INTRINSICS} in the info of {image_key} (attach K with gstvla-intrinsics), and "
+                f"--policy.intrinsics has no entry {cam!r}; give K as "
+                f"--policy.intrinsics='{{{cam}: [[fx,0,cx],[0,fy,cy],[0,0,1]]}}'"
             )
+        if cam in self.intrinsics and keys.intrinsics not in self.input_features:
+            _, height, width = self.input_features[image_key].shape
+            check_principal_point(self.intrinsics[cam], height, width, f"--policy.intrinsics[{cam!r}]")
 
     def set_dataset_feature_metadata(self, features: dict) -> None:
         """Called by LeRobot's ``make_policy`` with the training dataset's features (lerobot-train), before
-        any step: stages 2 and 3 train the DA-CoT, so the dataset must carry its annotations."""
+        any step: the camera's K and depth scale recorded in the dataset (``gstvla-intrinsics``) become
+        the config's, so the checkpoint carries them; stages 2 and 3 train the DA-CoT, so the dataset must
+        carry its annotations."""
         if (
             self.stage >= 2
             and self.reasoning.use_cot
@@ -248,6 +306,15 @@ class GSTVLAConfig(PreTrainedConfig, ModelSections):
                 f"--policy.stage={self.stage} trains the DA-CoT but the dataset has no {OBS_DACOT}: annotate it "
                 f"with gstvla-annotate, or set --policy.reasoning.use_cot=false for the no-DA-CoT ablation"
             )
+        for key in self.rgb_camera_keys():
+            cam = CameraKeys.camera_of(key)
+            keys = CameraKeys(cam)
+            K = ((features.get(key) or {}).get("info") or {}).get(INFO_INTRINSICS)
+            if K is not None and cam not in self.intrinsics and keys.intrinsics not in features:
+                self.intrinsics[cam] = [[float(v) for v in row] for row in K]
+            scale = ((features.get(keys.depth) or {}).get("info") or {}).get(INFO_DEPTH_SCALE)
+            if scale is not None and cam not in self.depth_scale:
+                self.depth_scale[cam] = float(scale)
 
     def architecture(self) -> dict:
         """Flat {"section.field": value} of the model config minus NOT_ARCHITECTURE (JSON-ready)."""
@@ -264,3 +331,17 @@ class GSTVLAConfig(PreTrainedConfig, ModelSections):
         state = self.input_features[OBS_STATE].shape[0]
         action = self.output_features[ACTION].shape[0]
         return GSTVLAModelConfig(**self.sections(), state_dim=state, action_dim=action)
+
+
+def check_principal_point(K, height: int, width: int, where: str) -> None:
+    """K's principal point lies near the centre of the (height, width) images it is given for; else K was
+    made for another resolution (a K of 640 x 480 images on 256 x 256 ones), named in the error."""
+    cx, cy = float(K[0][2]), float(K[1][2])
+    if abs(cx - width / 2) > MAX_PRINCIPAL_POINT_OFFSET * width or abs(cy - height / 2) > (
+        MAX_PRINCIPAL_POINT_OFFSET * height
+    ):
+        raise ValueError(
+            f"{where}: principal point (cx, cy) = ({cx:.1f}, {cy:.1f}) is far from the centre of the "
+            f"{width} x {height} images: K for images of about {2 * cx:.0f} x {2 * cy:.0f} px? Give K for "
+            f"the images as stored (gstvla-intrinsics rescales a calibration to them)"
+        )

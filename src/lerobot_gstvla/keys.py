@@ -4,8 +4,13 @@ docs/design.md (Data contract) describes them; this module is the only place tha
 camera ``<cam>``:
 
 - ``observation.images.<cam>``: RGB (3, H, W), LeRobot's image key;
-- ``observation.depth.<cam>``: metric z-depth (1, H, W) in metres, 0 = invalid;
-- ``observation.intrinsics.<cam>``: pinhole K (3, 3) in pixels of the image as stored;
+- ``observation.images.<cam>_depth``: z-depth (1, H, W) aligned to ``<cam>``, LeRobot's depth-camera key
+  (a depth-map feature, ``info.is_depth_map``), in the unit LeRobot decodes it to (mm by default, m
+  with ``--dataset.depth_output_unit=m``; envs give metres); 0 and LeRobot's decoded invalid return
+  (about 0.01 m) are invalid;
+- ``observation.intrinsics.<cam>``: pinhole K (3, 3) in pixels of the image as stored, per frame (the
+  simulated recordings); a real dataset holds K once per camera in its RGB feature's ``info``
+  (``camera.intrinsics``, written by ``gstvla-intrinsics``);
 - ``sim.segmentation.<cam>``: instance ids of a simulated recording (0 background, i + 1 object i),
   read only by the annotator.
 
@@ -20,8 +25,19 @@ from dataclasses import dataclass
 
 from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
-OBS_DEPTH = "observation.depth"
+# LeRobot names a depth camera's stream "<cam>_depth" (its robots' DepthCamera protocol), so its feature
+# is observation.images.<cam>_depth; any single-channel visual feature is a depth map.
+DEPTH_SUFFIX = "_depth"
+# Depth as a plain tensor feature: how the simulated envs pass it through LeRobot's simulator layer (which
+# types every observation.images.* as uint8 RGB), and GST-VLA datasets' former depth key. The env
+# processor (envs.configs.RGBDFeaturesStep) and the policy's camera step rename it to CameraKeys.depth.
+OBS_DEPTH_TENSOR = "observation.depth"
 OBS_INTRINSICS = "observation.intrinsics"
+# Fields of a feature's info in meta/info.json (gstvla-intrinsics): K of the RGB camera as stored, where
+# it came from, and the depth sensor's metres per raw unit where it is not LeRobot's assumed 1 mm.
+INFO_INTRINSICS = "camera.intrinsics"
+INFO_INTRINSICS_SOURCE = "camera.intrinsics_source"
+INFO_DEPTH_SCALE = "camera.depth_scale"
 # Simulator ground truth written by gstvla-record (world frame, metres; poses [x, y, z, qw, qx, qy, qz]).
 SIM_SEGMENTATION = "sim.segmentation"  # per camera; its feature's info["labels"] names ids 1..n per task
 SIM_CAMERA_EXTRINSICS = "sim.camera_extrinsics"  # per camera: world_from_camera (4, 4), OpenCV axes
@@ -49,13 +65,17 @@ TRAINING_ONLY_KEYS = (OBS_DACOT, OBS_DACOT_VALID)
 
 __all__ = [
     "ACTION",
+    "DEPTH_SUFFIX",
     "FRAME_ACTION_IS_PAD",
+    "INFO_DEPTH_SCALE",
+    "INFO_INTRINSICS",
+    "INFO_INTRINSICS_SOURCE",
     "NORMALIZED_OBSERVATION_KEYS",
+    "OBS_DEPTH_TENSOR",
     "OBS_DACOT",
     "OBS_DACOT_MASK",
     "OBS_DACOT_TOKENS",
     "OBS_DACOT_VALID",
-    "OBS_DEPTH",
     "OBS_IMAGES",
     "OBS_INTRINSICS",
     "OBS_STATE",
@@ -77,7 +97,7 @@ __all__ = [
 
 @dataclass(frozen=True)
 class CameraKeys:
-    """The keys of one camera: ``CameraKeys("front").depth == "observation.depth.front"``."""
+    """The keys of one camera: ``CameraKeys("front").depth == "observation.images.front_depth"``."""
 
     camera: str
 
@@ -87,7 +107,11 @@ class CameraKeys:
 
     @property
     def depth(self) -> str:
-        return f"{OBS_DEPTH}.{self.camera}"
+        return f"{OBS_IMAGES}.{self.camera}{DEPTH_SUFFIX}"
+
+    @property
+    def depth_tensor(self) -> str:
+        return f"{OBS_DEPTH_TENSOR}.{self.camera}"
 
     @property
     def intrinsics(self) -> str:
@@ -103,5 +127,15 @@ class CameraKeys:
 
     @staticmethod
     def camera_of(key: str) -> str:
-        """The camera name of a per-camera key: ``camera_of("observation.depth.front") == "front"``."""
+        """The camera name of a per-camera key: ``camera_of("observation.images.front_depth") == "front"``,
+        ``camera_of("observation.intrinsics.front") == "front"``."""
+        if key.startswith(f"{OBS_IMAGES}.") and key.endswith(DEPTH_SUFFIX):
+            key = key.removesuffix(DEPTH_SUFFIX)
         return key.rsplit(".", 1)[-1]
+
+    @staticmethod
+    def is_depth(key: str) -> bool:
+        """Whether ``key`` is a depth camera's key, LeRobot's or the plain-tensor one."""
+        return (key.startswith(f"{OBS_IMAGES}.") and key.endswith(DEPTH_SUFFIX)) or key.startswith(
+            f"{OBS_DEPTH_TENSOR}."
+        )

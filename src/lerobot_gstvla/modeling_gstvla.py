@@ -26,7 +26,7 @@ from torch import Tensor, nn
 from .configuration_gstvla import ARCHITECTURE_FILE, GSTVLAConfig
 from .dacot.confidence import depth_agreement
 from .dacot.schema import parse
-from .keys import FRAME_ACTION_IS_PAD, OBS_DACOT_MASK, OBS_DACOT_TOKENS, OBS_DEPTH, CameraKeys
+from .keys import FRAME_ACTION_IS_PAD, OBS_DACOT_MASK, OBS_DACOT_TOKENS, CameraKeys
 from .model.encoders import FrozenFeatureCache
 from .model.ensembling import TemporalEnsembler
 from .model.gstvla import LOSS_KEYS, STAGE_ROLES, GSTVLAModel, ModelInputs
@@ -316,7 +316,7 @@ class GSTVLAPolicy(PreTrainedPolicy):
             )
         for name, feature in expected.items():
             f = supplied[name]
-            if name.startswith(OBS_DEPTH):
+            if CameraKeys.is_depth(name):
                 ok, want = (
                     f.kind == "tensor" and len(f.shape) == 3 and f.shape[0] == 1,
                     "a (1, H, W) float depth map",

@@ -37,8 +37,10 @@ from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TO
 from tokenizers import Tokenizer
 from transformers import PreTrainedTokenizerFast
 
-from .configuration_gstvla import GSTVLAConfig
+from .configuration_gstvla import MAX_PRINCIPAL_POINT_OFFSET, GSTVLAConfig
+from .depth import INVALID_RETURN_MM, LEROBOT_INVALID_DEPTH_M, MM_PER_M
 from .keys import (
+    DEPTH_SUFFIX,
     FRAME_ACTION_IS_PAD,
     NORMALIZED_OBSERVATION_KEYS,
     OBS_DACOT,
@@ -51,9 +53,12 @@ from .model.config import ReasoningConfig
 from .model.geometry import resize_intrinsics, valid_depth_mask
 from .model.text import build_tokenizer, encode_dacot, encode_instructions
 
-# Plausible median metric depth of a scene seen by a manipulation camera (metres): outside it the
-# depth is in the wrong unit, and that is an error rather than a silent 1000x.
-PLAUSIBLE_MEDIAN_DEPTH_M = (0.02, 30.0)
+# Plausible median depth of a scene seen by a manipulation camera (metres). Its range read as millimetres
+# (40-20000) does not overlap it, so "auto" tells the two units apart from the values; a median in
+# neither is depth in the wrong unit or scale, an error rather than a silent 1000x.
+PLAUSIBLE_MEDIAN_DEPTH_M = (0.04, 20.0)
+# LeRobot treats integer depth as millimetres (lerobot.configs.video.infer_depth_unit).
+LEROBOT_RAW_DEPTH_M = 1e-3
 # Depth that carries geometry: at least this share of an image's pixels valid (finite, > 0) ...
 MIN_VALID_DEPTH_FRACTION = 0.05
 # ... and a median within this factor of the median depth of the data the policy was trained on:
@@ -92,6 +97,14 @@ def check_intrinsics(K: torch.Tensor, key: str, height: int, width: int) -> None
         raise ValueError(
             f"{key}: principal point (cx, cy) = ({cx.tolist()}, {cy.tolist()}) lies outside the "
             f"{width} x {height} image: K of another resolution? {fix}"
+        )
+    off = torch.maximum((cx - width / 2).abs() / width, (cy - height / 2).abs() / height)
+    if (off > MAX_PRINCIPAL_POINT_OFFSET).any():
+        i = int(off.argmax())
+        raise ValueError(
+            f"{key}: principal point (cx, cy) = ({float(cx[i]):.1f}, {float(cy[i]):.1f}) is far from the "
+            f"centre of the {width} x {height} images: K for images of about {2 * float(cx[i]):.0f} x "
+            f"{2 * float(cy[i]):.0f} px? {fix} (gstvla-intrinsics rescales a calibration to them)"
         )
 
 
@@ -176,9 +189,15 @@ class GSTVLACameraProcessorStep(ObservationProcessorStep):
     """Brings the model camera's RGB, depth and K to the model resolution.
 
     - K: ``observation.intrinsics.<cam>`` from the data, else the configured constant K (given for
-      the image size as stored); no K at all is an error.
-    - depth: converted to metres from ``depth_unit``; 0, negative and non-finite values become 0
-      (invalid); a median outside PLAUSIBLE_MEDIAN_DEPTH_M is an error naming the unit setting.
+      the image size as stored; lerobot-train takes it from the dataset's ``camera.intrinsics``); no K
+      at all is an error.
+    - depth: LeRobot's ``observation.images.<cam>_depth`` (``observation.depth.<cam>``, an env's plain
+      tensor or GST-VLA datasets' former key, is renamed to it), converted to metres: in ``depth_unit`` "auto" each image is read as metres or
+      millimetres, whichever puts its median in PLAUSIBLE_MEDIAN_DEPTH_M; a declared "m" or "mm" is
+      checked the same way. A sensor that counts other units than mm (``depth_scale`` metres per raw
+      unit, a D405's 0.1 mm) is rescaled. 0, negative, non-finite values and LeRobot's decoded invalid
+      return (<= LEROBOT_INVALID_DEPTH_M) become 0 (invalid). Too few valid pixels, a median plausible
+      in no unit, or one more than DEPTH_SCALE_TOLERANCE x away from the training data's is an error.
     - resize: RGB bilinear (antialiased), depth nearest (no mixed depths at edges), K rescaled. Both
       are centred on pixels (pixel j covers [j, j+1), centre j + 0.5): depth takes the source pixel
       under the target pixel's centre (``nearest-exact``; plain ``nearest`` floors ``j * scale`` and
@@ -187,13 +206,17 @@ class GSTVLACameraProcessorStep(ObservationProcessorStep):
 
     camera: str = "front"
     image_size: int = 224
-    depth_unit: str = "m"
+    depth_unit: str = "auto"
     intrinsics: list[list[float]] | None = None
     require_depth: bool = True
-    # Median depth (metres) of the first good batch this step processed, kept in the checkpoint: in
-    # training that is the training data, so inference on depth of another scale is caught. (LeRobot's
-    # dataset statistics are not used: dataset tools can rewrite them in another unit than the frames.)
+    # Metres per raw depth unit of a sensor that does not count millimetres (None: LeRobot's 1 mm).
+    depth_scale: float | None = None
+    # Median depth (metres) and unit of the first good batch this step processed, kept in the
+    # checkpoint: in training that is the training data, so inference on depth of another scale is
+    # caught. (LeRobot's dataset statistics are not used: dataset tools can rewrite them in another
+    # unit than the frames.)
     reference_median_m: float | None = None
+    trained_depth_unit: str | None = None
 
     def observation(self, obs: dict[str, Any]) -> dict[str, Any]:
         cam = self.camera
@@ -201,12 +224,17 @@ class GSTVLACameraProcessorStep(ObservationProcessorStep):
         key_img, key_depth, key_k = keys.image, keys.depth, keys.intrinsics
         if key_img not in obs:
             raise KeyError(f"{key_img} missing from the observation (keys: {sorted(obs)})")
+        if keys.depth_tensor in obs and key_depth not in obs:
+            obs[key_depth] = obs.pop(keys.depth_tensor)  # an env's plain tensor, or the former dataset key
         img = obs[key_img]  # (B, 3, H, W) in [0, 1]
         B, _, H, W = img.shape
         K = obs.get(key_k)
         if K is None:
             if self.intrinsics is None:
-                raise KeyError(f"{key_k} missing and no --policy.intrinsics entry for camera {cam!r}")
+                raise KeyError(
+                    f"{key_k} missing and no --policy.intrinsics entry for camera {cam!r} (attach K to a "
+                    "dataset with gstvla-intrinsics)"
+                )
             K = torch.tensor(self.intrinsics, dtype=torch.float32, device=img.device).expand(B, 3, 3)
         if K.numel() != B * 9:
             raise ValueError(
@@ -219,14 +247,18 @@ class GSTVLACameraProcessorStep(ObservationProcessorStep):
             depth = obs[key_depth].to(torch.float32).reshape(B, 1, *obs[key_depth].shape[-2:])
             if depth.shape[-2:] != (H, W):
                 raise ValueError(
-                    f"{key_depth} is {tuple(depth.shape[-2:])} but {key_img} is {(H, W)}: sizes must agree"
+                    f"{key_depth} is {tuple(depth.shape[-2:])} but {key_img} is {(H, W)}: sizes must agree "
+                    "(GST-VLA needs depth aligned to the colour image, pixel for pixel)"
                 )
             depth = self.to_metres(depth, key_depth)
             obs[key_depth] = (
                 F.interpolate(depth, size=size, mode="nearest-exact") if size != (H, W) else depth
             )
         elif self.require_depth:
-            raise KeyError(f"{key_depth} missing (encoder.depth_source='observation'); keys: {sorted(obs)}")
+            raise KeyError(
+                f"{key_depth} missing (encoder.depth_source='observation'; LeRobot names a depth camera "
+                f"<cam>{DEPTH_SUFFIX}); keys: {sorted(obs)}"
+            )
         if size != (H, W):
             img = F.interpolate(img, size=size, mode="bilinear", antialias=True, align_corners=False).clamp(
                 0, 1
@@ -235,19 +267,41 @@ class GSTVLACameraProcessorStep(ObservationProcessorStep):
         obs[key_img], obs[key_k] = img, K
         return obs
 
+    def read_unit(self, median: float, key: str, i: int) -> str:
+        """The unit ("m" or "mm") in which an image of this raw median depth is a plausible scene."""
+        lo, hi = PLAUSIBLE_MEDIAN_DEPTH_M
+        plausible = [u for u, f in (("m", 1.0), ("mm", 1 / MM_PER_M)) if lo <= median * f <= hi]
+        declared = self.depth_unit
+        if declared != "auto" and declared not in plausible:
+            other = f"they are {plausible[0]}: " if plausible else ""
+            raise ValueError(
+                f"{key}: median depth {median:.4g} (image {i}) is implausible in the declared unit "
+                f"--policy.depth_unit={declared} ({other}LeRobot datasets read depth in mm unless "
+                "--dataset.depth_output_unit=m, robots give raw mm, the simulated envs metres); drop "
+                "--policy.depth_unit to read the unit from the values"
+            )
+        if not plausible:
+            if median > hi * MM_PER_M:
+                why = (
+                    "over 1000 x too far for millimetres: float frames in millimetres, which LeRobot "
+                    "stores as metres (info.depth_unit 'm', from the dtype) and multiplies by 1000 on read? "
+                    "Set that feature's depth_unit to 'mm' in meta/info.json"
+                )
+            else:
+                why = "depth normalised to [0, 1] (a 16-bit PNG divided by 65535)? Give metric depth"
+            raise ValueError(
+                f"{key}: median depth {median:.4g} (image {i}) is implausible in metres ({lo:g}-{hi:g}) and "
+                f"in millimetres: {why}"
+            )
+        return declared if declared != "auto" else plausible[0]
+
     def to_metres(self, depth: torch.Tensor, key: str) -> torch.Tensor:
-        """Depth in metres with invalid pixels 0; an error when an image's depth carries no geometry
-        (too few valid pixels) or is in the wrong unit or scale. Depth normalised to [0, 1] is caught
-        only when its median differs from the training data's by more than DEPTH_SCALE_TOLERANCE: a
-        min-max normalised table scene at about 1 m is indistinguishable from metric depth."""
+        """Depth (B, 1, H, W) in metres with invalid pixels 0; an error when an image's depth carries no
+        geometry (too few valid pixels) or is in the wrong unit or scale. Depth normalised to [0, 1]
+        is caught only when its median differs from the training data's by more than
+        DEPTH_SCALE_TOLERANCE: a min-max normalised table scene at about 1 m is indistinguishable from
+        metric depth."""
         valid = valid_depth_mask(depth)
-        depth = torch.where(valid, depth, torch.zeros_like(depth))
-        if self.depth_unit == "mm":
-            depth = depth / 1000.0
-        unit = (
-            "LeRobot datasets read depth in mm unless --dataset.depth_output_unit=m (then keep "
-            "--policy.depth_unit=m), simulated envs give metres"
-        )
         frac = valid.flatten(1).float().mean(1)
         if (frac < MIN_VALID_DEPTH_FRACTION).any():
             i = int(frac.argmin())
@@ -256,23 +310,41 @@ class GSTVLACameraProcessorStep(ObservationProcessorStep):
                 f"least {100 * MIN_VALID_DEPTH_FRACTION:.0f}% needed): it carries no geometry. Check "
                 f"that the depth stream is recorded and read (all zero, NaN or inf is no depth)"
             )
+        # LeRobot's decoded invalid return is 0.01 in metres and 10 in millimetres: neither votes on the unit
+        codes = (depth <= LEROBOT_INVALID_DEPTH_M) | ((depth - INVALID_RETURN_MM).abs() < 0.5)
+        vote = valid & ~codes
+        frac = vote.flatten(1).float().mean(1)
+        if (frac < MIN_VALID_DEPTH_FRACTION).any():
+            i = int(frac.argmin())
+            raise ValueError(
+                f"{key}: image {i} has {100 * frac[i]:.2f}% valid depth pixels once LeRobot's decoded invalid "
+                f"returns (0.01 m, {INVALID_RETURN_MM:g} mm) are removed: the sensor saw nothing in range. "
+                "Check the depth camera"
+            )
+        raw = torch.where(vote, depth, float("nan")).flatten(1).nanmedian(dim=1).values
+        units = [self.read_unit(m, key, i) for i, m in enumerate(raw.tolist())]
+        to_m = torch.tensor(
+            [1.0 if u == "m" else 1 / MM_PER_M for u in units], dtype=depth.dtype, device=depth.device
+        ).view(-1, 1, 1, 1)
+        if self.depth_scale is not None:  # a sensor counting other units than LeRobot's assumed mm
+            to_m = to_m * (self.depth_scale / LEROBOT_RAW_DEPTH_M)
+        depth = torch.where(valid, depth * to_m, torch.zeros_like(depth))
+        valid = depth > LEROBOT_INVALID_DEPTH_M
+        depth = torch.where(valid, depth, torch.zeros_like(depth))
         medians = torch.where(valid, depth, float("nan")).flatten(1).nanmedian(dim=1).values
-        lo, hi = PLAUSIBLE_MEDIAN_DEPTH_M
+        ref = self.reference_median_m
         for i, median in enumerate(medians.tolist()):
-            if not lo <= median <= hi:
-                raise ValueError(
-                    f"{key}: median depth {median:.4g} m (image {i}) after reading it as "
-                    f"'{self.depth_unit}' is implausible; {unit}"
-                )
-            ref = self.reference_median_m
             if ref and not ref / DEPTH_SCALE_TOLERANCE <= median <= ref * DEPTH_SCALE_TOLERANCE:
                 raise ValueError(
                     f"{key}: median depth {median:.4g} m (image {i}) is {median / ref:.3g} x the "
-                    f"{ref:.4g} m of the data this policy was trained on: depth in another scale "
-                    f"or unit? {unit}"
+                    f"{ref:.4g} m of the data this policy was trained on: depth in another scale or unit? "
+                    "A RealSense D405 counts 0.1 mm, which LeRobot reads as mm (10 x too far): give "
+                    f"--policy.depth_scale='{{{self.camera}: 0.0001}}', or attach it to the dataset with "
+                    "gstvla-intrinsics --depth_scale=0.0001"
                 )
         if self.reference_median_m is None:
             self.reference_median_m = float(medians.median())
+            self.trained_depth_unit = units[0]
         return depth
 
     def get_config(self) -> dict[str, Any]:
@@ -282,7 +354,9 @@ class GSTVLACameraProcessorStep(ObservationProcessorStep):
             "depth_unit": self.depth_unit,
             "intrinsics": self.intrinsics,
             "require_depth": self.require_depth,
+            "depth_scale": self.depth_scale,
             "reference_median_m": self.reference_median_m,
+            "trained_depth_unit": self.trained_depth_unit,
         }
 
     def transform_features(self, features):
@@ -426,6 +500,7 @@ def camera_step(config: GSTVLAConfig, depth_unit: str | None = None) -> GSTVLACa
         image_size=config.encoder.image_size,
         depth_unit=depth_unit or config.depth_unit,
         intrinsics=config.intrinsics.get(cam),
+        depth_scale=config.depth_scale.get(cam),
         require_depth=config.encoder.depth_source == "observation",
     )
 

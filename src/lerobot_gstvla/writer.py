@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from lerobot_gstvla.depth import depth_as_recorded, metric_depth
 from lerobot_gstvla.keys import CameraKeys
 
 COMMIT_EVERY = 16  # episodes written per durable commit (the module docstring)
@@ -49,34 +50,46 @@ def commit_episodes(ds, episodes: list[list[dict]], **resume_kwargs):
 
 
 def camera_features(camera: str, height: int, width: int, video: bool) -> dict:
-    """LeRobot features of one RGB-D camera: RGB, z-depth in metres (a lossless depth-map image) and K."""
+    """LeRobot features of one RGB-D camera, as LeRobot's recorder writes a RealSense with depth (RGB, and
+    ``<cam>_depth`` uint16 millimetres, both videos or both images), plus the per-frame K a simulator
+    gives."""
     keys = CameraKeys(camera)
+    names = ["height", "width", "channels"]
+    dtype = "video" if video else "image"
     return {
-        keys.image: {
-            "dtype": "video" if video else "image",
-            "shape": (height, width, 3),
-            "names": ["height", "width", "channels"],
-        },
+        keys.image: {"dtype": dtype, "shape": (height, width, 3), "names": names},
         keys.depth: {
-            "dtype": "image",
+            "dtype": dtype,
             "shape": (height, width, 1),
-            "names": ["height", "width", "channels"],
+            "names": names,
             "info": {"is_depth_map": True},
         },
         keys.intrinsics: {"dtype": "float32", "shape": (3, 3), "names": None},
     }
 
 
+def carried_info(feature: dict) -> dict | None:
+    """What a copy of a dataset keeps of a feature's info: the depth-map flag and stored unit, and the
+    camera calibration (gstvla-intrinsics); LeRobot rewrites the codec fields itself."""
+    info = feature.get("info") or {}
+    kept = {k: v for k, v in info.items() if k in ("is_depth_map", "depth_unit") or k.startswith("camera.")}
+    return kept or None
+
+
 def frame_from_item(item: dict, feats: dict) -> dict:
-    """A dataset item (tensors, CHW images in [0, 1], depth (1, H, W) metres) -> an ``add_frame`` dict of
-    the features ``feats`` (HWC uint8 images, depth maps (H, W, 1) float32 metres)."""
+    """A dataset item (tensors, CHW images in [0, 1], depth (1, H, W) metres as read with
+    ``depth_output_unit="m"``) -> an ``add_frame`` dict of the features ``feats`` (HWC uint8 images; depth
+    maps (H, W, 1) in the feature's stored unit: uint16 millimetres for ``depth_unit`` "mm", float32
+    metres otherwise, invalid = 0)."""
     out = {"task": item["task"]}
     for name, spec in feats.items():
         value = item[name]
         if spec["dtype"] in ("image", "video"):
             arr = value.numpy() if isinstance(value, torch.Tensor) else np.asarray(value)
-            if spec.get("info", {}).get("is_depth_map"):
-                out[name] = arr.reshape(spec["shape"]).astype(np.float32)  # (H, W, 1) metres, lossless TIFF
+            info = spec.get("info") or {}
+            if info.get("is_depth_map"):
+                depth = metric_depth(arr.reshape(spec["shape"]).astype(np.float32))  # (H, W, 1) metres
+                out[name] = depth_as_recorded(depth) if info.get("depth_unit") == "mm" else depth
             else:
                 out[name] = np.round(np.clip(arr.transpose(1, 2, 0), 0, 1) * 255).astype(
                     np.uint8

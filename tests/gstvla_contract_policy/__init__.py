@@ -2,7 +2,7 @@
 
 It commands zero motion, and on every call checks that the batch carries the RGB-D contract of the
 envs for each camera ``<cam>`` of its input features: ``observation.images.<cam>`` (B, 3, H, W) in
-[0, 1], ``observation.depth.<cam>`` (B, 1, H, W) metres with valid pixels and no far-plane values,
+[0, 1], ``observation.images.<cam>_depth`` (B, 1, H, W) metres with valid pixels and no far-plane values,
 ``observation.intrinsics.<cam>`` (B, 3, 3) of a centred camera with square pixels (|fx| = fy; LIBERO's
 Hub orientation mirrors the image, so fx < 0 there), ``observation.state`` and one ``task`` per env.
 LeRobot 0.7 admits a policy to ``lerobot-eval`` by the features of its checkpoint: write one with
@@ -79,10 +79,14 @@ class GstvlaContractPolicy(PreTrainedPolicy):
 
     def select_action(self, batch, **kwargs):
         prefix = "observation.images."
-        cams = [k.removeprefix(prefix) for k in self.config.input_features if k.startswith(prefix)]
+        cams = [
+            k.removeprefix(prefix)
+            for k in self.config.input_features
+            if k.startswith(prefix) and not k.endswith("_depth")  # LeRobot's depth map of a camera
+        ]
         assert cams, f"no camera among the input features {list(self.config.input_features)}"
         for cam in cams:
-            rgb, depth = batch[f"observation.images.{cam}"], batch[f"observation.depth.{cam}"]
+            rgb, depth = batch[f"observation.images.{cam}"], batch[f"observation.images.{cam}_depth"]
             K = batch[f"observation.intrinsics.{cam}"]
             b, _, h, w = rgb.shape
             assert rgb.shape[1] == 3 and rgb.min() >= 0.0 and rgb.max() <= 1.0, rgb.shape
@@ -123,7 +127,7 @@ def save_contract_checkpoint(path, camera: str, height: int, width: int, state_d
     cfg = GstvlaContractConfig(
         input_features={
             f"observation.images.{camera}": PolicyFeature(FeatureType.VISUAL, (3, height, width)),
-            f"observation.depth.{camera}": PolicyFeature(FeatureType.VISUAL, (1, height, width)),
+            f"observation.images.{camera}_depth": PolicyFeature(FeatureType.VISUAL, (1, height, width)),
             f"observation.intrinsics.{camera}": PolicyFeature(FeatureType.STATE, (3, 3)),
             "observation.state": PolicyFeature(FeatureType.STATE, (state_dim,)),
         },

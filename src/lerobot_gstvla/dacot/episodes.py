@@ -25,7 +25,8 @@ from lerobot_gstvla.dacot.locators import (
     box_centre_point,
     parse_instruction,
 )
-from lerobot_gstvla.keys import SIM_EE_POSE, SIM_GOAL, SIM_GRIPPER_OPEN, CameraKeys
+from lerobot_gstvla.depth import metric_depth
+from lerobot_gstvla.keys import INFO_INTRINSICS, SIM_EE_POSE, SIM_GOAL, SIM_GRIPPER_OPEN, CameraKeys
 
 
 @dataclass
@@ -106,6 +107,10 @@ class EpisodeBuilder:
         self.cfg, self.meta, self.fps = cfg, meta, meta.fps
         keys = CameraKeys(cfg.camera)
         self.image_key, self.depth_key, self.k_key = keys.image, keys.depth, keys.intrinsics
+        if keys.depth_tensor in meta.features:  # GST-VLA's former depth key, renamed in every frame read
+            logging.warning(
+                "%s is GST-VLA's former depth key: the output writes it as %s", keys.depth_tensor, keys.depth
+            )
         self.seg_key = cfg.segmentation.key or keys.segmentation
         self.ext_key = cfg.demo.extrinsics_key or keys.extrinsics
         self.expert = None
@@ -118,7 +123,16 @@ class EpisodeBuilder:
             )
             self.expert = build_depth_expert(enc).to(cfg.depth.device)
         shape = meta.features[self.image_key]["shape"]
-        self.K = constant_intrinsics(cfg.intrinsics, shape[0], shape[1]) if add_k else None
+        self.add_k = add_k  # write the constant K into every frame (--intrinsics.*)
+        attached = (meta.features[self.image_key].get("info") or {}).get(INFO_INTRINSICS)
+        if add_k:
+            self.K = constant_intrinsics(cfg.intrinsics, shape[0], shape[1])
+        elif attached is not None and self.k_key not in meta.features:
+            self.K = np.asarray(
+                attached, np.float32
+            )  # K of the camera in the dataset's info (gstvla-intrinsics)
+        else:
+            self.K = None
         self.locator, self.warnings = self._locator(), []
         self.tick = lambda stage: None  # progress of the slow per-frame steps (set by the run to the bar)
 
@@ -159,13 +173,17 @@ class EpisodeBuilder:
                 for f, d in zip(frames[i : i + bs], depth, strict=True):
                     f[self.depth_key] = d
                 self.tick(f"depth {min(i + bs, len(frames))}/{len(frames)}")
-        if self.K is not None:
+        if self.add_k:
             for f in frames:
                 f[self.k_key] = torch.from_numpy(self.K)
 
     def episode(self, frames: list[dict]) -> Episode:
-        depth = np.stack([f[self.depth_key][0].numpy() for f in frames]).astype(np.float64)  # (T, H, W) m
-        K = np.stack([f[self.k_key].numpy() for f in frames]).astype(np.float64)  # (T, 3, 3)
+        # (T, H, W) metres, 0 = invalid (also LeRobot's decoded invalid return)
+        depth = metric_depth(np.stack([f[self.depth_key][0].numpy() for f in frames]).astype(np.float64))
+        if self.k_key in frames[0]:
+            K = np.stack([f[self.k_key].numpy() for f in frames]).astype(np.float64)  # (T, 3, 3)
+        else:
+            K = np.repeat(self.K[None].astype(np.float64), len(frames), axis=0)
         instruction = frames[0]["task"]
         target, place_phrase = parse_instruction(instruction)
         masks, place, target_is_place = [None] * len(frames), None, False

@@ -1,7 +1,8 @@
 """LeRobot EnvConfigs: ``--env.type=gstvla_fetch --env.task=<task>`` and ``--env.type=gstvla_libero``.
 
-The Fetch env's raw keys reach the policy as ``observation.images.front`` (RGB), ``observation.depth.front``
-(metres), ``observation.intrinsics.front`` (3x3 K) and ``observation.state`` (see
+The Fetch env's raw keys reach the policy as ``observation.images.front`` (RGB),
+``observation.images.front_depth`` (metres, LeRobot's depth-camera key, renamed from the env's
+``observation.depth.front`` by :class:`RGBDFeaturesStep`), ``observation.intrinsics.front`` (3x3 K) and ``observation.state`` (see
 :mod:`lerobot_gstvla.envs.fetch`); actions are Fetch's 4-D world-frame end-effector deltas + gripper.
 
 LeRobot 0.7 builds every env from ``EnvConfig.sim_settings()`` through one of its simulator integrations.
@@ -26,7 +27,7 @@ from lerobot.envs.configs import EnvConfig
 from lerobot.processor import ObservationProcessorStep, PolicyProcessorPipeline, ProcessorStepRegistry
 
 from lerobot_gstvla.envs.tasks import FPS, TASKS
-from lerobot_gstvla.keys import ACTION, OBS_DEPTH, OBS_STATE, CameraKeys
+from lerobot_gstvla.keys import ACTION, OBS_DEPTH_TENSOR, OBS_STATE, CameraKeys
 
 ENVHUB_FILE = Path(__file__).with_name("env.py")  # the EnvHub entry LeRobot loads (make_env)
 
@@ -40,7 +41,7 @@ def rgbd_features_map(camera: str) -> dict[str, str]:
         ACTION: ACTION,
         "agent_pos": OBS_STATE,
         f"pixels/{camera}": keys.image,
-        f"depth.{camera}": keys.depth,
+        f"depth.{camera}": keys.depth_tensor,  # renamed to keys.depth by RGBDFeaturesStep
         f"intrinsics.{camera}": keys.intrinsics,
     }
 
@@ -52,7 +53,7 @@ def rgbd_sim_features(
     keys = CameraKeys(camera)
     return {
         keys.image: [height, width, 3],  # uint8 HWC, as LeRobot's sims give RGB
-        keys.depth: [1, height, width],  # float32 metres, 0 = invalid
+        keys.depth_tensor: [1, height, width],  # float32 metres, 0 = invalid
         keys.intrinsics: [3, 3],
         OBS_STATE: [state_dim],
         ACTION: [action_dim],
@@ -81,22 +82,27 @@ def envhub_settings(
 @ProcessorStepRegistry.register(name="gstvla_rgbd_features")
 @dataclass
 class RGBDFeaturesStep(ObservationProcessorStep):
-    """Declares ``observation.depth.<cam>`` as an image feature; the values pass through unchanged.
+    """Renames an env's depth, ``observation.depth.<cam>`` (a float tensor: LeRobot's simulator layer
+    types every ``observation.images.*`` as uint8 RGB), to LeRobot's depth-camera key
+    ``observation.images.<cam>_depth`` and declares it an image feature; the values pass unchanged.
 
-    LeRobot's simulator layer types every non-RGB array as a state, and ``lerobot-eval`` requires a state
-    of a checkpoint to match the env's shape exactly, while images may differ in size (the policy's
-    preprocessor resizes them). A depth map is an image: typed so, a checkpoint trained on 128 px
-    depth evaluates on an env rendering 224 px (the preprocessor resizes RGB and depth and rescales K).
+    ``lerobot-eval`` requires a state of a checkpoint to match the env's shape exactly, while images may
+    differ in size (the policy's preprocessor resizes them). A depth map is an image: typed so, a
+    checkpoint trained on 128 px depth evaluates on an env rendering 224 px (the preprocessor resizes RGB
+    and depth and rescales K).
     """
 
     def observation(self, obs: dict[str, Any]) -> dict[str, Any]:
+        for key in [k for k in obs if k.startswith(f"{OBS_DEPTH_TENSOR}.")]:
+            obs[CameraKeys(CameraKeys.camera_of(key)).depth] = obs.pop(key)
         return obs
 
     def transform_features(self, features):
         obs = features[PipelineFeatureType.OBSERVATION]
-        for key, feature in obs.items():
-            if key.startswith(f"{OBS_DEPTH}."):
-                obs[key] = PolicyFeature(FeatureType.VISUAL, feature.shape)
+        for key in [k for k in obs if k.startswith(f"{OBS_DEPTH_TENSOR}.")]:
+            obs[CameraKeys(CameraKeys.camera_of(key)).depth] = PolicyFeature(
+                FeatureType.VISUAL, obs.pop(key).shape
+            )
         return features
 
 

@@ -128,7 +128,7 @@ class GSTVLAModel(nn.Module):
         if depth is None and self.depth_expert is None:
             raise ValueError(
                 "no depth in the inputs and encoder.depth_source='observation': give "
-                "observation.depth.<cam>, or set encoder.depth_source='expert'"
+                "observation.images.<cam>_depth, or set encoder.depth_source='expert'"
             )
         with torch.no_grad():  # the encoders are frozen constants of the trainable model
             if depth is None:

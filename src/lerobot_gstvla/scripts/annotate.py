@@ -7,7 +7,7 @@
 
 Every frame of the output holds the input's features plus ``observation.dacot`` (33,) float32 and
 ``observation.dacot_valid`` (33,) bool (layout: ``dacot/schema.py``), and, when the input lacks them,
-``observation.depth.<camera>`` (a depth-map image feature in metres, from the frozen depth expert) and
+``observation.images.<camera>_depth`` (a depth-map image feature in metres, from the frozen depth expert) and
 ``observation.intrinsics.<camera>`` (3, 3). The output is built in ``.<name>.partial`` next to the output
 root and renamed at the end, so the input is never touched and a killed run leaves no half dataset;
 rerunning the same command resumes from the last finished episode. ``--in_place=true`` writes over the
@@ -32,13 +32,14 @@ from lerobot_gstvla.dacot.annotator import AnnotatorConfig, annotate_episode
 from lerobot_gstvla.dacot.episodes import EpisodeBuilder, EpisodeSourceConfig
 from lerobot_gstvla.dacot.schema import DACOT_DIM, FIELDS, THOUGHTS
 from lerobot_gstvla.keys import (
+    INFO_INTRINSICS,
     OBS_DACOT,
     OBS_DACOT_VALID,
     CameraKeys,
 )
 from lerobot_gstvla.scripts.cli_args import LocalDatasetArg
 from lerobot_gstvla.scripts.interrupt import StopRequest
-from lerobot_gstvla.writer import COMMIT_EVERY, EpisodeWriter, frame_from_item
+from lerobot_gstvla.writer import COMMIT_EVERY, EpisodeWriter, carried_info, frame_from_item
 
 PROGRESS_FILE = "meta/gstvla_annotate.json"
 DEFAULT_FEATURES = ("timestamp", "frame_index", "episode_index", "index", "task_index")
@@ -76,9 +77,10 @@ def output_features(meta, cfg: AnnotateConfig) -> tuple[dict, bool, bool]:
         if name in DEFAULT_FEATURES or name in (OBS_DACOT, OBS_DACOT_VALID):
             continue
         spec = {"dtype": ft["dtype"], "shape": tuple(ft["shape"]), "names": ft.get("names")}
-        if name in meta.depth_keys:
-            spec["info"] = {"is_depth_map": True}
-        feats[name] = spec
+        info = carried_info(ft)
+        if info:
+            spec["info"] = info
+        feats[keys.depth if name == keys.depth_tensor else name] = spec  # the output takes LeRobot's key
     h, w = (
         feats[image_key]["shape"][:2] if feats[image_key]["shape"][-1] == 3 else feats[image_key]["shape"][1:]
     )
@@ -97,15 +99,18 @@ def output_features(meta, cfg: AnnotateConfig) -> tuple[dict, bool, bool]:
             "names": ["height", "width", "channels"],
             "info": {"is_depth_map": True},
         }
-    add_k = k_key not in feats
+    attached = INFO_INTRINSICS in (feats[image_key].get("info") or {})
+    add_k = k_key not in feats and not attached
     given = cfg.intrinsics.fovy is not None or cfg.intrinsics.matrix is not None
     if add_k and not given:
         raise ValueError(
-            f"the dataset has no {k_key}: give --intrinsics.fovy=<deg> or "
+            f"the dataset has no {k_key} and no {INFO_INTRINSICS} in the info of {image_key}: attach K with "
+            f"gstvla-intrinsics --dataset.root=<dir> --camera={cam} ..., or give --intrinsics.fovy=<deg> or "
             "--intrinsics.matrix='[[fx,0,cx],[0,fy,cy],[0,0,1]]' (pixels of the stored image)"
         )
     if not add_k and given:
-        raise ValueError(f"the dataset already has {k_key}; drop --intrinsics.*")
+        where = k_key if k_key in feats else f"{INFO_INTRINSICS} in the info of {image_key}"
+        raise ValueError(f"the dataset already has K ({where}); drop --intrinsics.*")
     if add_k:
         feats[k_key] = {"dtype": "float32", "shape": (3, 3), "names": None}
     feats[OBS_DACOT] = {"dtype": "float32", "shape": (DACOT_DIM,), "names": None}
@@ -220,6 +225,8 @@ def annotate(cfg: AnnotateConfig) -> Path:
         raise FileExistsError(f"--output_root={out} exists; choose a new directory")
     src = LeRobotDataset(cfg.dataset.repo_id, root=input_root, depth_output_unit="m")
     feats, add_depth, add_k = output_features(src.meta, cfg)
+    keys = CameraKeys(cfg.camera)
+    legacy = keys.depth_tensor
     builder = EpisodeBuilder(cfg, src.meta, add_depth, add_k)
     repo_id = cfg.output_repo_id or cfg.dataset.repo_id
     writer = _open_partial(cfg, partial, feats, src.meta, repo_id)
@@ -239,6 +246,9 @@ def annotate(cfg: AnnotateConfig) -> Path:
                     break
                 t0 = time.perf_counter()
                 frames = [src[int(i)] for i in range(starts[ep], starts[ep + 1])]
+                for f in frames:  # a dataset of GST-VLA's former depth key: written with LeRobot's
+                    if legacy in f:
+                        f[keys.depth] = f.pop(legacy)
                 t1 = time.perf_counter()
                 builder.add_depth_and_k(frames)
                 t2 = time.perf_counter()

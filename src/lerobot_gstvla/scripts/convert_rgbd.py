@@ -4,7 +4,7 @@
         --dataset.root=DIR2 [--depth_scale=1000] [--depth_kind=z|ray] [--image_size=128] [--camera=front]
 
 One episode per sequence; every frame holds ``observation.images.<camera>`` (RGB),
-``observation.depth.<camera>`` (z-depth in metres, 0 = invalid) and ``observation.intrinsics.<camera>``
+``observation.images.<camera>_depth`` (z-depth in metres, 0 = invalid) and ``observation.intrinsics.<camera>``
 (K of the stored image), with an empty task and no state or action. ``--image_size`` centre-crops to a
 square and resizes (K follows), as a robot dataset to mix with needs (``gstvla-mix-rgbd``). The layouts
 and their files: :mod:`lerobot_gstvla.rgbd`. A missing or unreadable file is an error naming it.

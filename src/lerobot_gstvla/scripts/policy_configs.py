@@ -30,7 +30,7 @@ from lerobot_gstvla.model.presets import STAGE_SCHEDULES
 OUT = Path(__file__).resolve().parents[3] / "policies_config"
 PAPER_STAGES, TINY_STAGES = STAGE_SCHEDULES["paper"], STAGE_SCHEDULES["tiny"]  # steps, batch per process
 TRAIN_COMMON = {
-    "dataset": {"repo_id": "local/gstvla_fetch", "depth_output_unit": "m"},
+    "dataset": {"repo_id": "local/gstvla_fetch"},  # LeRobot decodes depth to mm; the policy reads the unit
     "trackio": {"enable": False},
 }
 

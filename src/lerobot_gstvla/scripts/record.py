@@ -3,8 +3,8 @@
     gstvla-record --env.type=gstvla_fetch --env.task=pick_place --episodes=50 \\
         --dataset.repo_id=local/fetch_pick_place --dataset.root=DIR
 
-Every frame holds the policy inputs (RGB, metric depth as a lossless depth-map feature, intrinsics,
-state), the expert's action, the instruction as the task, and the simulator ground truth that offline
+Every frame holds the policy inputs (RGB; depth as LeRobot's recorder writes a RealSense,
+``observation.images.<cam>_depth`` in uint16 millimetres with 0 = invalid; intrinsics; state), the expert's action, the instruction as the task, and the simulator ground truth that offline
 DA-CoT annotation needs under ``sim.*`` keys (see docs/simulation.md for keys and conventions).
 
 ``--env.task`` may list several tasks (``--env.task=reach,push,pick_place,pick_color``): the kept
@@ -64,6 +64,7 @@ from lerobot.envs.configs import EnvConfig
 from tqdm import tqdm
 
 import lerobot_gstvla  # noqa: F401  (registers --env.type=gstvla_fetch)
+from lerobot_gstvla.depth import depth_as_recorded
 from lerobot_gstvla.envs.configs import GstvlaFetchEnvConfig
 from lerobot_gstvla.envs.experts import make_expert
 from lerobot_gstvla.envs.fetch import CAMERA, GstvlaFetchEnv
@@ -96,7 +97,9 @@ KEYS = CameraKeys(CAMERA)
 class RecordDatasetConfig:
     repo_id: str = "local/fetch_pick_place"  # dataset id (local; nothing is pushed)
     root: str | None = None  # dataset directory; None = $HF_LEROBOT_HOME/<repo_id>
-    video: bool = True  # RGB as MP4 video (depth is always lossless float32 TIFF images)
+    video: bool = (
+        True  # RGB and depth as videos (depth: LeRobot's 12-bit depth codec), else PNG / TIFF images
+    )
     image_writer_threads: int = 2  # threads writing frame images to disk while the simulation runs
 
 
@@ -254,7 +257,7 @@ def frame_dict(
     s = env.sim_state()
     frame = {
         KEYS.image: obs["pixels"][CAMERA],
-        KEYS.depth: obs[f"depth.{CAMERA}"].transpose(1, 2, 0),  # (H, W, 1) metres
+        KEYS.depth: depth_as_recorded(obs[f"depth.{CAMERA}"].transpose(1, 2, 0)),  # (H, W, 1) uint16 mm
         KEYS.intrinsics: obs[f"intrinsics.{CAMERA}"],
         OBS_STATE: obs["agent_pos"],
         ACTION: action.astype(np.float32),

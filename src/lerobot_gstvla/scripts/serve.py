@@ -16,7 +16,7 @@ import signal
 
 import numpy as np
 
-from lerobot_gstvla.keys import OBS_DEPTH, OBS_INTRINSICS, CameraKeys
+from lerobot_gstvla.keys import OBS_INTRINSICS, CameraKeys
 
 WARMUP_DEPTH_M = 1.0  # the warm-up plane's distance
 
@@ -25,18 +25,18 @@ def warmup_values(features) -> dict[str, np.ndarray]:
     """A valid observation for each served feature: grey RGB, a plane at WARMUP_DEPTH_M, a pinhole K whose
     focal length is the image width (a 53-degree field of view), zeros elsewhere."""
     sizes = {}
-    for f in features:  # the camera name is the last dotted part, e.g. observation.images.front -> front
-        if f.kind == "rgb":
+    for f in features:  # observation.images.front, observation.images.front_depth -> front
+        if f.kind == "rgb" and not CameraKeys.is_depth(f.name):
             sizes[CameraKeys.camera_of(f.name)] = f.shape[:2]
-        elif f.name.startswith(f"{OBS_DEPTH}.") and len(f.shape) == 3:
+        elif CameraKeys.is_depth(f.name) and len(f.shape) == 3:
             sizes.setdefault(CameraKeys.camera_of(f.name), f.shape[1:])
     values = {}
     for f in features:
         cam = CameraKeys.camera_of(f.name)
-        if f.kind == "rgb":
-            values[f.name] = np.full(f.shape, 128, dtype=np.uint8)
-        elif f.name.startswith(f"{OBS_DEPTH}."):
+        if CameraKeys.is_depth(f.name):
             values[f.name] = np.full(f.shape, WARMUP_DEPTH_M, dtype=f.dtype)
+        elif f.kind == "rgb":
+            values[f.name] = np.full(f.shape, 128, dtype=np.uint8)
         elif f.name.startswith(f"{OBS_INTRINSICS}.") and cam in sizes:
             h, w = sizes[cam]
             values[f.name] = np.array([[w, 0, w / 2], [0, w, h / 2], [0, 0, 1]], dtype=f.dtype)
