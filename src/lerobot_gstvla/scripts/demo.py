@@ -44,21 +44,21 @@ class DemoConfig:
     output_dir: str = "outputs/demo"
     tasks: str = "reach,push,pick_place,pick_color"
     # training demonstrations, cycling through the tasks. At the same 2400 steps, 48 / 96 / 192 episodes
-    # gave a held-out L_flow of 0.71-0.74 / 0.57 / 0.35 and parse 87-92 / 95 / 97 % (docs/experiments.md,
+    # gave a held-out L_flow of 0.71-0.74 / 0.57 / 0.35 and parse 87-92 / 95 / 97 percent (docs/experiments.md,
     # gstvla-compare); recording and annotation scale with it (3.5 min for 48 on the idle 2-core CPU)
     episodes: int = 96
     # episodes of a task per cycle (gstvla-record --task_weights; the others: 1). '{reach: 4}' with 84
-    # episodes gives reach 22 % of the frames instead of 7 %: measured, reach stayed at 35 %
+    # episodes gives reach 22 percent of the frames instead of 7 percent: measured, reach stayed at 35 percent
     # (docs/experiments.md)
     task_weights: dict[str, int] = field(default_factory=dict)
     heldout_episodes: int = 8  # demonstrations for the DA-CoT accuracy (never trained on)
     # training demonstrations only (gstvla-record's docs): frames after the success step with the expert
     # holding, and noise on the executed displacement with the expert's clean action recorded. Off: at
-    # this budget 5 hold steps with 0.2 noise lowered success from 20 % to 12.5 % (docs/experiments.md, measured)
+    # this budget 5 hold steps with 0.2 noise lowered success from 20 percent to 12.5 percent (docs/experiments.md, measured)
     hold_steps: int = 0
     action_noise: float = 0.0
     # the env's state with the gripper's velocities (8-D); false: positions only (4-D). Measured
-    # (docs/experiments.md, "What limits control: the first step"): 17.5 % without, within the 8-D runs
+    # (docs/experiments.md, "What limits control: the first step"): 17.5 percent without, within the 8-D runs
     state_velocity: bool = True
     image_size: int = 128  # recorded resolution (the tiny preset's model resolution); RGB stored as PNG
     # frames, not video: random access to video frames costs more than a training step here
@@ -74,7 +74,7 @@ class DemoConfig:
     # and the same 80 seeds it changed overall success by +5, +11, -3, -1 points (docs/experiments.md),
     # within the spread, at 5x the inferences, so the demo keeps the tiny preset's 5
     n_action_steps: int = 5
-    eval_episodes: int = 20  # per task, on the same seeds for every policy (95% Wilson interval in the table)
+    eval_episodes: int = 20  # per task, on the same seeds for every policy (95 percent Wilson interval in the table)
     eval_batch_size: int = 5
     episode_length: int | None = None  # None: each task's own time limit (evaluation and DAgger rollouts)
     cot_frames: int = 40  # held-out frames for DA-CoT accuracy and latency
