@@ -6,6 +6,8 @@
   ``front_depth`` raw uint16 millimetres (0 = no return), both videos by default, no intrinsics.
 - :func:`libero_dataset`: the layout of LeRobot's LIBERO datasets (``lerobot/libero``): two RGB cameras
   ``image`` (agentview) and ``wrist_image``, an 8-D state, a 7-D action, no depth, no K.
+- :func:`add_end_effector_poses`: what a user adds to a joint-only recording for DA-CoT annotation (the
+  end-effector pose and the camera pose, with LeRobot's ``add_features``).
 
 The scene is a table plane with a box at a known pixel and depth, so tests can check geometry by hand.
 """

@@ -112,9 +112,14 @@ def test_colour_edges_by_hand():
     # float RGB in [0, 1] (as LeRobot returns it) is the same image
     rgb = np.repeat(grey[..., None], 3, axis=2).astype(np.float32) / 255.0
     np.testing.assert_array_equal(colour_edges(rgb), expected)
-    # grey noise of std 3 only: Sobel magnitudes stay under the floor of 40 (a step of 10 grey levels)
+    # noise of std 3 in each channel: the largest channel's Sobel magnitude stays under the floor of 48
     noise = np.clip(128 + np.random.default_rng(1).normal(0, 3, (64, 64, 3)), 0, 255).astype(np.uint8)
     assert colour_edges(noise).mean() < 0.01
+    # a red box on a grey table of the same luminance (0.299 R + 0.587 G + 0.114 B = 90): no grey edge,
+    # an edge of 4 x 110 in R all the same
+    table = np.full((8, 10, 3), 90, np.uint8)
+    table[:, 5:] = (200, 33, 73)
+    np.testing.assert_array_equal(colour_edges(table), expected)
 
 
 # --- the verdicts on synthetic frames ------------------------------------------------------------------

@@ -161,3 +161,26 @@ def test_a_depth_map_with_no_return_is_an_error():
         ValueError, match=r"0.00% valid depth pixels once LeRobot's decoded invalid returns \(0.01 m, 10 mm\)"
     ):
         step.observation({"observation.images.front": img, DEPTH: nothing})
+
+
+def test_a_policy_of_expert_depth_never_reads_the_observed_depth(so101):
+    from dataclasses import replace
+
+    from tiny_models import TINY_DEPTH
+
+    ds = _dataset(so101)
+    base = GSTVLAConfig.tiny()
+    expert = replace(
+        base.encoder,
+        depth_source="expert",
+        depth_random_init=True,
+        depth_config_overrides=TINY_DEPTH,
+        depth_input_size=56,
+    )
+    _, policy, pre = _policy(ds, encoder=expert)
+    batch = pre(next(iter(torch.utils.data.DataLoader(ds, batch_size=2))))
+    assert DEPTH in batch  # the data has depth (a simulator renders it too) ...
+    assert policy._inputs(batch, training=True).depth is None  # ... the model takes the expert's
+    _, observed, pre = _policy(ds)
+    batch = pre(next(iter(torch.utils.data.DataLoader(ds, batch_size=2))))
+    assert torch.equal(observed._inputs(batch, training=True).depth, batch[DEPTH])  # depth_source=observation

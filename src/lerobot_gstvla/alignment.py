@@ -20,14 +20,15 @@ So, in several (rgb, depth) frames:
   box 2 cm proud of a table 60 cm away (3.3 %) is an edge. Measured: 1 % and 2 % depth noise still give
   "aligned" (score 1.0 and 0.99 at (0, 0)); without the median and the run filter 1 % noise alone put
   the aligned score at 0.30.
-- :func:`colour_edges`: the Sobel magnitude of the grey image (0-255) above ``COLOUR_EDGE_FRACTION``
+- :func:`colour_edges`: the largest Sobel magnitude over the colour channels (0-255; a red box on a
+  grey table of equal luminance has no grey edge) above ``COLOUR_EDGE_FRACTION``
   (1/4) of the frame's ``COLOUR_EDGE_PERCENTILE`` (99.5th) percentile magnitude and at least
-  ``COLOUR_EDGE_MIN`` (40: a step of 10 grey levels, Sobel gives 4 x the step), dilated by 1 px. Relative
+  ``COLOUR_EDGE_MIN`` (48: a step of 12 levels, Sobel gives 4 x the step), dilated by 1 px. Relative
   to the frame's strong edges, so that it follows the exposure and the contrast of the scene and counts
   an outline of a quarter of the strongest contrast; a high percentile rather than the maximum, so that
-  a few saturated specks do not set it; an absolute floor so that sensor noise (grey noise of std 3
-  gives Sobel components of std ~10; a magnitude over 40 has a chance under 1e-3) is not taken for
-  edges in a frame without contrast.
+  a few saturated specks do not set it; an absolute floor so that sensor noise (std 3 per channel gives
+  Sobel components of std ~10; the largest of the three channels' magnitudes exceeds 48 at 8e-5 of the
+  pixels, 40 at 2e-3, measured on 256 x 256 noise) is not taken for edges in a frame without contrast.
 - :func:`edge_agreement`: for every integer shift (dy, dx) in [-max_shift, max_shift]^2, the share of
   depth-edge pixels (i, j) whose shifted position (i + dy, j + dx) is a colour edge, summed over the
   frames (pixels shifted off the image are not counted). Convention: the best shift carries the depth
@@ -99,7 +100,7 @@ DEPTH_JUMP_REL = 0.03  # a depth edge: a jump to a valid 4-neighbour above 3 % o
 MIN_EDGE_RUN = 10  # ... in an 8-connected run of at least 10 edge pixels (isolated jumps are noise)
 COLOUR_EDGE_FRACTION = 0.25  # a colour edge: Sobel magnitude above 1/4 of the frame's strong edges ...
 COLOUR_EDGE_PERCENTILE = 99.5  # ... its 99.5th percentile magnitude ...
-COLOUR_EDGE_MIN = 40.0  # ... and at least 40 (a 10 grey-level step; Sobel gives 4 x the step)
+COLOUR_EDGE_MIN = 48.0  # ... and at least 48 (a step of 12 levels; Sobel gives 4 x the step)
 MIN_DEPTH_EDGES = 200  # fewer depth-edge pixels over all frames: "undetermined"
 SCORE_FLOOR = 0.4  # the best score must reach this share of depth edges on colour edges
 CONTRAST = 2.0  # ... and this multiple of the median score over all shifts (else a flat map)
@@ -174,23 +175,24 @@ def depth_edges(depth_m: np.ndarray, rel: float = DEPTH_JUMP_REL, min_run: int =
     return edges
 
 
-def _grey(rgb: np.ndarray) -> np.ndarray:
-    """float32 (H, W) grey in [0, 255] of an RGB image: uint8 (H, W, 3), or float in [0, 1]."""
+def _channels(rgb: np.ndarray) -> np.ndarray:
+    """float32 (H, W, 3) in [0, 255] of an RGB image: uint8 (H, W, 3), or float in [0, 1]."""
     img = np.asarray(rgb)
     if img.ndim != 3 or img.shape[-1] != 3:
         raise ValueError(f"rgb must be (H, W, 3), got shape {img.shape}")
-    img = img.astype(np.float32) if img.dtype == np.uint8 else np.asarray(img, np.float32) * 255.0
-    return cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+    return img.astype(np.float32) if img.dtype == np.uint8 else np.asarray(img, np.float32) * 255.0
 
 
 def colour_edges(rgb: np.ndarray) -> np.ndarray:
-    """bool (H, W): Sobel magnitude of the grey image above max(COLOUR_EDGE_MIN, COLOUR_EDGE_FRACTION x
-    its COLOUR_EDGE_PERCENTILE-th percentile), dilated by 1 px (a 3 x 3 square). ``rgb``: uint8
-    (H, W, 3) or float (H, W, 3) in [0, 1]. Why this threshold: the module docstring."""
-    grey = _grey(rgb)
-    gx = cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3, borderType=cv2.BORDER_REPLICATE)
-    gy = cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3, borderType=cv2.BORDER_REPLICATE)
-    mag = np.hypot(gx, gy)
+    """bool (H, W): the largest Sobel magnitude over the three colour channels above
+    max(COLOUR_EDGE_MIN, COLOUR_EDGE_FRACTION x its COLOUR_EDGE_PERCENTILE-th percentile), dilated by 1 px
+    (a 3 x 3 square). Per channel, not of the grey image: a red box on a grey table of the same
+    luminance has edges in R and B and none in grey. ``rgb``: uint8 (H, W, 3) or float (H, W, 3) in
+    [0, 1]. Why this threshold: the module docstring."""
+    img = _channels(rgb)
+    gx = cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3, borderType=cv2.BORDER_REPLICATE)  # (H, W, 3)
+    gy = cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3, borderType=cv2.BORDER_REPLICATE)
+    mag = np.hypot(gx, gy).max(axis=-1)  # (H, W)
     threshold = max(COLOUR_EDGE_MIN, COLOUR_EDGE_FRACTION * float(np.percentile(mag, COLOUR_EDGE_PERCENTILE)))
     edges = (mag > threshold).astype(np.uint8)
     return cv2.dilate(edges, np.ones((3, 3), np.uint8)).astype(bool)

@@ -285,7 +285,7 @@ class GSTVLAConfig(PreTrainedConfig, ModelSections):
                 f"no intrinsics for camera {cam!r}: the data has no {keys.intrinsics} and no "
                 f"{INFO_INTRINSICS} in the info of {image_key} (attach K with gstvla-intrinsics), and "
                 f"--policy.intrinsics has no entry {cam!r}; give K as "
-                f"--policy.intrinsics='{{{cam}: [[fx,0,cx],[0,fy,cy],[0,0,1]]}}'"
+                f"--policy.intrinsics='{{\"{cam}\": [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]}}' (JSON)"
             )
         if cam in self.intrinsics and keys.intrinsics not in self.input_features:
             _, height, width = self.input_features[image_key].shape

@@ -219,7 +219,8 @@ class GSTVLAPolicy(PreTrainedPolicy):
                 batch, OBS_LANGUAGE_TOKENS, "run the gstvla preprocessor on a batch with 'task'"
             ),
             instruction_mask=self._require(batch, OBS_LANGUAGE_ATTENTION_MASK, "run the gstvla preprocessor"),
-            depth=batch.get(keys.depth),
+            # with encoder.depth_source=expert the depth expert's prediction, even where the data has depth
+            depth=batch.get(keys.depth) if self.config.encoder.depth_source == "observation" else None,
         )
         dtype = self.config.dtype
         if dtype is not None:  # float inputs in the model's dtype; token ids and masks stay as they are

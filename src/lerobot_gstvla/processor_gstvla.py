@@ -75,15 +75,16 @@ def _rows(mask: torch.Tensor) -> list[int]:
 
 
 def check_intrinsics(K: torch.Tensor, key: str, height: int, width: int) -> None:
-    """K (B, 3, 3) of images of (height, width) pixels: finite, fx, fy > 0, last row [0, 0, 1], nothing
-    below the diagonal (a transposed K has cx, cy there), principal point inside the image."""
+    """K (B, 3, 3) of images of (height, width) pixels: finite, fx != 0 (negative for a left-right
+    mirrored image: LeRobot's LIBERO orientation), fy > 0, last row [0, 0, 1], nothing below the diagonal
+    (a transposed K has cx, cy there), principal point inside the image and near its centre."""
     fix = "give the pinhole K of the image as stored: [[fx, s, cx], [0, fy, cy], [0, 0, 1]] in pixels"
     if not torch.isfinite(K).all():
         rows = _rows(~torch.isfinite(K).flatten(1).all(1))
         raise ValueError(f"{key}: K has non-finite entries in rows {rows}; {fix}")
-    if (K[:, 0, 0] <= 0).any() or (K[:, 1, 1] <= 0).any():
+    if (K[:, 0, 0] == 0).any() or (K[:, 1, 1] <= 0).any():
         raise ValueError(
-            f"{key}: focal lengths fx, fy must be > 0, got fx={K[:, 0, 0].tolist()}, "
+            f"{key}: focal lengths must be fx != 0 (< 0 for a mirrored image) and fy > 0, got fx={K[:, 0, 0].tolist()}, "
             f"fy={K[:, 1, 1].tolist()}; {fix}"
         )
     lower = torch.stack([K[:, 1, 0], K[:, 2, 0], K[:, 2, 1]], -1)
@@ -339,7 +340,7 @@ class GSTVLACameraProcessorStep(ObservationProcessorStep):
                     f"{key}: median depth {median:.4g} m (image {i}) is {median / ref:.3g} x the "
                     f"{ref:.4g} m of the data this policy was trained on: depth in another scale or unit? "
                     "A RealSense D405 counts 0.1 mm, which LeRobot reads as mm (10 x too far): give "
-                    f"--policy.depth_scale='{{{self.camera}: 0.0001}}', or attach it to the dataset with "
+                    f"--policy.depth_scale='{{\"{self.camera}\": 0.0001}}', or attach it to the dataset with "
                     "gstvla-intrinsics --depth_scale=0.0001"
                 )
         if self.reference_median_m is None:

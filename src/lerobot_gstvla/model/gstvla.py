@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import torch
 from torch import Tensor, nn
+from torch.profiler import record_function
 
 from .action_expert import FlowMatchingActionExpert
 from .config import GSTVLAModelConfig
@@ -167,7 +168,11 @@ class GSTVLAModel(nn.Module):
             raise ValueError("training needs actions and action_is_pad")
         w = self.cfg.loss
         images, depth_in, K, frame_ids = self.augment_views(x)
-        p = self.perceive(images, K, depth_in, frame_ids)
+        # record_function labels: the forward by module in a profile (bench/train.py); free otherwise
+        with record_function("gstvla.encode"):
+            semantic, depth_used = self.encode(images, depth_in, frame_ids)
+        with record_function("gstvla.gst"):
+            p = self.tokenize(semantic, depth_used, K)
         zero = p.gst.pooled.new_zeros(())
         use_cot = self.cfg.reasoning.use_cot and x.cot_ids is not None and w.cot_weight > 0
         robot = ~x.action_is_pad.all(dim=1)  # (B,) frames with at least one action target
@@ -180,30 +185,33 @@ class GSTVLAModel(nn.Module):
                 return t if t is None or keep is None else t[keep]
 
             g = p.gst
-            r = self.reasoning(
-                rows(g.pooled),
-                rows(p.semantic),
-                rows(g.raw_tokens),
-                rows(g.raw_mask),
-                rows(x.instruction_ids),
-                rows(x.instruction_mask),
-                rows(state),
-                cot_ids=rows(x.cot_ids) if use_cot else None,
-                cot_mask=rows(x.cot_mask) if use_cot else None,
-            )
-            flow, aux = self.expert.loss(
-                rows(x.actions),
-                rows(x.action_is_pad),
-                rows(state),
-                r.hidden,
-                r.hidden_mask,
-                r.action_tokens,
-            )
+            with record_function("gstvla.reasoning"):
+                r = self.reasoning(
+                    rows(g.pooled),
+                    rows(p.semantic),
+                    rows(g.raw_tokens),
+                    rows(g.raw_mask),
+                    rows(x.instruction_ids),
+                    rows(x.instruction_mask),
+                    rows(state),
+                    cot_ids=rows(x.cot_ids) if use_cot else None,
+                    cot_mask=rows(x.cot_mask) if use_cot else None,
+                )
+            with record_function("gstvla.expert"):
+                flow, aux = self.expert.loss(
+                    rows(x.actions),
+                    rows(x.action_is_pad),
+                    rows(state),
+                    r.hidden,
+                    r.hidden_mask,
+                    r.action_tokens,
+                )
             balance, balance_loss = aux["load_balance"], aux["load_balance_loss"]
             cot = r.cot_loss if use_cot else zero
         depth = zero  # after the expert: its noise and times are drawn first, whatever the depth settings
         if p.gst.field is not None and w.depth_weight > 0:
-            depth, _ = depth_render_loss(p.gst.field, p.depth, K, self.cfg.render)
+            with record_function("gstvla.render_loss"):
+                depth, _ = depth_render_loss(p.gst.field, p.depth, K, self.cfg.render)
         total = w.flow_weight * flow + w.cot_weight * cot + w.depth_weight * depth + balance_loss
         terms = {
             "loss": total,
