@@ -74,9 +74,7 @@ class DemoConfig:
     # and the same 80 seeds it changed overall success by +5, +11, -3, -1 points (docs/experiments.md),
     # within the spread, at 5x the inferences, so the demo keeps the tiny preset's 5
     n_action_steps: int = 5
-    eval_episodes: int = (
-        20  # per task, on the same seeds for every policy (95 percent Wilson interval in the table)
-    )
+    eval_episodes: int = 20  # per task, on the same seeds for every policy (95 percent Wilson interval)
     eval_batch_size: int = 5
     episode_length: int | None = None  # None: each task's own time limit (evaluation and DAgger rollouts)
     cot_frames: int = 40  # held-out frames for DA-CoT accuracy and latency
