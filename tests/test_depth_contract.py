@@ -4,8 +4,6 @@ real-data faults are errors that name the key and the fix."""
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
 import pytest
 import torch
@@ -13,7 +11,7 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.policies.factory import make_policy, make_pre_post_processors
 from lerobot_layouts import BOX_MM, TABLE_MM, box_scene, so101_realsense_dataset
-from synthetic_data import FPS, make_dataset
+from synthetic_data import FPS
 
 import lerobot_policy_gstvla  # noqa: F401
 from lerobot_gstvla.configuration_gstvla import GSTVLAConfig
@@ -114,25 +112,41 @@ def test_a_depth_map_is_never_an_rgb_camera_and_needs_its_rgb():
     assert cfg.rgb_camera_keys() == ["observation.images.top", "observation.images.wrist"]
 
 
-def test_batches_and_checkpoint_configs_of_the_former_depth_key_keep_loading(tmp_path):
+def test_a_dataset_and_a_checkpoint_config_of_the_former_depth_key_keep_loading(tmp_path):
+    import synthetic_data as sd
+
+    legacy_key = "observation.depth.front"  # what gstvla-record wrote before it took LeRobot's key
+    rename = lambda d: {(legacy_key if k == DEPTH else k): v for k, v in d.items()}  # noqa: E731
     root = tmp_path / "legacy"
-    make_dataset(root, episodes=1, frames=4)
-    assert DEPTH in json.loads((root / "meta" / "info.json").read_text())["features"]
+    ds = LeRobotDataset.create(
+        "local/legacy", fps=FPS, features=rename(sd.features()), root=root, use_videos=False
+    )
+    rng = np.random.default_rng(0)
+    for t in range(4):
+        ds.add_frame(rename(sd.frame(rng, 0, t)))
+    ds.save_episode()
+    ds.finalize()
     chunk = {"action": [i / FPS for i in range(10)]}
-    ds = LeRobotDataset("local/synthetic_rgbd", root=root, depth_output_unit="m", delta_timestamps=chunk)
+    ds = LeRobotDataset("local/legacy", root=root, delta_timestamps=chunk)  # LeRobot's default: mm
+    assert legacy_key in ds.meta.features and DEPTH not in ds.meta.features
+    with pytest.raises(
+        ValueError,
+        match=r"""former key .*--rename_map='\{"observation.depth.front": "observation.images.front_depth"\}'""",
+    ):
+        make_policy(GSTVLAConfig.tiny(device="cpu", push_to_hub=False, stage=1), ds_meta=ds.meta)
     cfg = GSTVLAConfig.tiny(device="cpu", push_to_hub=False, stage=1)
-    policy = make_policy(cfg, ds_meta=ds.meta)
+    to_new = {legacy_key: DEPTH}  # what the error says, as lerobot-train applies it
+    policy = make_policy(cfg, ds_meta=ds.meta, rename_map=to_new)
+    assert DEPTH in cfg.input_features and legacy_key not in cfg.input_features
     pre, _ = make_pre_post_processors(cfg, dataset_stats=ds.meta.stats)
-    raw = next(iter(torch.utils.data.DataLoader(ds, batch_size=2)))
-    legacy = {("observation.depth.front" if k == DEPTH else k): v for k, v in raw.items()}
-    assert torch.allclose(pre(legacy)[DEPTH], pre(dict(raw))[DEPTH])
-    legacy_cfg = GSTVLAConfig.tiny(device="cpu", push_to_hub=False, stage=1)
-    legacy_cfg.input_features = {
-        ("observation.depth.front" if k == DEPTH else k): v for k, v in cfg.input_features.items()
-    }
-    legacy_cfg.validate_features()  # a checkpoint's config of the former key
-    assert DEPTH in legacy_cfg.input_features and "observation.depth.front" not in legacy_cfg.input_features
-    assert torch.isfinite(policy.forward(pre(legacy))[0])
+    pre.steps[0].rename_map = to_new  # lerobot-train's override of the rename step
+    batch = pre(next(iter(torch.utils.data.DataLoader(ds, batch_size=2))))
+    assert batch[DEPTH][0, 0, -1, 0] == pytest.approx(0.8)  # the table plane, read from the former key
+    assert torch.isfinite(policy.forward(batch)[0])
+    old = GSTVLAConfig.tiny(device="cpu", push_to_hub=False, stage=1)
+    old.input_features = rename(cfg.input_features)
+    old.validate_features()  # a checkpoint's config.json of the former key
+    assert DEPTH in old.input_features and legacy_key not in old.input_features
 
 
 def test_a_d405_counts_tenth_millimetres_and_its_depth_scale_fixes_it(tmp_path):

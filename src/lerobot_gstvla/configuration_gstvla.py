@@ -29,6 +29,7 @@ from .keys import (
     INFO_DEPTH_SCALE,
     INFO_INTRINSICS,
     OBS_DACOT,
+    OBS_DEPTH_TENSOR,
     OBS_IMAGES,
     OBS_STATE,
     TRAINING_ONLY_KEYS,
@@ -239,15 +240,16 @@ class GSTVLAConfig(PreTrainedConfig, ModelSections):
             raise ValueError(f"RGB cameras {cams}: set --policy.camera=<name> to pick the one GST-VLA reads")
         return CameraKeys.camera_of(cams[0])
 
-    def adopt_depth_tensor_key(self) -> None:
-        """Datasets and checkpoints of GST-VLA before it took LeRobot's depth key hold the depth of
-        ``<cam>`` as ``observation.depth.<cam>``: read as ``observation.images.<cam>_depth`` (the camera
-        step renames it in every batch)."""
+    def adopt_tensor_depth_key(self) -> None:
+        """Checkpoints of GST-VLA before it took LeRobot's depth key, and the envs through LeRobot's
+        simulator layer, name the depth of ``<cam>`` ``observation.depth.<cam>``: read as
+        ``observation.images.<cam>_depth`` (the camera step renames it in every batch). A dataset of the
+        former key is renamed with LeRobot's ``--rename_map`` (set_dataset_feature_metadata says so)."""
         for key in [
             k for k in self.input_features if CameraKeys.is_depth(k) and not k.startswith(OBS_IMAGES)
         ]:
             new = CameraKeys(CameraKeys.camera_of(key)).depth
-            logging.warning("%s is GST-VLA's former depth key: read as LeRobot's %s", key, new)
+            logging.info("%s is read as LeRobot's depth-camera key %s", key, new)
             self.input_features = {new if k == key else k: f for k, f in self.input_features.items()}
 
     def validate_features(self) -> None:
@@ -255,7 +257,7 @@ class GSTVLAConfig(PreTrainedConfig, ModelSections):
         features (the text processor reads them from the batch when a dataset has them)."""
         for key in TRAINING_ONLY_KEYS:
             self.input_features.pop(key, None)
-        self.adopt_depth_tensor_key()
+        self.adopt_tensor_depth_key()
         for key in self.depth_map_keys():
             rgb = key.removesuffix(DEPTH_SUFFIX)
             if not key.endswith(DEPTH_SUFFIX) or rgb not in self.input_features:
@@ -305,6 +307,17 @@ class GSTVLAConfig(PreTrainedConfig, ModelSections):
             raise ValueError(
                 f"--policy.stage={self.stage} trains the DA-CoT but the dataset has no {OBS_DACOT}: annotate it "
                 f"with gstvla-annotate, or set --policy.reasoning.use_cot=false for the no-DA-CoT ablation"
+            )
+        former = {
+            k: CameraKeys(CameraKeys.camera_of(k)).depth
+            for k in features
+            if k.startswith(f"{OBS_DEPTH_TENSOR}.")
+        }
+        if former:
+            raise ValueError(
+                f"the dataset holds depth under GST-VLA's former key {sorted(former)}, not LeRobot's "
+                f"{sorted(former.values())}: train on it with --rename_map='{json.dumps(former)}' (LeRobot "
+                "renames it in every batch), or record it again with gstvla-record"
             )
         for key in self.rgb_camera_keys():
             cam = CameraKeys.camera_of(key)
