@@ -36,6 +36,45 @@ def box_scene(height: int, width: int, t: int, episode: int) -> tuple[np.ndarray
     return rgb, depth, box
 
 
+def so101_recording(
+    root: Path,
+    episodes: list[list[tuple[np.ndarray, np.ndarray]]],
+    video: bool = True,
+    repo_id: str = "local/so101_realsense",
+):
+    """What ``lerobot-record`` writes for an SO-101 follower with a RealSense ``front`` (``use_depth:
+    true``), from each episode's frames (RGB uint8 (H, W, 3), raw uint16 depth (H, W)); the joints move
+    with the time step."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.utils.feature_utils import hw_to_dataset_features
+
+    height, width = episodes[0][0][0].shape[:2]
+    joints = {f"{m}.pos": float for m in SO101_MOTORS}
+    cameras = {"front": (height, width, 3), "front_depth": (height, width, 1)}
+    features = {
+        **hw_to_dataset_features(joints, "action", use_video=video),
+        **hw_to_dataset_features({**joints, **cameras}, "observation", use_video=video),
+    }
+    ds = LeRobotDataset.create(
+        repo_id, fps=SO101_FPS, features=features, root=root, robot_type="so101_follower", use_videos=video
+    )
+    for e, frames in enumerate(episodes):
+        for t, (rgb, raw) in enumerate(frames):
+            q = np.array([0.1 * t, -0.2 + 0.05 * e, 0.3, 0.0, 0.1, 20.0 - t], np.float32)
+            ds.add_frame(
+                {
+                    "observation.images.front": rgb,
+                    "observation.images.front_depth": raw.astype(np.uint16)[..., None],  # (H, W, 1)
+                    "observation.state": q,
+                    "action": q + np.float32(0.05),
+                    "task": "pick up the red cube" if e % 2 == 0 else "pick up the blue cube",
+                }
+            )
+        ds.save_episode()
+    ds.finalize()
+    return ds
+
+
 def so101_realsense_dataset(
     root: Path,
     episodes: int = 2,
@@ -46,37 +85,15 @@ def so101_realsense_dataset(
     repo_id: str = "local/so101_realsense",
     depth_units_per_mm: float = 1.0,
 ):
-    """The SO-101 + RealSense recording (module docstring). ``depth_units_per_mm=10`` writes the raw
-    counts of a D405, whose unit is 0.1 mm."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-    from lerobot.utils.feature_utils import hw_to_dataset_features
+    """The SO-101 + RealSense recording (module docstring) of the box scene. ``depth_units_per_mm=10``
+    writes the raw counts of a D405, whose unit is 0.1 mm."""
 
-    joints = {f"{m}.pos": float for m in SO101_MOTORS}
-    cameras = {"front": (height, width, 3), "front_depth": (height, width, 1)}
-    features = {
-        **hw_to_dataset_features(joints, "action", use_video=video),
-        **hw_to_dataset_features({**joints, **cameras}, "observation", use_video=video),
-    }
-    ds = LeRobotDataset.create(
-        repo_id, fps=SO101_FPS, features=features, root=root, robot_type="so101_follower", use_videos=video
-    )
-    for e in range(episodes):
-        for t in range(frames):
-            rgb, depth_mm, _ = box_scene(height, width, t, e)
-            raw = np.round(depth_mm * depth_units_per_mm).astype(np.uint16)[..., None]  # (H, W, 1)
-            q = np.array([0.1 * t, -0.2 + 0.05 * e, 0.3, 0.0, 0.1, 20.0 - t], np.float32)
-            ds.add_frame(
-                {
-                    "observation.images.front": rgb,
-                    "observation.images.front_depth": raw,
-                    "observation.state": q,
-                    "action": q + np.float32(0.05),
-                    "task": "pick up the red cube" if e % 2 == 0 else "pick up the blue cube",
-                }
-            )
-        ds.save_episode()
-    ds.finalize()
-    return ds
+    def frame(t: int, e: int) -> tuple[np.ndarray, np.ndarray]:
+        rgb, depth_mm, _ = box_scene(height, width, t, e)
+        return rgb, np.round(depth_mm * depth_units_per_mm)
+
+    recording = [[frame(t, e) for t in range(frames)] for e in range(episodes)]
+    return so101_recording(root, recording, video=video, repo_id=repo_id)
 
 
 def libero_dataset(

@@ -16,6 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from lerobot_layouts import so101_recording
 
 from lerobot_gstvla.alignment import colour_edges, depth_edges, edge_agreement
 from lerobot_gstvla.depth import depth_as_recorded
@@ -176,43 +177,22 @@ def test_sample_indices_spread_over_episodes():
 
 # --- gstvla-intrinsics on a real LeRobot dataset -------------------------------------------------------
 
-JOINTS = ["shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll", "gripper"]
 REPO_ID = "local/so101_rgbd"
 
 
 def _make_dataset(root: Path, depth_shift: tuple[int, int], depth_boxes: bool = True) -> Path:
-    """An SO-101 dataset with a RealSense "front" (RGB + depth) made with LeRobot's own functions: 2
-    episodes of 3 frames of the scene, depth uint16 millimetres moved by ``depth_shift`` (without the
+    """An SO-101 recording with a RealSense "front" (tests/lerobot_layouts.py, LeRobot's own functions):
+    2 episodes of 3 frames of the scene, depth uint16 millimetres moved by ``depth_shift`` (without the
     boxes: the table alone)."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-    from lerobot.utils.feature_utils import hw_to_dataset_features
-
-    motors = {f"{j}.pos": float for j in JOINTS}
-    cameras = {"front": (H, W, 3), "front_depth": (H, W, 1)}
-    features = {
-        **hw_to_dataset_features(motors, "action", use_video=False),
-        **hw_to_dataset_features({**motors, **cameras}, "observation", use_video=False),
-    }
-    ds = LeRobotDataset.create(repo_id=REPO_ID, root=root, fps=30, features=features, use_videos=False)
     rng = np.random.default_rng(3)
-    for episode in range(2):
-        for offset in OFFSETS:
-            rgb, depth = scene((offset[0] + episode, offset[1] - episode), rng)
-            if not depth_boxes:
-                depth = scene(rng=rng, boxes=[])[1]
-            ds.add_frame(
-                {
-                    "observation.images.front": rgb,
-                    "observation.images.front_depth": depth_as_recorded(moved(depth, *depth_shift))[
-                        ..., None
-                    ],
-                    "observation.state": rng.normal(size=6).astype(np.float32),
-                    "action": rng.normal(size=6).astype(np.float32),
-                    "task": "pick up the red box",
-                }
-            )
-        ds.save_episode()
-    ds.finalize()
+
+    def frame(episode: int, offset: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+        rgb, depth = scene((offset[0] + episode, offset[1] - episode), rng)
+        if not depth_boxes:
+            depth = scene(rng=rng, boxes=[])[1]
+        return rgb, depth_as_recorded(moved(depth, *depth_shift))
+
+    so101_recording(root, [[frame(e, o) for o in OFFSETS] for e in range(2)], video=False, repo_id=REPO_ID)
     return root
 
 

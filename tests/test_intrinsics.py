@@ -12,6 +12,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from lerobot_layouts import so101_recording
 from paths import BIN
 
 from lerobot_gstvla.intrinsics import (
@@ -406,39 +407,20 @@ def test_camera_intrinsics_rejects_a_non_pinhole_k():
 
 # --- a LeRobot dataset ---------------------------------------------------------------------------------
 
-JOINTS = ["shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll", "gripper"]
 H, W = 48, 64
 REPO_ID = "local/so101"
 
 
 @pytest.fixture(scope="module")
 def so101_dataset(tmp_path_factory) -> Path:
-    """An SO-101-like dataset (6 joints, a RealSense "front" with use_depth) made with LeRobot's own
-    functions: 1 episode of 2 frames at 48x64, depth uint16 millimetres."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-    from lerobot.utils.feature_utils import hw_to_dataset_features
-
-    motors = {f"{j}.pos": float for j in JOINTS}
-    cameras = {"front": (H, W, 3), "front_depth": (H, W, 1)}
-    features = {
-        **hw_to_dataset_features(motors, "action", use_video=False),
-        **hw_to_dataset_features({**motors, **cameras}, "observation", use_video=False),
-    }
+    """An SO-101 recording with a RealSense "front" (tests/lerobot_layouts.py, LeRobot's own functions):
+    1 episode of 2 frames of noise at 48x64, depth uint16 millimetres."""
     root = tmp_path_factory.mktemp("so101") / "ds"
-    ds = LeRobotDataset.create(repo_id=REPO_ID, root=root, fps=30, features=features, use_videos=False)
     rng = np.random.default_rng(0)
-    for _ in range(2):
-        ds.add_frame(
-            {
-                "observation.images.front": rng.integers(0, 256, (H, W, 3), dtype=np.uint8),
-                "observation.images.front_depth": rng.integers(300, 1500, (H, W, 1), dtype=np.uint16),
-                "observation.state": rng.normal(size=6).astype(np.float32),
-                "action": rng.normal(size=6).astype(np.float32),
-                "task": "pick up the cube",
-            }
-        )
-    ds.save_episode()
-    ds.finalize()
+    frames = [
+        (rng.integers(0, 256, (H, W, 3), dtype=np.uint8), rng.integers(300, 1500, (H, W))) for _ in range(2)
+    ]
+    so101_recording(root, [frames], video=False, repo_id=REPO_ID)
     return root
 
 

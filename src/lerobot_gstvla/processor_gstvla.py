@@ -74,6 +74,18 @@ def _rows(mask: torch.Tensor) -> list[int]:
     return [int(i) for i in torch.nonzero(mask).flatten().tolist()]
 
 
+def require_valid(valid: torch.Tensor, key: str, which: str, meaning: str) -> None:
+    """Every image of ``valid`` (B, 1, H, W) has at least MIN_VALID_DEPTH_FRACTION valid pixels, else an
+    error naming the image, the share, ``which`` pixels count and what it means."""
+    frac = valid.flatten(1).float().mean(1)
+    if (frac < MIN_VALID_DEPTH_FRACTION).any():
+        i = int(frac.argmin())
+        raise ValueError(
+            f"{key}: image {i} has {100 * frac[i]:.2f}% valid depth pixels {which} (at least "
+            f"{100 * MIN_VALID_DEPTH_FRACTION:.0f}% needed): {meaning}"
+        )
+
+
 def check_intrinsics(K: torch.Tensor, key: str, height: int, width: int) -> None:
     """K (B, 3, 3) of images of (height, width) pixels: finite, fx != 0 (negative for a left-right
     mirrored image: LeRobot's LIBERO orientation), fy > 0, last row [0, 0, 1], nothing below the diagonal
@@ -303,25 +315,22 @@ class GSTVLACameraProcessorStep(ObservationProcessorStep):
         DEPTH_SCALE_TOLERANCE: a min-max normalised table scene at about 1 m is indistinguishable from
         metric depth."""
         valid = valid_depth_mask(depth)
-        frac = valid.flatten(1).float().mean(1)
-        if (frac < MIN_VALID_DEPTH_FRACTION).any():
-            i = int(frac.argmin())
-            raise ValueError(
-                f"{key}: image {i} has {100 * frac[i]:.2f}% valid depth pixels (finite and > 0; at "
-                f"least {100 * MIN_VALID_DEPTH_FRACTION:.0f}% needed): it carries no geometry. Check "
-                f"that the depth stream is recorded and read (all zero, NaN or inf is no depth)"
-            )
+        require_valid(
+            valid,
+            key,
+            "(finite and > 0)",
+            "it carries no geometry. Check that the depth stream is recorded and read (all zero, NaN or inf "
+            "is no depth)",
+        )
         # LeRobot's decoded invalid return is 0.01 in metres and 10 in millimetres: neither votes on the unit
         codes = (depth <= LEROBOT_INVALID_DEPTH_M) | ((depth - INVALID_RETURN_MM).abs() < 0.5)
         vote = valid & ~codes
-        frac = vote.flatten(1).float().mean(1)
-        if (frac < MIN_VALID_DEPTH_FRACTION).any():
-            i = int(frac.argmin())
-            raise ValueError(
-                f"{key}: image {i} has {100 * frac[i]:.2f}% valid depth pixels once LeRobot's decoded invalid "
-                f"returns (0.01 m, {INVALID_RETURN_MM:g} mm) are removed: the sensor saw nothing in range. "
-                "Check the depth camera"
-            )
+        require_valid(
+            vote,
+            key,
+            f"once LeRobot's decoded invalid returns (0.01 m, {INVALID_RETURN_MM:g} mm) are removed",
+            "the sensor saw nothing in range. Check the depth camera",
+        )
         raw = torch.where(vote, depth, float("nan")).flatten(1).nanmedian(dim=1).values
         units = [self.read_unit(m, key, i) for i, m in enumerate(raw.tolist())]
         to_m = torch.tensor(
