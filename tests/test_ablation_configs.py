@@ -22,7 +22,28 @@ from synthetic_data import synthetic_dataset
 import lerobot_policy_gstvla  # noqa: F401
 from lerobot_gstvla.model.presets import QWEN25_05B_CONFIG
 
-ABLATIONS = sorted(p.name for p in (REPO / "policies_config").glob("ablation_*.json"))
+# The files this module trains, named one by one: test_every_ablation_file_is_tested compares them with
+# the folder, so a new policies_config/ablation_*.json fails until it is added here.
+ABLATIONS = [
+    "ablation_alpha_one.json",
+    "ablation_dense_ffn.json",
+    "ablation_isotropic.json",
+    "ablation_mu_zero.json",
+    "ablation_ng_256.json",
+    "ablation_ng_64.json",
+    "ablation_no_action_stream.json",
+    "ablation_no_c1.json",
+    "ablation_no_c2.json",
+    "ablation_no_c3.json",
+    "ablation_no_c4.json",
+    "ablation_no_dacot.json",
+    "ablation_no_stage1.json",
+    "ablation_pe_learned2d.json",
+    "ablation_pool_average.json",
+    "ablation_tokens_dense_depth.json",
+    "ablation_tokens_point.json",
+    "ablation_tokens_surface_normal.json",
+]
 
 
 @pytest.fixture(scope="module")
@@ -41,7 +62,15 @@ def paper_shapes_random_weights(cfg):
 
 
 def test_every_ablation_file_is_tested():
-    assert len(ABLATIONS) >= 18 and "ablation_tokens_dense_depth.json" in ABLATIONS
+    """Pins that the parametrized test below trains every shipped file: the names it is parametrized
+    with (the explicit ABLATIONS list) equal the files in policies_config/ now, so an ablation file added
+    without a test here, or a listed file that was removed, fails."""
+    on_disk = {p.name for p in (REPO / "policies_config").glob("ablation_*.json")}
+    marks = test_ablation_file_trains_one_step_on_the_papers_shapes.pytestmark
+    tested = {v for m in marks if m.name == "parametrize" and m.args[0] == "name" for v in m.args[1]}
+    assert len(tested) == len(ABLATIONS)  # no name listed twice
+    assert tested == on_disk, {"untested": on_disk - tested, "missing": tested - on_disk}
+    assert len(on_disk) >= 18 and "ablation_tokens_dense_depth.json" in on_disk
 
 
 @pytest.mark.parametrize("name", ABLATIONS)

@@ -2,7 +2,9 @@
 added to a dataset without them, interruption safety, in-place with a backup, and a real lerobot-train run."""
 
 import hashlib
+import math
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -30,6 +32,8 @@ from lerobot_gstvla.scripts.cli_args import LocalDatasetArg  # noqa: E402
 from lerobot_gstvla.scripts.record import RecordConfig, RecordDatasetConfig, record  # noqa: E402
 
 SIZE = 128
+# lerobot-train steps of the stage-2 run: enough for the CoT loss of the random tiny LM to fall.
+STAGE2_STEPS = 10
 
 
 def _cfg(root, out, **kw) -> AnnotateConfig:
@@ -328,7 +332,8 @@ def test_lerobot_train_stage2_consumes_the_annotation(annotated, tmp_path):
         "--policy.push_to_hub=false",
         "--num_workers=0",
         f"--output_dir={tmp_path / 'train'}",
-        "--steps=2",
+        f"--steps={STAGE2_STEPS}",
+        "--policy.scheduler_warmup_steps=2",  # the learning rate is up after 2 of the steps
         "--batch_size=2",
         "--log_freq=1",
         "--save_checkpoint=false",
@@ -339,7 +344,13 @@ def test_lerobot_train_stage2_consumes_the_annotation(annotated, tmp_path):
     )
     assert run.returncode == 0, run.stderr[-3000:]
     logs = run.stdout + run.stderr
-    assert "step:2" in logs and "cot_loss:" in logs
+    # Pins that stage 2 learns from the annotation: every logged step has a positive CoT loss (the
+    # DA-CoT targets reached the LM) and the loss falls over the run (mean of the last logged steps
+    # below the mean of the first ones; one step per log line, log_freq=1).
+    cot = [float(v) for v in re.findall(r"cot_loss:([0-9.eE+-]+)", logs)]
+    assert f"step:{STAGE2_STEPS}" in logs and len(cot) == STAGE2_STEPS, logs[-3000:]
+    assert all(math.isfinite(v) and v > 0 for v in cot), cot
+    assert sum(cot[-3:]) / 3 < sum(cot[:3]) / 3, cot
 
 
 def test_rotation_vector_is_the_axis_angle_of_the_matrix():

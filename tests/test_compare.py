@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from lerobot_gstvla.scripts.compare import CompareConfig, compare
+from lerobot_gstvla.experiments.compare import CompareConfig, compare
 
 
 def _results(root, episodes, steps, reach, overall, ci, heldout=None):

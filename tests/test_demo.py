@@ -1,6 +1,6 @@
 """A miniature gstvla-demo: every command of the pipeline (record, annotate, three lerobot-train stages,
 a DAgger round, lerobot-eval, DA-CoT accuracy and latency, gstvla-visualize) on a few episodes and steps,
-so a broken link between them fails CI."""
+so a broken link between them fails CI; and what it shows on the terminal."""
 
 import json
 import math
@@ -35,6 +35,12 @@ def test_miniature_demo_runs_every_step_and_writes_the_results(tmp_path):
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=1200)
     assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
+    # a quiet terminal: one progress bar per step (stderr) and the results table (stdout); the commands'
+    # own output (and datasets' per-episode "Map:" bars) only in logs/
+    assert "Map:" not in proc.stdout and "Map:" not in proc.stderr
+    assert proc.stdout.strip() == (out / "results.md").read_text().strip()
+    assert "[demo]" not in proc.stderr and "train_gstvla_s1: 100%" in proc.stderr.replace("\r", "\n")
+    assert (out / "logs" / "record_train_raw.log").read_text().count("recording reach,pick_place") > 0
     results = json.loads((out / "results.json").read_text())
     assert (
         list(results["eval"]) == ["GST-VLA", "GST-VLA + DAgger"] and results["policy"] == "GST-VLA + DAgger"
@@ -90,7 +96,7 @@ def test_miniature_demo_runs_every_step_and_writes_the_results(tmp_path):
     confidence = {r["quantity"]: r["value"] for r in results["confidence"]}
     assert confidence["episodes (success)"].endswith("of 2")
     # gstvla-compare measures the loss terms of a run whose results.json predates them: the demo's numbers
-    from lerobot_gstvla.scripts.compare import load_run
+    from lerobot_gstvla.experiments.compare import load_run
 
     older = tmp_path / "older_run"
     older.mkdir()

@@ -6,7 +6,10 @@ DDP under torchrun and the accelerate launch of the README."""
 from __future__ import annotations
 
 import json
+import math
+import re
 import shutil
+import sys
 from pathlib import Path
 from types import SimpleNamespace
 from unittest.mock import patch
@@ -138,7 +141,9 @@ def test_lerobot_eval_runs_several_tasks_at_another_image_size(checkpoints, tmp_
     )
     run_cli(
         [
-            str(BIN / "gstvla-confidence"),
+            sys.executable,
+            "-m",
+            "lerobot_gstvla.experiments.confidence",
             f"--eval_dir={out}",
             "--env.type=gstvla_fetch",
             "--env.task=reach,push",
@@ -221,6 +226,19 @@ def test_push_to_hub_uploads_everything_needed_to_reload(checkpoints, tmp_path):
         for a, b in zip(reloaded.state_dict().values(), policy.state_dict().values(), strict=True)
     )
     PolicyProcessorPipeline.from_pretrained(mirror, config_filename="policy_preprocessor.json")
+    # Pins GST-VLA's own card (lerobot_gstvla.model_card through LeRobot's card function) with LeRobot's
+    # metadata header: the preset's encoder and LM, the stage and steps, the dataset id, the citation.
+    card = ModelCard((mirror / "README.md").read_text())
+    assert card.data.library_name == "lerobot" and card.data.pipeline_tag == "robotics"
+    assert {"robotics", "lerobot", "gstvla"} <= set(card.data.tags)
+    assert card.data.datasets == "local/synthetic_rgbd" and card.data.model_name == "gstvla"
+    text = card.text
+    assert "efficientnet_lite0" in text and "random-weight 2-block LM" in text and "Preset:** tiny" in text
+    assert "**Training stage:** stage 1" in text and f"**Steps in this stage:** {cfg.steps}" in text
+    assert "`local/synthetic_rgbd`" in text and "lerobot-eval --policy.path=user/gstvla-tiny" in text
+    assert "title = {GST-VLA: Structured Gaussian Spatial Tokens for 3D Depth-Aware" in text
+    assert "year = {2025}" in text and "Measured results" not in text  # no numbers were given
+    assert "a **gstvla** policy trained with" not in text  # not LeRobot's generic body
 
 
 def test_two_process_ddp_trains_every_stage_with_identical_ranks(dataset, tmp_path, run_cli):
@@ -278,8 +296,25 @@ def test_lerobot_train_under_accelerate_launch(dataset, tmp_path, run_cli):
             "--dataset.repo_id=local/synthetic_rgbd",
             f"--dataset.root={dataset}",
             *COMMON,
+            "--save_freq=1",  # a checkpoint after each of the 2 steps
             f"--output_dir={tmp_path / 'acc_s1'}",
         ]
     )
     assert "Effective batch size: 2 x 1 dp workers" in log
-    assert (tmp_path / "acc_s1/checkpoints/last/pretrained_model/model.safetensors").exists()
+    # Pins that the launched run trained: a finite loss logged at each step, a checkpoint per step, and
+    # between them the stage-1 trainable groups (GST, expert) moved while the frozen LM base did not.
+    losses = [float(v) for v in re.findall(r"(?<![\w])loss:(\S+)", log)]
+    assert len(losses) == 2 and all(math.isfinite(v) for v in losses), log[-3000:]
+    ckpts = tmp_path / "acc_s1/checkpoints"
+    first, second = (
+        load_file(ckpts / step / "pretrained_model/model.safetensors") for step in ("000001", "000002")
+    )
+    assert (ckpts / "last/pretrained_model/model.safetensors").exists()
+    roles = {
+        name: role
+        for name, (role, _) in GSTVLAPolicy.from_pretrained(ckpts / "000002/pretrained_model")
+        .parameter_roles()
+        .items()
+    }
+    moved = {roles[k] for k in first if k in roles and not torch.equal(first[k], second[k])}
+    assert {"gst", "expert"} <= moved and "lm_base" not in moved, moved

@@ -60,11 +60,27 @@ def test_classes_resolve_by_lerobot_convention():
 
 
 def test_plugin_is_discovered_by_its_distribution_name():
+    """Pins LeRobot's own discovery: in a clean interpreter that never imports the plugin, LeRobot's
+    ``register_third_party_plugins`` (run by every lerobot-* command) finds the installed distribution by
+    its ``lerobot_policy_`` name and importing it registers ``gstvla`` as a policy type."""
     import importlib.metadata
+    import subprocess
+    import sys
 
     assert (
         importlib.metadata.distribution("lerobot_policy_gstvla").metadata["Name"] == "lerobot_policy_gstvla"
     )
+    probe = (
+        "import sys\n"
+        "from lerobot.configs.policies import PreTrainedConfig\n"
+        "before = 'gstvla' in PreTrainedConfig.get_known_choices()\n"
+        "from lerobot.utils.import_utils import register_third_party_plugins\n"
+        "register_third_party_plugins()\n"
+        "print(before, 'gstvla' in PreTrainedConfig.get_known_choices(), 'lerobot_policy_gstvla' in sys.modules)\n"
+    )
+    run = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert run.stdout.split()[-3:] == ["False", "True", "True"], run.stdout + run.stderr[-3000:]
 
 
 def test_forward_gives_the_same_float_keys_every_step_and_does_not_mutate_the_batch(built, dataset):

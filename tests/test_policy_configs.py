@@ -16,7 +16,7 @@ CONFIGS = Path(__file__).resolve().parents[1] / "policies_config"
 
 def test_files_match_the_generator():
     proc = subprocess.run(
-        [sys.executable, "-m", "lerobot_gstvla.scripts.policy_configs", "--check"],
+        [sys.executable, "-m", "lerobot_gstvla.tools.policy_configs", "--check"],
         capture_output=True,
         text=True,
     )

@@ -8,8 +8,8 @@ import torch
 from synthetic_data import REPO_ID, save_untrained_checkpoint
 
 from lerobot_gstvla.dacot.schema import SLICES
+from lerobot_gstvla.experiments.probe import ProbeConfig, SoftArgmaxProbe, Tokens, probe
 from lerobot_gstvla.scripts.cli_args import LocalDatasetArg
-from lerobot_gstvla.scripts.probe import ProbeConfig, SoftArgmaxProbe, Tokens, probe
 
 
 @pytest.fixture(scope="module")

@@ -14,9 +14,9 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset  # noqa: E402
 from lerobot_gstvla.envs.configs import GstvlaFetchEnvConfig  # noqa: E402
 from lerobot_gstvla.envs.experts import STEP_M, make_expert  # noqa: E402
 from lerobot_gstvla.envs.fetch import GstvlaFetchEnv  # noqa: E402
+from lerobot_gstvla.rollout import PolicyDriver  # noqa: E402
 from lerobot_gstvla.scripts.record import (  # noqa: E402
     PROGRESS_FILE,
-    PolicyDriver,
     RecordConfig,
     RecordDatasetConfig,
     record,
@@ -169,7 +169,7 @@ class _Spy:
 
 
 def test_handover_runs_the_expert_first_then_the_policy(checkpoint):
-    from lerobot_gstvla.scripts.handover import rollout
+    from lerobot_gstvla.experiments.handover import rollout
 
     env = GstvlaFetchEnv("reach", observation_height=SIZE, observation_width=SIZE, episode_length=10)
     try:
@@ -193,7 +193,7 @@ def make_expert_action(env):
 
 
 def test_handover_hides_the_velocities_of_the_state():
-    from lerobot_gstvla.scripts.handover import VELOCITY_DIMS, rollout
+    from lerobot_gstvla.experiments.handover import VELOCITY_DIMS, rollout
 
     env = GstvlaFetchEnv("reach", obs_type="agent_pos", episode_length=4)
     try:
@@ -214,12 +214,14 @@ def test_handover_hides_the_velocities_of_the_state():
 
 
 def test_handover_command_writes_the_table(checkpoint, run_cli, tmp_path):
-    from paths import BIN
+    import sys
 
     out = tmp_path / "handover.json"
     run_cli(
         [
-            BIN / "gstvla-handover",
+            sys.executable,
+            "-m",
+            "lerobot_gstvla.experiments.handover",
             *ENV_FLAGS,
             "--env.episode_length=6",
             f"--policy.path={checkpoint.pretrained_path}",
@@ -233,7 +235,7 @@ def test_handover_command_writes_the_table(checkpoint, run_cli, tmp_path):
     assert table["reach"]["n_episodes"] == 2 and table["reach"]["pc_success"] == 100.0
     assert table["overall"]["pc_success"] == 100.0 and table["reach"]["pc_success_ci95"][1] == 100.0
     with pytest.raises(ValueError, match="--env.state_velocity=false leaves out"):
-        from lerobot_gstvla.scripts.handover import HandoverConfig
+        from lerobot_gstvla.experiments.handover import HandoverConfig
 
         HandoverConfig(
             env=GstvlaFetchEnvConfig(task="reach", state_velocity=False),

@@ -10,7 +10,7 @@ pytest.importorskip("mujoco")
 
 from lerobot_gstvla.envs.fetch import GstvlaFetchEnv  # noqa: E402
 from lerobot_gstvla.envs.poses import camera_from_world  # noqa: E402
-from lerobot_gstvla.scripts.visibility import count, eval_episodes, markdown  # noqa: E402
+from lerobot_gstvla.experiments.visibility import count, eval_episodes, markdown  # noqa: E402
 
 
 @pytest.fixture(scope="module")

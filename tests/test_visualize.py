@@ -126,6 +126,19 @@ def test_png_has_figure_size_times_dpi(tmp_path):
     view.cot, view.ee_position = DaCoT(centroid=(0.0, 0.0, 0.5)), np.array([0.0, -0.05, 0.5])
     path = save_field_figure(view, tmp_path / "f.png", dpi=50, n_queries=2)
     assert Image.open(path).size == (800, 500)
+    # Pins that the Gaussians are drawn, not just a canvas of the right size: the same figure with no
+    # valid Gaussian differs from it, and the figure is not one flat colour.
+    view.valid = np.zeros(2, bool)
+    empty = save_field_figure(view, tmp_path / "empty.png", dpi=50, n_queries=2)
+    drawn, blank = (np.asarray(Image.open(p).convert("RGB"), np.int16) for p in (path, empty))
+    assert_has_content(drawn)
+    assert (np.abs(drawn - blank).max(axis=2) > 30).sum() > 100  # pixels the Gaussians changed
+
+
+def assert_has_content(pixels: np.ndarray) -> None:
+    """A drawn figure: many distinct colours and a spread of intensities (a blank canvas has neither)."""
+    assert len(np.unique(pixels.reshape(-1, pixels.shape[-1]), axis=0)) > 50
+    assert pixels.std() > 10
 
 
 # ---- a tiny policy on the examples' dataset -------------------------------------------------------
@@ -188,6 +201,7 @@ def test_cli_draws_a_dataset_frame(checkpoint, monkeypatch, tmp_path):
         "--dpi=40",
     )
     assert Image.open(out).size == (640, 400)
+    assert_has_content(np.asarray(Image.open(out).convert("RGB"), np.int16))  # panels drawn, not blank
 
 
 def test_cli_errors_name_the_fix(checkpoint, monkeypatch, tmp_path):
@@ -260,3 +274,4 @@ def test_cli_draws_a_live_fetch_step(monkeypatch, tmp_path):
         "--dpi=30",
     )
     assert Image.open(out).size == (480, 300)
+    assert_has_content(np.asarray(Image.open(out).convert("RGB"), np.int16))  # panels drawn, not blank

@@ -89,7 +89,7 @@ class GSTVLAConfig(PreTrainedConfig, ModelSections):
     # frame index (model.encoders.FrozenFeatureCache); 0 = encode every frame at every step.
     feature_cache_mb: int = 0
     # Inference: append every generated DA-CoT, with its run-time confidence (dacot/confidence.py), to
-    # this JSON-lines file (lerobot-eval --policy.cot_log=<eval dir>/cot.jsonl; gstvla-confidence reads it).
+    # this JSON-lines file (lerobot-eval --policy.cot_log=<eval dir>/cot.jsonl; python -m lerobot_gstvla.experiments.confidence reads it).
     cot_log: str | None = None
     weight_decay: float = 1e-2
     grad_clip_norm: float = 1.0

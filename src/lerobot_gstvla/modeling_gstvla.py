@@ -414,3 +414,46 @@ class GSTVLAPolicy(PreTrainedPolicy):
             chunk = self.predict_action_chunk(batch, noise)  # (B, chunk, A)
             self._action_queue.extend(chunk.transpose(0, 1)[: self.config.n_action_steps])
         return self._action_queue.popleft()
+
+
+# ---- model card -----------------------------------------------------------------------------------
+
+
+def gstvla_model_card(model_cfg, cfg=None, dataset_meta=None, results=None):
+    """GST-VLA's Hub card: LeRobot's own card for its metadata header (license, tags, library_name,
+    pipeline_tag, datasets, base_model, exactly as LeRobot sets them), GST-VLA's text
+    (:mod:`lerobot_gstvla.model_card`) as the body. ``results``: measured numbers, metric -> value."""
+    from huggingface_hub import ModelCard
+    from lerobot.common import train_utils
+
+    from .model_card import card_body, card_text
+
+    base = getattr(train_utils.generate_model_card, "lerobot_generate_model_card", None)
+    base = base or train_utils.generate_model_card
+    header = base(model_cfg, cfg=cfg, dataset_meta=dataset_meta).data
+    return ModelCard(card_text(header.to_yaml(), card_body(model_cfg, cfg, dataset_meta, results)))
+
+
+def install_model_card_hook() -> None:
+    """LeRobot 0.7.1 has no per-policy card method: ``publish_trained_model`` (what ``lerobot-train
+    --policy.push_to_hub`` and the deprecated ``push_model_to_hub`` call) and ``lerobot-convert-dcp``
+    render the card with the free function ``lerobot.common.train_utils.generate_model_card``, looked
+    up at call time. Wrap it once so a ``gstvla`` config gets GST-VLA's card; every other policy keeps
+    LeRobot's card unchanged."""
+    from lerobot.common import train_utils
+
+    lerobot_card = train_utils.generate_model_card
+    if getattr(lerobot_card, "lerobot_generate_model_card", None) is not None:
+        return  # installed already
+
+    def generate_model_card(model_cfg, cfg=None, dataset_meta=None):
+        if getattr(model_cfg, "type", None) == GSTVLAPolicy.name:
+            return gstvla_model_card(model_cfg, cfg=cfg, dataset_meta=dataset_meta)
+        return lerobot_card(model_cfg, cfg=cfg, dataset_meta=dataset_meta)
+
+    generate_model_card.__doc__ = lerobot_card.__doc__
+    generate_model_card.lerobot_generate_model_card = lerobot_card
+    train_utils.generate_model_card = generate_model_card
+
+
+install_model_card_hook()

@@ -24,10 +24,10 @@ from tqdm import tqdm
 
 import lerobot_gstvla  # noqa: F401  (registers the policy config)
 from lerobot_gstvla.analysis import NULL_OPACITY, AttentionStats, DepthStats, patch_surfaces, shares_figure
-from lerobot_gstvla.bench.table import format_table
 from lerobot_gstvla.dacot.locators import SegmentationLocator, parse_instruction
 from lerobot_gstvla.keys import CameraKeys
 from lerobot_gstvla.scripts.cli_args import CheckpointArg, LocalDatasetArg
+from lerobot_gstvla.tables import format_table
 
 
 @dataclass

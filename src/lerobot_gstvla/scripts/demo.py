@@ -13,7 +13,8 @@
 ``--baseline=true`` also trains LeRobot's ACT (RGB + state; ACT cannot read depth) and two paper
 ablations (no DA-CoT; dense depth tokens instead of Gaussians) with the same number of optimizer steps,
 and evaluates them on the same seeds. Every command is the real CLI a user runs; each one's output
-goes to the terminal and to ``<output_dir>/logs/``.
+goes to ``<output_dir>/logs/<step>.log`` (the demo's own log: ``logs/demo.log``), and the terminal shows
+one progress bar per step (stderr) and the results table (stdout).
 
     gstvla-demo [--output_dir=outputs/demo] [--episodes=96] [--steps='[600,1200,600]'] [--baseline=true]
 """
@@ -27,16 +28,23 @@ import re
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager, redirect_stderr, redirect_stdout
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import draccus
+from tqdm import tqdm
 
 from lerobot_gstvla.keys import OBS_DACOT, OBS_DACOT_VALID, SIM_SEGMENTATION, CameraKeys
 
 REPO_CONFIGS = Path(__file__).resolve().parents[3] / "policies_config"
 # disjoint seed ranges: train / DAgger / held-out / eval
 DEMO_SEED, DAGGER_SEED, HELDOUT_SEED, EVAL_SEED = 0, 20_000, 50_000, 100_000
+# the child commands' own progress bars ("recording ...:  33%|...| 1/3 [...]"): a step's bar follows them
+CHILD_BAR = re.compile(r"^\s*(?P<desc>[^|\n]*?):?\s+\d+%\|[^|]*\|\s*(?P<n>\d+)/(?P<total>\d+)")
+# progress bars of datasets (a "Map:" bar per episode saved) and huggingface_hub, in the children and here
+QUIET_ENV = {"HF_DATASETS_DISABLE_PROGRESS_BARS": "1", "HF_HUB_DISABLE_PROGRESS_BARS": "1"}
 
 
 @dataclass
@@ -45,7 +53,7 @@ class DemoConfig:
     tasks: str = "reach,push,pick_place,pick_color"
     # training demonstrations, cycling through the tasks. At the same 2400 steps, 48 / 96 / 192 episodes
     # gave a held-out L_flow of 0.71-0.74 / 0.57 / 0.35 and parse 87-92 / 95 / 97 percent (docs/experiments.md,
-    # gstvla-compare); recording and annotation scale with it (3.5 min for 48 on the idle 2-core CPU)
+    # experiments.compare); recording and annotation scale with it (3.5 min for 48 on the idle 2-core CPU)
     episodes: int = 96
     # episodes of a task per cycle (gstvla-record --task_weights; the others: 1). '{reach: 4}' with 84
     # episodes gives reach 22 percent of the frames instead of 7 percent: measured, reach stayed at 35 percent
@@ -113,29 +121,66 @@ class Demo:
             "HF_HUB_OFFLINE": "1",
             "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
             "TOKENIZERS_PARALLELISM": "false",
+            **QUIET_ENV,
         }
         self.timings: dict[str, float] = {}
         self.t0 = time.perf_counter()
+        quiet(self.out / "logs" / "demo.log")
 
     # ---- plumbing ------------------------------------------------------------------------------
 
     def run(self, name: str, cmd: list[str], done: Path | None = None) -> None:
-        """Run one CLI step, streaming its output to the terminal and logs/<name>.log."""
+        """Run one CLI step, its output to logs/<name>.log; the terminal shows one progress bar, which
+        follows the command's own (the first it draws, then the next once that one is full)."""
         if done is not None and done.exists() and self.cfg.resume:
-            print(f"[demo] {name}: found {done}, skipping", flush=True)
+            with self.phase(name) as bar:
+                bar.set_postfix_str(f"found {done.name}, skipped")
+            self.timings.pop(name)
             return
-        print(f"\n[demo] {name} ({time.perf_counter() - self.t0:.0f} s in): {' '.join(cmd)}", flush=True)
-        start = time.perf_counter()
-        with open(self.out / "logs" / f"{name}.log", "w") as log:
+        log_path = self.out / "logs" / f"{name}.log"
+        with self.phase(name) as bar, open(log_path, "w") as log:
+            log.write(" ".join(cmd) + "\n")
             proc = subprocess.Popen(
                 cmd, env=self.env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1
             )
-            for line in proc.stdout:
+            followed = None
+            for line in proc.stdout:  # text mode: tqdm's carriage returns end lines too
                 log.write(line)
-                if not _noise(line):
-                    sys.stdout.write(line)
+                m = CHILD_BAR.match(line)
+                if m is None:
+                    continue
+                n, total = int(m["n"]), int(m["total"])
+                if followed is None or (m["desc"] != followed and bar.n >= bar.total):
+                    followed = m["desc"]
+                if m["desc"] == followed and total > 0:
+                    bar.total, bar.n = total, min(n, total)
+                    bar.set_postfix_str(followed[:40], refresh=False)
+                    bar.refresh()
             if proc.wait() != 0:
-                raise RuntimeError(f"demo step {name!r} failed (exit {proc.returncode}); see {log.name}")
+                log.flush()
+                tail = "".join(log_path.read_text().splitlines(keepends=True)[-20:])
+                raise RuntimeError(
+                    f"demo step {name!r} failed (exit {proc.returncode}); see {log_path}. Its last lines:\n{tail}"
+                )
+
+    @contextmanager
+    def phase(self, name: str, capture: bool = False) -> Iterator[tqdm]:
+        """One progress bar (stderr) for one step of the demo, full when it ends; its time goes to
+        results.json's ``seconds``. ``capture``: a step run in this process, whose output (LeRobot's
+        dataset tools draw their own bars) goes to logs/<name>.log."""
+        start = time.perf_counter()
+        with tqdm(total=1, desc=name, bar_format=BAR, dynamic_ncols=True, leave=True, file=sys.stderr) as bar:
+            if capture:
+                with (
+                    open(self.out / "logs" / f"{name}.log", "a") as log,
+                    redirect_stdout(log),
+                    redirect_stderr(log),
+                ):
+                    yield bar
+            else:
+                yield bar
+            bar.n = bar.total
+            bar.refresh()
         self.timings[name] = time.perf_counter() - start
 
     def env_flags(self) -> list[str]:
@@ -257,9 +302,10 @@ class Demo:
         from lerobot.datasets.dataset_tools import remove_feature
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-        ds = LeRobotDataset(repo_id, root=src)
-        masks = [k for k in ds.meta.features if k.startswith(f"{SIM_SEGMENTATION}.")]
-        remove_feature(ds, masks, output_dir=dst, repo_id=repo_id)
+        with self.phase(f"drop_segmentation_{dst.name}", capture=True):
+            ds = LeRobotDataset(repo_id, root=src)
+            masks = [k for k in ds.meta.features if k.startswith(f"{SIM_SEGMENTATION}.")]
+            remove_feature(ds, masks, output_dir=dst, repo_id=repo_id)
 
     def train_gstvla(self, tag: str, extra: list[str] = ()) -> Path:
         """The three stages; returns stage 3's checkpoint. One data worker (--num_workers) overlaps sample
@@ -330,10 +376,11 @@ class Demo:
             from lerobot.datasets.dataset_tools import merge_datasets
             from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-            parts = [LeRobotDataset(f"local/{n}", root=data / n) for n in ("train", kind)]
-            # one data file per source: packing them into one (pd.concat) fails on the multi-dimensional
-            # array columns (datasets' PandasArrayExtensionDtype under this pandas)
-            merge_datasets(parts, f"local/train_{kind}", output_dir=union, concatenate_data=False)
+            with self.phase(f"merge_train_{kind}", capture=True):
+                parts = [LeRobotDataset(f"local/{n}", root=data / n) for n in ("train", kind)]
+                # one data file per source: packing them into one (pd.concat) fails on the multi-dimensional
+                # array columns (datasets' PandasArrayExtensionDtype under this pandas)
+                merge_datasets(parts, f"local/train_{kind}", output_dir=union, concatenate_data=False)
         run_dir = self.out / "train" / f"{tag}_{kind}"
         self.run(
             f"train_{tag}_{kind}",
@@ -357,14 +404,15 @@ class Demo:
             from lerobot.datasets.dataset_tools import remove_feature
             from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-            ds = LeRobotDataset("local/train", root=self.out / "data" / "train")
             from lerobot_gstvla.envs.configs import CAMERA
 
-            keys = CameraKeys(CAMERA)
-            drop = [keys.depth, keys.intrinsics, OBS_DACOT, OBS_DACOT_VALID]
-            remove_feature(
-                ds, [k for k in drop if k in ds.meta.features], output_dir=rgb, repo_id="local/train_rgb"
-            )
+            with self.phase("drop_depth_train_rgb", capture=True):
+                ds = LeRobotDataset("local/train", root=self.out / "data" / "train")
+                keys = CameraKeys(CAMERA)
+                drop = [keys.depth, keys.intrinsics, OBS_DACOT, OBS_DACOT_VALID]
+                remove_feature(
+                    ds, [k for k in drop if k in ds.meta.features], output_dir=rgb, repo_id="local/train_rgb"
+                )
         run_dir = self.out / "train" / "act"
         steps = sum(self.cfg.steps)
         # Fitted to these short episodes and this budget, as GST-VLA is: the same chunk (10) and executed
@@ -432,12 +480,15 @@ class Demo:
         return curves
 
     def confidence(self, eval_dir: Path) -> list[dict]:
-        """gstvla-confidence on GST-VLA's evaluation: its DA-CoT at reset against success."""
+        """The confidence experiment (``python -m lerobot_gstvla.experiments.confidence``) on GST-VLA's
+        evaluation: its DA-CoT at reset against success."""
         c = self.cfg
         self.run(
             "confidence",
             [
-                str(self.bin / "gstvla-confidence"),
+                sys.executable,
+                "-m",
+                "lerobot_gstvla.experiments.confidence",
                 f"--eval_dir={eval_dir}",
                 *self.env_flags(),
                 f"--seed={EVAL_SEED}",
@@ -483,19 +534,17 @@ class Demo:
             ckpts["ACT (RGB + state)"] = self.train_act()
         evals = {name: self.evaluate(_slug(name), path, name == main) for name, path in ckpts.items()}
         confidence = self.confidence(self.out / "eval" / _slug(main))
-        start = time.perf_counter()
-        from lerobot_gstvla.scripts.demo_metrics import cot_accuracy_and_latency, loss_terms
+        from lerobot_gstvla.metrics import cot_accuracy_and_latency, loss_terms
 
-        cot = cot_accuracy_and_latency(
-            ckpts[main], self.out / "data" / "heldout", "local/heldout", c.cot_frames
-        )
-        self.timings["cot_accuracy_and_latency"] = time.perf_counter() - start
-        start = time.perf_counter()
-        # the training frames are the recorded demonstrations (without the DAgger episodes)
-        losses = loss_terms(
-            ckpts[main], {s: self.out / "data" / s for s in ("train", "heldout")}, c.loss_frames
-        )
-        self.timings["loss_terms"] = time.perf_counter() - start
+        with self.phase("cot_accuracy_and_latency", capture=True):
+            cot = cot_accuracy_and_latency(
+                ckpts[main], self.out / "data" / "heldout", "local/heldout", c.cot_frames
+            )
+        with self.phase("loss_terms", capture=True):
+            # the training frames are the recorded demonstrations (without the DAgger episodes)
+            losses = loss_terms(
+                ckpts[main], {s: self.out / "data" / s for s in ("train", "heldout")}, c.loss_frames
+            )
         png = self.picture(ckpts[main], main)
         curves = self.training_curves("gstvla")
         curves_png = plot_curves(curves, self.out / "loss_curves.png")
@@ -517,7 +566,8 @@ class Demo:
         (self.out / "results.json").write_text(json.dumps(results, indent=2))
         table = format_results(results)
         (self.out / "results.md").write_text(table + "\n")
-        print("\n" + table)
+        tqdm.write(f"logs: {self.out / 'logs'}", file=sys.stderr)
+        print("\n" + table, flush=True)
         return results
 
 
@@ -531,9 +581,30 @@ def _slug(name: str) -> str:
     return re.sub(r"[^0-9a-z]+", "_", name.lower()).strip("_")
 
 
-def _noise(line: str) -> bool:
-    """Lines not worth a terminal (library deprecation chatter); they still go to the log."""
-    return "FutureWarning" in line or "warnings.warn(" in line or "DeprecationWarning" in line
+BAR = "{desc}: {percentage:3.0f}%|{bar:20}| {n_fmt}/{total_fmt} [{elapsed}]{postfix}"
+
+
+def quiet(log: Path) -> None:
+    """The demo's own output off the terminal: its logging and warnings go to ``log``, and no
+    ``datasets`` / huggingface_hub progress bars are drawn (saving an episode draws a "Map:" bar)."""
+    os.environ.update(QUIET_ENV)
+    import datasets
+    import datasets.utils.tqdm
+    import huggingface_hub.utils
+
+    # as if HF_DATASETS_DISABLE_PROGRESS_BARS=1 had been set before datasets was imported: LeRobot's
+    # SuppressProgressBars re-enables the bars when it exits, unless that variable has priority
+    datasets.utils.tqdm.HF_DATASETS_DISABLE_PROGRESS_BARS = True
+    datasets.disable_progress_bars()
+    huggingface_hub.utils.disable_progress_bars()
+    root = logging.getLogger()
+    for h in list(root.handlers):
+        root.removeHandler(h)
+    handler = logging.FileHandler(log)
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    root.addHandler(handler)
+    root.setLevel(logging.INFO)
+    logging.captureWarnings(True)
 
 
 def _success_by_task(info: dict) -> dict:
@@ -673,7 +744,7 @@ def format_results(r: dict) -> str:
     if r.get("confidence"):
         lines += [
             "",
-            "| DA-CoT at reset vs success (gstvla-confidence) | this run | paper |",
+            "| DA-CoT at reset vs success (experiments.confidence) | this run | paper |",
             "|---|---|---|",
         ]
         lines += [f"| {row['quantity']} | {row['value']} | {row['paper']} |" for row in r["confidence"]]
@@ -695,7 +766,6 @@ def _cell(e: dict | None) -> str:
 
 
 def main() -> None:
-    logging.basicConfig(level=logging.INFO)
     cfg = draccus.parse(DemoConfig)
     if len(cfg.steps) != 3 or min(cfg.steps) < 0:
         raise ValueError(

@@ -10,7 +10,7 @@
 Batch sizes are per process (LeRobot has no gradient accumulation): the paper's 256 / 128 / 64 on
 8 GPUs are 32 / 16 / 8 per GPU with ``accelerate launch --multi_gpu --num_processes=8``.
 
-    python -m lerobot_gstvla.scripts.policy_configs [--check]
+    python -m lerobot_gstvla.tools.policy_configs [--check]
 """
 
 from __future__ import annotations
@@ -108,7 +108,7 @@ def main() -> None:
             OUT.mkdir(exist_ok=True)
             path.write_text(text)
     if stale:
-        sys.exit(f"stale policies_config files {stale}: run python -m lerobot_gstvla.scripts.policy_configs")
+        sys.exit(f"stale policies_config files {stale}: run python -m lerobot_gstvla.tools.policy_configs")
 
 
 if __name__ == "__main__":

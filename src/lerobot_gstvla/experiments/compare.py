@@ -1,6 +1,7 @@
-"""``gstvla-compare``: several ``gstvla-demo`` runs side by side, as success grows (or not) with training.
+"""Several ``gstvla-demo`` runs side by side, as success grows (or not) with training
+(``python -m lerobot_gstvla.experiments.compare``).
 
-    gstvla-compare --runs='[outputs/demo_s16, outputs/demo_f, outputs/demo_e]' --x=episodes \\
+    python -m lerobot_gstvla.experiments.compare --runs='[outputs/demo_s16, outputs/demo_f, outputs/demo_e]' --x=episodes \\
         --out=outputs/compare
 
 Reads each run's ``results.json`` and writes ``compare.md`` (one row per run: its training sizes, GST-VLA's
@@ -51,7 +52,7 @@ def load_run(run: Path, measure_missing: bool = True) -> dict:
         raise KeyError(f"{path}: no {policy} evaluation (eval has {sorted(r['eval'])})")
     c, d, losses = r["config"], r["dacot_and_latency"], r.get("loss_terms") or {}
     if not losses and measure_missing:
-        from lerobot_gstvla.scripts.demo_metrics import loss_terms
+        from lerobot_gstvla.metrics import loss_terms
 
         logging.info("%s: results.json predates the loss terms; measuring them on its checkpoint", run)
         data = {name: run / "data" / name for name in ("train", "heldout")}

@@ -1,6 +1,6 @@
 """Does the first frame show where to go? The goal marker and the task's cube in the front camera at reset.
 
-``gstvla-visibility --env.type=gstvla_fetch --env.task=reach,push,pick_place,pick_color --episodes=200``
+``python -m lerobot_gstvla.experiments.visibility --env.type=gstvla_fetch --env.task=reach,push,pick_place,pick_color --episodes=200``
 resets every task on seeds ``--seed`` .. ``--seed + episodes - 1`` and counts, from the simulator's
 segmentation (``GstvlaFetchEnv.visible_pixels``), the episodes whose purple goal marker shows at least
 ``--min_pixels`` pixels, those whose goal lies outside the image (a goal in the air above the top edge),
@@ -39,7 +39,7 @@ class VisibilityConfig:
     def __post_init__(self):
         if not isinstance(self.env, GstvlaFetchEnvConfig):
             raise ValueError(
-                f"--env.type={self.env.type}: gstvla-visibility reads --env.type=gstvla_fetch scenes"
+                f"--env.type={self.env.type}: experiments.visibility reads --env.type=gstvla_fetch scenes"
             )
         if self.eval_info is not None and not Path(self.eval_info).is_file():
             raise FileNotFoundError(

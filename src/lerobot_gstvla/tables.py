@@ -1,4 +1,4 @@
-"""The one table printer of the benchmarks: rows (dicts) in aligned ``a | b`` columns."""
+"""The one table printer of the benchmarks and the diagnostics: rows (dicts) in aligned ``a | b`` columns."""
 
 from __future__ import annotations
 

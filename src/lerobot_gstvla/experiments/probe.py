@@ -1,6 +1,7 @@
-"""``gstvla-probe``: is the task object's position readable from one frame's Gaussian tokens?
+"""Is the task object's position readable from one frame's Gaussian tokens?
+(``python -m lerobot_gstvla.experiments.probe``)
 
-    gstvla-probe --policy.path=<run>/checkpoints/last/pretrained_model \\
+    python -m lerobot_gstvla.experiments.probe --policy.path=<run>/checkpoints/last/pretrained_model \\
         --train.repo_id=local/starts --train.root=DIR --heldout.repo_id=local/starts_heldout \\
         --heldout.root=DIR [--frames='[48,96,0]'] [--reset_only=true] [--out=outputs/probe.json]
 
@@ -32,10 +33,10 @@ from torch import Tensor, nn
 from tqdm import tqdm
 
 import lerobot_gstvla  # noqa: F401  (registers the policy config)
-from lerobot_gstvla.bench.table import format_table
 from lerobot_gstvla.dacot.schema import SLICES, DaCoT, median_errors, parse, thought_errors
 from lerobot_gstvla.keys import OBS_DACOT, OBS_DACOT_VALID, CameraKeys
 from lerobot_gstvla.scripts.cli_args import CheckpointArg, LocalDatasetArg
+from lerobot_gstvla.tables import format_table
 
 MAX_OFFSET_M = 0.05  # the soft-argmax's correction of the weighted Gaussian mean
 
@@ -199,7 +200,7 @@ def probe(cfg: ProbeConfig) -> tuple[list[dict], dict | None]:
     """The probes' table rows and, with ``policy_cot``, the policy's own c1 error on the held-out frames."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from lerobot_gstvla.scripts.demo_metrics import load_policy
+    from lerobot_gstvla.metrics import load_policy
 
     cfg.validate()
     policy, pre = load_policy(cfg.policy.pretrained_path, cfg.policy)
@@ -243,3 +244,7 @@ def main():
 
     init_logging()
     main_config()
+
+
+if __name__ == "__main__":
+    main()

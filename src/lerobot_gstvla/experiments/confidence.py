@@ -1,9 +1,10 @@
-"""``gstvla-confidence``: does the DA-CoT predict success? The paper's two statistics and a run-time score.
+"""Does the DA-CoT predict success? The paper's two statistics and a run-time score
+(``python -m lerobot_gstvla.experiments.confidence``).
 
     lerobot-eval --policy.path=CKPT --policy.cot_log=OUT/cot.jsonl --env.type=gstvla_fetch \\
         --env.task=reach,push,pick_place,pick_color --eval.n_episodes=20 --eval.batch_size=5 \\
         --seed=100000 --output_dir=OUT
-    gstvla-confidence --eval_dir=OUT --env.type=gstvla_fetch \\
+    python -m lerobot_gstvla.experiments.confidence --eval_dir=OUT --env.type=gstvla_fetch \\
         --env.task=reach,push,pick_place,pick_color --seed=100000 --batch_size=5
 
 lerobot-eval writes each episode's success (``eval_info.json``) and, with ``--policy.cot_log``, every
@@ -29,8 +30,8 @@ from lerobot.configs import parser
 from lerobot.envs.configs import EnvConfig
 
 import lerobot_gstvla  # noqa: F401  (registers the env config)
-from lerobot_gstvla.bench.table import format_table
 from lerobot_gstvla.dacot.schema import composite_accuracy, parse, pearson
+from lerobot_gstvla.tables import format_table
 
 C1_FAIL_CM = 5.0  # the paper's threshold
 

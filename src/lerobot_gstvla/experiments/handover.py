@@ -1,6 +1,6 @@
 """Success of a policy when the scripted expert executes the first K steps of each episode.
 
-``gstvla-handover --policy.path=CKPT --env.type=gstvla_fetch --env.task=reach,push,pick_place,pick_color
+``python -m lerobot_gstvla.experiments.handover --policy.path=CKPT --env.type=gstvla_fetch --env.task=reach,push,pick_place,pick_color
 --expert_steps='[0,1,3]'`` rolls out every task from the same seeds (``--seed`` + i, ``--episodes`` per
 task): the expert acts for the first K steps, then the policy runs as ``lerobot-eval`` runs it (the env's
 and the checkpoint's processors, ``select_action``'s action queue, which starts empty at the hand-over).
@@ -29,7 +29,7 @@ import lerobot_gstvla  # noqa: F401  (registers --env.type=gstvla_fetch)
 from lerobot_gstvla.envs.configs import GstvlaFetchEnvConfig
 from lerobot_gstvla.envs.experts import make_expert
 from lerobot_gstvla.envs.fetch import POSITION_STATE_NAMES, STATE_NAMES, GstvlaFetchEnv
-from lerobot_gstvla.scripts.record import PolicyDriver
+from lerobot_gstvla.rollout import PolicyDriver
 
 # ee_vx, ee_vy, ee_vz, gripper_width_vel: the entries of the 8-D state that the positions-only one leaves out
 VELOCITY_DIMS = [i for i, name in enumerate(STATE_NAMES) if name not in POSITION_STATE_NAMES]
@@ -58,7 +58,7 @@ class HandoverConfig:
             )
             self.policy.pretrained_path = Path(policy_path)
         if self.policy is None or self.policy.pretrained_path is None:
-            raise ValueError("gstvla-handover evaluates a trained policy: give --policy.path=CKPT")
+            raise ValueError("experiments.handover evaluates a trained policy: give --policy.path=CKPT")
         if not self.expert_steps or min(self.expert_steps) < 0:
             raise ValueError(f"--expert_steps={self.expert_steps} must list step counts >= 0")
         if self.hide_velocity and not self.env.state_velocity:
