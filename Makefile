@@ -48,9 +48,9 @@ demo: $(STAMP)
 baseline: $(STAMP)
 	$(VENV)/bin/gstvla-demo --output_dir=outputs/demo --baseline=true
 
-# the longer profile: twice the demonstrations and twice the optimizer steps of `make demo` (README: 25 %
-# overall; 192 episodes at 2400 steps gave 17.5 %). 4800 steps at the measured 0.47-0.51 s are about 40 min
-# on 2 CPU cores; recording and annotating 192 episodes took 18 min on the shared CPU
+# the longer profile: twice the demonstrations and twice the optimizer steps of `make demo`, so about twice
+# its recording and training time (docs/experiments.md, demo_h: 25 % overall, where 192 episodes at 2400
+# steps gave 17.5 %; its wall time with the others' in docs/speed.md §6)
 demo-long: $(STAMP)
 	$(VENV)/bin/gstvla-demo --output_dir=outputs/demo_long192 --episodes=192 --steps='[1200,2400,1200]'
 
