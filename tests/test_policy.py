@@ -62,8 +62,11 @@ def test_classes_resolve_by_lerobot_convention():
 def test_plugin_is_discovered_by_its_distribution_name():
     """Pins LeRobot's own discovery: in a clean interpreter that never imports the plugin, LeRobot's
     ``register_third_party_plugins`` (run by every lerobot-* command) finds the installed distribution by
-    its ``lerobot_policy_`` name and importing it registers ``gstvla`` as a policy type."""
+    its ``lerobot_policy_`` name, and importing it registers ``gstvla`` as a policy type, the processor
+    steps, the ``gstvla_fetch`` / ``gstvla_libero`` env types and the gymnasium ids. Importing
+    ``lerobot_gstvla`` (what ``lerobot_gstvla.model`` runs first) registers none of them."""
     import importlib.metadata
+    import json
     import subprocess
     import sys
 
@@ -71,16 +74,40 @@ def test_plugin_is_discovered_by_its_distribution_name():
         importlib.metadata.distribution("lerobot_policy_gstvla").metadata["Name"] == "lerobot_policy_gstvla"
     )
     probe = (
-        "import sys\n"
+        "import json, sys\n"
+        "import gymnasium as gym\n"
         "from lerobot.configs.policies import PreTrainedConfig\n"
-        "before = 'gstvla' in PreTrainedConfig.get_known_choices()\n"
+        "from lerobot.envs.configs import EnvConfig\n"
+        "from lerobot.processor import ProcessorStepRegistry\n"
+        "def known():\n"
+        "    return {'policy': 'gstvla' in PreTrainedConfig.get_known_choices(),\n"
+        "            'envs': sorted(set(EnvConfig.get_known_choices()) & {'gstvla_fetch', 'gstvla_libero'}),\n"
+        "            'steps': sorted(s for s in ProcessorStepRegistry.list() if s.startswith('gstvla_')),\n"
+        "            'gym': 'gstvla_fetch/pick_place' in gym.registry}\n"
+        "before = known()\n"
+        "import lerobot_gstvla\n"
+        "package = known()\n"
         "from lerobot.utils.import_utils import register_third_party_plugins\n"
         "register_third_party_plugins()\n"
-        "print(before, 'gstvla' in PreTrainedConfig.get_known_choices(), 'lerobot_policy_gstvla' in sys.modules)\n"
+        "print(json.dumps([before, package, known(), 'lerobot_policy_gstvla' in sys.modules]))\n"
     )
     run = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr[-3000:]
-    assert run.stdout.split()[-3:] == ["False", "True", "True"], run.stdout + run.stderr[-3000:]
+    before, package, after, imported = json.loads(run.stdout.strip().splitlines()[-1])
+    nothing = {"policy": False, "envs": [], "steps": [], "gym": False}
+    assert before == package == nothing, (before, package)
+    assert after == {
+        "policy": True,
+        "envs": ["gstvla_fetch", "gstvla_libero"],
+        "steps": [  # the policy's three, and the envs' RGB-D feature step
+            "gstvla_camera_processor",
+            "gstvla_observation_check",
+            "gstvla_rgbd_features",
+            "gstvla_text_processor",
+        ],
+        "gym": True,
+    }
+    assert imported
 
 
 def test_forward_gives_the_same_float_keys_every_step_and_does_not_mutate_the_batch(built, dataset):

@@ -1,14 +1,29 @@
-"""GST-VLA as a LeRobot policy plugin.
+"""GST-VLA as a LeRobot policy plugin: all of the code.
 
-Importing this package registers, with LeRobot's registries, the ``gstvla`` policy config, the
-plugin's processor steps and the simulated RGB-D environments. The model itself lives in
-:mod:`lerobot_gstvla.model` and does not depend on LeRobot.
+Importing this package registers nothing and imports neither LeRobot nor gymnasium, so the method in
+:mod:`lerobot_gstvla.model` (and :mod:`lerobot_gstvla.dacot`) can be used without them. The registrations
+with LeRobot's registries (the ``gstvla`` policy config, the plugin's processor steps, the
+``gstvla_fetch`` / ``gstvla_libero`` EnvConfigs and their gymnasium ids) run when
+:mod:`lerobot_policy_gstvla` is imported, which LeRobot's plugin discovery does; each module that LeRobot
+resolves by name (``configuration_gstvla``, ``processor_gstvla``, ``envs``) also registers its own part
+when imported.
 """
 
 __version__ = "0.1.0"
 
-from lerobot_gstvla import envs  # noqa: E402,F401  (registers the gstvla_fetch EnvConfig and gym ids)
-from lerobot_gstvla.configuration_gstvla import GSTVLAConfig  # noqa: E402  (registers "gstvla")
-from lerobot_gstvla.processor_gstvla import make_gstvla_pre_post_processors  # noqa: E402  (registers the steps)
+# The policy API, imported on first use (importing it registers "gstvla" and the processor steps).
+_LAZY = {
+    "GSTVLAConfig": "lerobot_gstvla.configuration_gstvla",
+    "make_gstvla_pre_post_processors": "lerobot_gstvla.processor_gstvla",
+}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
 
 __all__ = ["GSTVLAConfig", "make_gstvla_pre_post_processors", "__version__"]

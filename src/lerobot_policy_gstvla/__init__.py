@@ -1,11 +1,14 @@
 """Discovery entry for LeRobot.
 
 LeRobot imports every installed distribution whose name starts with ``lerobot_policy_`` by that name;
-importing this package runs the registrations of the policy config, the processor steps and the
-simulated environments in :mod:`lerobot_gstvla`.
+importing this package runs the registrations of :mod:`lerobot_gstvla` with LeRobot's registries: the
+``gstvla`` policy config, the processor steps, and the simulated environments (``--env.type=gstvla_fetch``,
+``--env.type=gstvla_libero`` and the gymnasium ids ``gstvla_fetch/<task>``). ``lerobot_gstvla`` itself
+registers nothing, so that ``lerobot_gstvla.model`` stays free of LeRobot (docs/design.md, Packaging).
 """
 
-import lerobot_gstvla  # noqa: F401  (registrations happen on import)
-from lerobot_gstvla import __version__
+from lerobot_gstvla import __version__, envs  # noqa: F401  (registers the EnvConfigs and gym ids)
+from lerobot_gstvla.configuration_gstvla import GSTVLAConfig  # (registers "gstvla")
+from lerobot_gstvla.processor_gstvla import make_gstvla_pre_post_processors  # (registers the steps)
 
-__all__ = ["__version__"]
+__all__ = ["GSTVLAConfig", "make_gstvla_pre_post_processors", "__version__"]

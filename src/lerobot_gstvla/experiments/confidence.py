@@ -29,7 +29,7 @@ import numpy as np
 from lerobot.configs import parser
 from lerobot.envs.configs import EnvConfig
 
-import lerobot_gstvla  # noqa: F401  (registers the env config)
+import lerobot_policy_gstvla  # noqa: F401  (registers the env config)
 from lerobot_gstvla.dacot.schema import composite_accuracy, parse, pearson
 from lerobot_gstvla.tables import format_table
 

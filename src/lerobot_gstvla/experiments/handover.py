@@ -25,7 +25,7 @@ from lerobot.envs.configs import EnvConfig
 from lerobot.utils.eval_stats import success_summary
 from tqdm import tqdm
 
-import lerobot_gstvla  # noqa: F401  (registers --env.type=gstvla_fetch)
+import lerobot_policy_gstvla  # noqa: F401  (registers --env.type=gstvla_fetch)
 from lerobot_gstvla.envs.configs import GstvlaFetchEnvConfig
 from lerobot_gstvla.envs.experts import make_expert
 from lerobot_gstvla.envs.fetch import POSITION_STATE_NAMES, STATE_NAMES, GstvlaFetchEnv

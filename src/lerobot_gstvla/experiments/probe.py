@@ -32,7 +32,7 @@ from lerobot.configs import parser
 from torch import Tensor, nn
 from tqdm import tqdm
 
-import lerobot_gstvla  # noqa: F401  (registers the policy config)
+import lerobot_policy_gstvla  # noqa: F401  (registers the policy config)
 from lerobot_gstvla.dacot.schema import SLICES, DaCoT, median_errors, parse, thought_errors
 from lerobot_gstvla.keys import OBS_DACOT, OBS_DACOT_VALID, CameraKeys
 from lerobot_gstvla.scripts.cli_args import CheckpointArg, LocalDatasetArg

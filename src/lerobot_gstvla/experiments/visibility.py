@@ -22,7 +22,7 @@ from lerobot.configs import parser
 from lerobot.envs.configs import EnvConfig
 from tqdm import tqdm
 
-import lerobot_gstvla  # noqa: F401  (registers --env.type=gstvla_fetch)
+import lerobot_policy_gstvla  # noqa: F401  (registers --env.type=gstvla_fetch)
 from lerobot_gstvla.envs.configs import GstvlaFetchEnvConfig
 from lerobot_gstvla.envs.fetch import GstvlaFetchEnv
 

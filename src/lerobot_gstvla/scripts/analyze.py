@@ -22,7 +22,7 @@ import torch
 from lerobot.configs import parser
 from tqdm import tqdm
 
-import lerobot_gstvla  # noqa: F401  (registers the policy config)
+import lerobot_policy_gstvla  # noqa: F401  (registers the policy config)
 from lerobot_gstvla.analysis import NULL_OPACITY, AttentionStats, DepthStats, patch_surfaces, shares_figure
 from lerobot_gstvla.dacot.locators import SegmentationLocator, parse_instruction
 from lerobot_gstvla.keys import CameraKeys

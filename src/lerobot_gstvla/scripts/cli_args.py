@@ -9,6 +9,8 @@ from pathlib import Path
 from lerobot.configs import parser
 from lerobot.configs.policies import PreTrainedConfig
 
+import lerobot_policy_gstvla  # noqa: F401  (registers "gstvla", the type --policy.path loads)
+
 
 @dataclass
 class CheckpointArg:

@@ -63,7 +63,7 @@ from lerobot.configs.policies import PreTrainedConfig
 from lerobot.envs.configs import EnvConfig
 from tqdm import tqdm
 
-import lerobot_gstvla  # noqa: F401  (registers --env.type=gstvla_fetch)
+import lerobot_policy_gstvla  # noqa: F401  (registers --env.type=gstvla_fetch)
 from lerobot_gstvla.depth import depth_as_recorded
 from lerobot_gstvla.envs.configs import GstvlaFetchEnvConfig
 from lerobot_gstvla.envs.experts import make_expert

@@ -19,7 +19,7 @@ from pathlib import Path
 from lerobot.configs import parser
 from lerobot.envs.configs import EnvConfig
 
-import lerobot_gstvla  # noqa: F401  (registers the policy config and the env types)
+import lerobot_policy_gstvla  # noqa: F401  (registers the policy config and the env types)
 from lerobot_gstvla.keys import OBS_DACOT, OBS_DACOT_VALID, OBS_STATE, CameraKeys
 from lerobot_gstvla.scripts.cli_args import CheckpointArg
 
