@@ -7,7 +7,7 @@ from transformers import AutoModelForCausalLM
 
 from lerobot_gstvla.model.config import ReasoningConfig
 from lerobot_gstvla.model.decoding import LEAN_FAMILIES
-from lerobot_gstvla.model.reasoning import ReasoningCore, build_language_model
+from lerobot_gstvla.model.reasoning import ReasoningCore, ReasoningInputs, build_language_model
 from lerobot_gstvla.model.text import encode_cot, encode_instructions
 
 D_G, C, S, N_G, N_P = 24, 20, 5, 6, 10
@@ -65,30 +65,30 @@ def _inputs(core, instructions=("pick up the cube", "open it"), cots=("c1: (0.10
     raw_mask[-1, -3:] = False  # some invalid patches
     ii, im = encode_instructions(core.tokenizer, list(instructions), 48)
     ci, cm = encode_cot(core.tokenizer, list(cots), 64)
-    return (
-        {
-            "pooled": torch.randn(b, N_G, D_G, generator=g),
-            "semantic": torch.randn(b, N_P, C, generator=g),
-            "raw_tokens": torch.randn(b, N_P, D_G, generator=g),
-            "raw_mask": raw_mask,
-            "instruction_ids": ii,
-            "instruction_mask": im,
-            "state": torch.randn(b, S, generator=g),
-        },
-        ci,
-        cm,
+    inputs = ReasoningInputs(
+        pooled=torch.randn(b, N_G, D_G, generator=g),
+        semantic=torch.randn(b, N_P, C, generator=g),
+        raw_tokens=torch.randn(b, N_P, D_G, generator=g),
+        raw_mask=raw_mask,
+        instruction_ids=ii,
+        instruction_mask=im,
+        state=torch.randn(b, S, generator=g),
     )
+    return inputs, ci, cm
 
 
-def _row(inputs: dict, i: int) -> dict:
-    """Sample i alone, its padding stripped."""
-    out = {k: v[i : i + 1] for k, v in inputs.items()}
-    n = int(out["instruction_mask"].sum())
-    out["instruction_ids"], out["instruction_mask"] = (
-        out["instruction_ids"][:, :n],
-        out["instruction_mask"][:, :n],
+def _row(inputs: ReasoningInputs, i: int) -> ReasoningInputs:
+    """Sample i alone, its instruction padding stripped."""
+    n = int(inputs.instruction_mask[i].sum())
+    return ReasoningInputs(
+        pooled=inputs.pooled[i : i + 1],
+        semantic=inputs.semantic[i : i + 1],
+        raw_tokens=inputs.raw_tokens[i : i + 1],
+        raw_mask=inputs.raw_mask[i : i + 1],
+        instruction_ids=inputs.instruction_ids[i : i + 1, :n],
+        instruction_mask=inputs.instruction_mask[i : i + 1, :n],
+        state=inputs.state[i : i + 1],
     )
-    return out
 
 
 @pytest.mark.parametrize("family", ["qwen2", "llama", "gemma"])
@@ -104,7 +104,7 @@ def test_zero_gate_reproduces_plain_lm_logits(family):
     pos = (mask.long().cumsum(1) - 1).clamp(min=0)
     with torch.no_grad():
         want = plain(inputs_embeds=embeds, attention_mask=mask.long(), position_ids=pos).logits
-        ctx = core._context(inputs["raw_tokens"], inputs["raw_mask"])
+        ctx = core._context(inputs.raw_tokens, inputs.raw_mask)
         got = core.logits(core._run(embeds, mask, ctx))
         assert torch.equal(got, want)
         for name, p in core.named_parameters():
@@ -125,7 +125,7 @@ def test_lm_loaded_by_name_from_a_saved_folder(tmp_path):
     inputs, _, _ = _inputs(core, instructions=("a",), cots=("b",))
     with torch.no_grad():
         want = saved(inputs_embeds=embeds).logits
-        got = core.logits(core._run(embeds, mask, core._context(inputs["raw_tokens"], inputs["raw_mask"])))
+        got = core.logits(core._run(embeds, mask, core._context(inputs.raw_tokens, inputs.raw_mask)))
     torch.testing.assert_close(got, want, rtol=0, atol=1e-6)
     assert all(p.item() == 0.0 for n, p in core.named_parameters() if n.endswith(".gate"))
 
@@ -133,8 +133,8 @@ def test_lm_loaded_by_name_from_a_saved_folder(tmp_path):
 def test_kv_cached_generation_equals_uncached_token_for_token():
     core = _core(active=True)
     inputs, _, _ = _inputs(core)
-    a = core.generate(**inputs, max_new_tokens=12, use_cache=True)
-    b = core.generate(**inputs, max_new_tokens=12, use_cache=False)
+    a = core.generate(inputs, max_new_tokens=12, use_cache=True)
+    b = core.generate(inputs, max_new_tokens=12, use_cache=False)
     assert a.cot_ids.shape == (2, 12)
     assert torch.equal(a.cot_ids, b.cot_ids) and torch.equal(a.cot_mask, b.cot_mask)
     assert a.cot_text == b.cot_text
@@ -144,7 +144,7 @@ def test_kv_cached_generation_equals_uncached_token_for_token():
 
 def _generate(core, inputs, decode, **kw):
     core.cfg = replace(core.cfg, decode=decode)
-    return core.generate(**inputs, **kw)
+    return core.generate(inputs, **kw)
 
 
 @pytest.mark.parametrize("family", ["qwen2", "llama"])
@@ -217,12 +217,12 @@ def test_generation_stops_at_eos_and_matches_teacher_forced_forward():
     core = _core(active=True)
     eos = core.tokenizer.eos_token_id
     inputs, _, _ = _inputs(core)
-    third = int(core.generate(**inputs, max_new_tokens=3).cot_ids[0, 2])
+    third = int(core.generate(inputs, max_new_tokens=3).cot_ids[0, 2])
     with torch.no_grad():  # EOS now outscores the token sample 0 chose third, so sample 0 stops by step 3
         core.lm.lm_head.weight[eos] = 10.0 * core.lm.lm_head.weight[third]
-    gen = core.generate(**inputs, max_new_tokens=10)
+    gen = core.generate(inputs, max_new_tokens=10)
     assert (gen.cot_ids[0] == eos).any()
-    forced = core(**inputs, cot_ids=gen.cot_ids, cot_mask=gen.cot_mask)
+    forced = core(replace(inputs, cot_ids=gen.cot_ids, cot_mask=gen.cot_mask))
     assert gen.hidden.shape == forced.hidden.shape and torch.equal(gen.hidden_mask, forced.hidden_mask)
     valid = gen.hidden_mask
     torch.testing.assert_close(gen.hidden[valid], forced.hidden[valid], rtol=1e-4, atol=1e-5)
@@ -236,19 +236,17 @@ def test_generation_stops_at_eos_and_matches_teacher_forced_forward():
 def test_cot_loss_ignores_prompt_padding_and_action_query_positions():
     core = _core(active=True)
     inputs, ci, cm = _inputs(core)
-    out = core(**inputs, cot_ids=ci, cot_mask=cm)
+    out = core(replace(inputs, cot_ids=ci, cot_mask=cm))
     # Hand computation from full-sequence logits: only positions that predict a valid CoT token count.
-    p = inputs["pooled"].shape[1] + inputs["instruction_ids"].shape[1] + 1
+    p = inputs.pooled.shape[1] + inputs.instruction_ids.shape[1] + 1
     logp = torch.log_softmax(core.logits(out.hidden), -1)
     terms = [-logp[b, p - 1 + t, ci[b, t]] for b in range(2) for t in range(ci.shape[1]) if cm[b, t]]
     torch.testing.assert_close(out.cot_loss, torch.stack(terms).mean(), rtol=1e-5, atol=1e-6)
     # Garbage at padded instruction / CoT positions and other action queries leave L_CoT unchanged.
-    noisy = dict(
-        inputs, instruction_ids=inputs["instruction_ids"].masked_fill(~inputs["instruction_mask"], 77)
-    )
+    noisy = replace(inputs, instruction_ids=inputs.instruction_ids.masked_fill(~inputs.instruction_mask, 77))
     with torch.no_grad():
         core.action_queries.normal_()
-    again = core(**noisy, cot_ids=ci.masked_fill(~cm, 55), cot_mask=cm)
+    again = core(replace(noisy, cot_ids=ci.masked_fill(~cm, 55), cot_mask=cm))
     torch.testing.assert_close(again.cot_loss, out.cot_loss, rtol=1e-5, atol=1e-6)
     assert not torch.allclose(again.action_tokens, out.action_tokens)
 
@@ -256,8 +254,8 @@ def test_cot_loss_ignores_prompt_padding_and_action_query_positions():
 def test_cot_loss_gradient_reaches_raw_gaussian_tokens():
     core = _core()
     inputs, ci, cm = _inputs(core)
-    raw = inputs["raw_tokens"].clone().requires_grad_(True)
-    core(**dict(inputs, raw_tokens=raw), cot_ids=ci, cot_mask=cm).cot_loss.backward()
+    raw = inputs.raw_tokens.clone().requires_grad_(True)
+    core(replace(inputs, raw_tokens=raw, cot_ids=ci, cot_mask=cm)).cot_loss.backward()
     gates = [p for n, p in core.named_parameters() if n.endswith(".gate")]
     assert all(g.grad.abs() > 0 for g in gates)  # zero-initialised gates still learn
     assert raw.grad.abs().max() == 0  # exactly no effect at initialisation
@@ -265,8 +263,8 @@ def test_cot_loss_gradient_reaches_raw_gaussian_tokens():
         for g in gates:
             g -= 1.0 * g.grad.sign()
     raw.grad = None
-    core(**dict(inputs, raw_tokens=raw), cot_ids=ci, cot_mask=cm).cot_loss.backward()
-    valid = inputs["raw_mask"]
+    core(replace(inputs, raw_tokens=raw, cot_ids=ci, cot_mask=cm)).cot_loss.backward()
+    valid = inputs.raw_mask
     assert raw.grad[valid].abs().amax(-1).min() > 0  # every valid Gaussian token receives gradient
     assert raw.grad[~valid].abs().max() == 0  # masked ones none
 
@@ -301,7 +299,7 @@ def test_frozen_base_stays_bit_identical_after_an_adapter_step():
         p.requires_grad_(True)
     before = {n: p.detach().clone() for n, p in core.named_parameters()}
     opt = torch.optim.AdamW(lora, lr=1e-2, weight_decay=0.1)
-    core(**inputs, cot_ids=ci, cot_mask=cm).cot_loss.backward()
+    core(replace(inputs, cot_ids=ci, cot_mask=cm)).cot_loss.backward()
     opt.step()
     changed = {n for n, p in core.named_parameters() if not torch.equal(p, before[n])}
     assert changed and all("lora_" in n for n in changed)
@@ -330,15 +328,15 @@ def test_parameter_roles_partition_every_parameter_once():
 def test_batched_sequences_of_different_lengths_match_one_at_a_time():
     core = _core(active=True)
     inputs, ci, cm = _inputs(core, ("pick up the red cube please", "go"), cots=("ab", "a longer chain"))
-    both = core(**inputs, cot_ids=ci, cot_mask=cm)
-    gen = core.generate(**inputs, max_new_tokens=6)
+    both = core(replace(inputs, cot_ids=ci, cot_mask=cm))
+    gen = core.generate(inputs, max_new_tokens=6)
     for i in range(2):
         n = int(cm[i].sum())
-        one = core(**_row(inputs, i), cot_ids=ci[i : i + 1, :n], cot_mask=cm[i : i + 1, :n])
+        one = core(replace(_row(inputs, i), cot_ids=ci[i : i + 1, :n], cot_mask=cm[i : i + 1, :n]))
         torch.testing.assert_close(both.hidden[i][both.hidden_mask[i]], one.hidden[0], rtol=1e-4, atol=1e-5)
         torch.testing.assert_close(both.action_tokens[i], one.action_tokens[0], rtol=1e-4, atol=1e-5)
         torch.testing.assert_close(both.cot_nll[i, :n], one.cot_nll[0], rtol=1e-4, atol=1e-5)
-        gen_one = core.generate(**_row(inputs, i), max_new_tokens=6)
+        gen_one = core.generate(_row(inputs, i), max_new_tokens=6)
         assert torch.equal(gen.cot_ids[i][gen.cot_mask[i]], gen_one.cot_ids[0][gen_one.cot_mask[0]])
         torch.testing.assert_close(gen.action_tokens[i], gen_one.action_tokens[0], rtol=1e-4, atol=1e-5)
 
@@ -346,14 +344,26 @@ def test_batched_sequences_of_different_lengths_match_one_at_a_time():
 def test_no_cot_ablation_drops_the_chain_and_its_loss():
     core = _core(_cfg(use_cot=False))
     inputs, ci, cm = _inputs(core)
-    out = core(**inputs)
-    li = inputs["instruction_ids"].shape[1]
+    out = core(inputs)
+    li = inputs.instruction_ids.shape[1]
     assert out.cot_loss.item() == 0.0 and out.hidden.shape == (2, N_G + li + 1 + 3, 32)
-    gen = core.generate(**inputs)
+    gen = core.generate(inputs)
     assert gen.cot_ids.shape == (2, 0) and gen.cot_text == ["", ""]
     torch.testing.assert_close(gen.action_tokens, out.action_tokens, rtol=1e-4, atol=1e-5)
     with pytest.raises(ValueError, match="use_cot"):
-        core(**inputs, cot_ids=ci, cot_mask=cm)
+        core(replace(inputs, cot_ids=ci, cot_mask=cm))
+
+
+def test_inputs_are_named_and_generate_takes_no_targets():
+    core = _core()
+    inputs, ci, cm = _inputs(core)
+    with pytest.raises(TypeError):  # keyword-only: no fixed order of seven tensors to get wrong
+        ReasoningInputs(inputs.pooled, inputs.semantic, inputs.raw_tokens, inputs.raw_mask)
+    with pytest.raises(ValueError, match="cot_ids are the targets of the teacher-forced forward"):
+        core.generate(replace(inputs, cot_ids=ci, cot_mask=cm))
+    # cot_mask=None: every target token counts
+    full = core(replace(inputs, cot_ids=ci, cot_mask=torch.ones_like(cm)))
+    torch.testing.assert_close(core(replace(inputs, cot_ids=ci)).cot_loss, full.cot_loss, rtol=0, atol=0)
 
 
 def test_state_dict_names_are_stable_across_constructions():
@@ -361,8 +371,8 @@ def test_state_dict_names_are_stable_across_constructions():
     assert list(a.state_dict()) == list(b.state_dict())
     b.load_state_dict(a.state_dict())
     inputs, ci, cm = _inputs(a)
-    want = a(**inputs, cot_ids=ci, cot_mask=cm).cot_loss
-    torch.testing.assert_close(b(**inputs, cot_ids=ci, cot_mask=cm).cot_loss, want)
+    want = a(replace(inputs, cot_ids=ci, cot_mask=cm)).cot_loss
+    torch.testing.assert_close(b(replace(inputs, cot_ids=ci, cot_mask=cm)).cot_loss, want)
 
 
 def test_vocab_too_small_for_the_tokenizer_is_a_clear_error():
@@ -375,11 +385,11 @@ def test_vocab_too_small_for_the_tokenizer_is_a_clear_error():
 def test_sample_without_valid_gaussians_gets_no_cross_attention_update():
     core = _core(active=True)
     inputs, ci, cm = _inputs(core)
-    inputs["raw_mask"][1] = False
-    out = core(**inputs, cot_ids=ci, cot_mask=cm)
-    noisy = inputs["raw_tokens"].clone()
+    inputs.raw_mask[1] = False
+    out = core(replace(inputs, cot_ids=ci, cot_mask=cm))
+    noisy = inputs.raw_tokens.clone()
     noisy += 3.0  # every token of both samples moves
-    again = core(**dict(inputs, raw_tokens=noisy), cot_ids=ci, cot_mask=cm)
+    again = core(replace(inputs, raw_tokens=noisy, cot_ids=ci, cot_mask=cm))
     assert torch.isfinite(out.hidden).all()
     torch.testing.assert_close(again.hidden[1], out.hidden[1], rtol=0, atol=0)
     assert not torch.allclose(again.hidden[0], out.hidden[0])  # sample 0 still sees its Gaussians
@@ -406,10 +416,10 @@ def test_tiny_preset_overfits_one_chain_and_generates_it_back():
     opt = torch.optim.Adam(core.parameters(), lr=3e-3)
     for _ in range(40):
         opt.zero_grad()
-        loss = core(**inputs, cot_ids=ci, cot_mask=cm).cot_loss
+        loss = core(replace(inputs, cot_ids=ci, cot_mask=cm)).cot_loss
         loss.backward()
         opt.step()
     assert loss.item() < 0.05
-    gen = core.eval().generate(**inputs)
+    gen = core.eval().generate(inputs)
     assert torch.equal(gen.cot_ids[0][gen.cot_mask[0]], ci[0])  # stops at EOS
     assert gen.cot_text == [render(record)] and parse(gen.cot_text[0]).record == record

@@ -21,7 +21,7 @@ import torch
 
 from ..model.config import ReasoningConfig
 from ..model.presets import QWEN25_05B_CONFIG, tiny_reasoning_config
-from ..model.reasoning import ReasoningCore
+from ..model.reasoning import ReasoningCore, ReasoningInputs
 from ..model.text import build_tokenizer, encode_instructions
 from .cli import section_main
 from .timing import memory_bandwidth_gbs, time_ms
@@ -66,20 +66,20 @@ def run(quick: bool) -> list[dict]:
         tokenizer = build_tokenizer(cfg) if cfg.tokenizer != "lm" else None
         core = ReasoningCore(cfg, p["token_dim"], p["semantic_dim"], state_dim=7, tokenizer=tokenizer).eval()
         ids, mask = encode_instructions(core.tokenizer, [INSTRUCTION], cfg.max_instruction_tokens)
-        inputs = {
-            "pooled": torch.randn(1, p["n_g"], p["token_dim"]),  # (1, N_g, d_g)
-            "semantic": torch.randn(1, p["n_p"], p["semantic_dim"]),  # (1, N_p, C)
-            "raw_tokens": torch.randn(1, p["n_p"], p["token_dim"]),  # (1, N_p, d_g)
-            "raw_mask": torch.ones(1, p["n_p"], dtype=torch.bool),
-            "instruction_ids": ids,
-            "instruction_mask": mask,
-            "state": torch.randn(1, 7),
-        }
+        inputs = ReasoningInputs(
+            pooled=torch.randn(1, p["n_g"], p["token_dim"]),  # (1, N_g, d_g)
+            semantic=torch.randn(1, p["n_p"], p["semantic_dim"]),  # (1, N_p, C)
+            raw_tokens=torch.randn(1, p["n_p"], p["token_dim"]),  # (1, N_p, d_g)
+            raw_mask=torch.ones(1, p["n_p"], dtype=torch.bool),
+            instruction_ids=ids,
+            instruction_mask=mask,
+            state=torch.randn(1, 7),
+        )
         n = p["tokens"]
         prompt = p["n_g"] + ids.shape[1] + 1
-        core.generate(**inputs, max_new_tokens=2)  # warm-up
+        core.generate(inputs, max_new_tokens=2)  # warm-up
         prefill_ms = time_ms(
-            lambda core=core, inputs=inputs: core.generate(**inputs, max_new_tokens=1), p["repeats"], warmup=0
+            lambda core=core, inputs=inputs: core.generate(inputs, max_new_tokens=1), p["repeats"], warmup=0
         ).min_ms
         results = {}
         modes = (("lean", True), ("compiled", True), ("transformers", True), ("transformers", False))
@@ -87,7 +87,7 @@ def run(quick: bool) -> list[dict]:
             core.cfg = replace(core.cfg, decode=mode)
             t = time_ms(
                 lambda c=cache, core=core, inputs=inputs, n=n: core.generate(
-                    **inputs, max_new_tokens=n, use_cache=c
+                    inputs, max_new_tokens=n, use_cache=c
                 ),
                 p["repeats"],
                 warmup=1 if mode == "compiled" else 0,  # the first compiled call compiles

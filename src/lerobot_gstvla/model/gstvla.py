@@ -24,7 +24,7 @@ from .config import GSTVLAModelConfig
 from .encoders import FrozenFeatureCache, build_depth_expert, build_semantic_encoder
 from .geometry import shift_views
 from .gst import GaussianSpatialTokenizer, GSTOutput
-from .reasoning import ReasoningCore, ReasoningOutput
+from .reasoning import ReasoningCore, ReasoningInputs, ReasoningOutput
 from .render import depth_render_loss
 
 LOSS_KEYS = ("loss", "flow_loss", "cot_loss", "depth_loss", "load_balance")
@@ -187,15 +187,17 @@ class GSTVLAModel(nn.Module):
             g = p.gst
             with record_function("gstvla.reasoning"):
                 r = self.reasoning(
-                    rows(g.pooled),
-                    rows(p.semantic),
-                    rows(g.raw_tokens),
-                    rows(g.raw_mask),
-                    rows(x.instruction_ids),
-                    rows(x.instruction_mask),
-                    rows(state),
-                    cot_ids=rows(x.cot_ids) if use_cot else None,
-                    cot_mask=rows(x.cot_mask) if use_cot else None,
+                    ReasoningInputs(
+                        pooled=rows(g.pooled),
+                        semantic=rows(p.semantic),
+                        raw_tokens=rows(g.raw_tokens),
+                        raw_mask=rows(g.raw_mask),
+                        instruction_ids=rows(x.instruction_ids),
+                        instruction_mask=rows(x.instruction_mask),
+                        state=rows(state),
+                        cot_ids=rows(x.cot_ids) if use_cot else None,
+                        cot_mask=rows(x.cot_mask) if use_cot else None,
+                    )
                 )
             with record_function("gstvla.expert"):
                 flow, aux = self.expert.loss(
@@ -269,13 +271,15 @@ class GSTVLAModel(nn.Module):
         g = p.gst
         max_new = None if generate_cot else 0
         r = self.reasoning.generate(
-            g.pooled,
-            p.semantic,
-            g.raw_tokens,
-            g.raw_mask,
-            x.instruction_ids,
-            x.instruction_mask,
-            x.state,
+            ReasoningInputs(
+                pooled=g.pooled,
+                semantic=p.semantic,
+                raw_tokens=g.raw_tokens,
+                raw_mask=g.raw_mask,
+                instruction_ids=x.instruction_ids,
+                instruction_mask=x.instruction_mask,
+                state=x.state,
+            ),
             max_new_tokens=max_new,
         )
         clock.lap("cot")

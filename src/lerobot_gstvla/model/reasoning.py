@@ -141,6 +141,21 @@ def build_language_model(cfg: ReasoningConfig) -> PreTrainedModel:
     return AutoModelForCausalLM.from_pretrained(cfg.lm_name, dtype=torch.float32)
 
 
+@dataclass(kw_only=True)
+class ReasoningInputs:
+    """What the reasoning core reads, built by keyword: ``ReasoningInputs(pooled=..., semantic=..., ...)``."""
+
+    pooled: torch.Tensor  # (B, N_g, d_g) Z_spatial, the pooled Gaussian tokens (Psi's queries)
+    semantic: torch.Tensor  # (B, N_p, C) F_sem, the frozen patch features (Psi's context)
+    raw_tokens: torch.Tensor  # (B, N_p, d_g) T_raw, raw Gaussian tokens (DA-CoT cross-attention context)
+    raw_mask: torch.Tensor  # (B, N_p) bool, valid raw tokens
+    instruction_ids: torch.Tensor  # (B, Li) long, right-padded
+    instruction_mask: torch.Tensor  # (B, Li) bool
+    state: torch.Tensor  # (B, S) normalised proprioception (e_s)
+    cot_ids: torch.Tensor | None = None  # (B, Lc) DA-CoT targets, right-padded, EOS last (forward only)
+    cot_mask: torch.Tensor | None = None  # (B, Lc) bool; None: every cot_ids token is valid
+
+
 @dataclass
 class ReasoningOutput:
     cot_loss: torch.Tensor | None  # scalar L_CoT (0 without CoT; None from generate)
@@ -252,14 +267,14 @@ class ReasoningCore(nn.Module):
     def _context(self, raw_tokens: torch.Tensor, raw_mask: torch.Tensor) -> DaCoTContext:
         return DaCoTContext(self.raw_proj(raw_tokens), raw_mask.bool())  # (B, N_p, d_vlm), (B, N_p)
 
-    def _prefix(self, pooled, semantic, instruction_ids, instruction_mask, state):
-        z = self.projector(pooled, semantic)  # (B, N_g, d_vlm) Z_tilde
-        words = self.embed_ids(instruction_ids)  # (B, Li, d_vlm)
-        e_s = self.state_proj(state)[:, None]  # (B, 1, d_vlm)
+    def _prefix(self, x: ReasoningInputs):
+        z = self.projector(x.pooled, x.semantic)  # (B, N_g, d_vlm) Z_tilde
+        words = self.embed_ids(x.instruction_ids)  # (B, Li, d_vlm)
+        e_s = self.state_proj(x.state)[:, None]  # (B, 1, d_vlm)
         b = z.shape[0]
         ones = torch.ones(b, z.shape[1], dtype=torch.bool, device=z.device)
         last = torch.ones(b, 1, dtype=torch.bool, device=z.device)
-        mask = torch.cat([ones, instruction_mask.bool(), last], dim=1)  # (B, N_g + Li + 1)
+        mask = torch.cat([ones, x.instruction_mask.bool(), last], dim=1)  # (B, N_g + Li + 1)
         return torch.cat([z, words, e_s], dim=1), mask
 
     def _queries(self, batch: int) -> torch.Tensor:
@@ -280,24 +295,15 @@ class ReasoningCore(nn.Module):
 
     # ---- training forward -----------------------------------------------------------------------------
 
-    def forward(
-        self,
-        pooled,
-        semantic,
-        raw_tokens,
-        raw_mask,
-        instruction_ids,
-        instruction_mask,
-        state,
-        cot_ids=None,
-        cot_mask=None,
-    ) -> ReasoningOutput:
+    def forward(self, x: ReasoningInputs) -> ReasoningOutput:
+        """Teacher forcing: H_vlm, L_action and, with ``x.cot_ids``, L_CoT."""
+        cot_ids, cot_mask = x.cot_ids, x.cot_mask
         if cot_ids is not None and not self.cfg.use_cot:
             raise ValueError(
                 "reasoning.use_cot is False (no-DA-CoT ablation) but cot_ids were given; drop them"
             )
-        ctx = self._context(raw_tokens, raw_mask)
-        prefix, prefix_mask = self._prefix(pooled, semantic, instruction_ids, instruction_mask, state)
+        ctx = self._context(x.raw_tokens, x.raw_mask)
+        prefix, prefix_mask = self._prefix(x)
         b, p = prefix_mask.shape
         parts, masks = [prefix], [prefix_mask]
         if cot_ids is not None:
@@ -332,20 +338,16 @@ class ReasoningCore(nn.Module):
 
     @torch.no_grad()
     def generate(
-        self,
-        pooled,
-        semantic,
-        raw_tokens,
-        raw_mask,
-        instruction_ids,
-        instruction_mask,
-        state,
-        max_new_tokens: int | None = None,
-        use_cache: bool = True,
+        self, x: ReasoningInputs, max_new_tokens: int | None = None, use_cache: bool = True
     ) -> ReasoningOutput:
         """Greedy DA-CoT (stops per sample at EOS), then the action queries in one more pass."""
-        ctx = self._context(raw_tokens, raw_mask)
-        seq, mask = self._prefix(pooled, semantic, instruction_ids, instruction_mask, state)
+        if x.cot_ids is not None:
+            raise ValueError(
+                "generate decodes the DA-CoT itself: cot_ids are the targets of the teacher-forced "
+                "forward; leave them None"
+            )
+        ctx = self._context(x.raw_tokens, x.raw_mask)
+        seq, mask = self._prefix(x)
         b, device = seq.shape[0], seq.device
         n_new = self.cfg.max_cot_tokens if max_new_tokens is None else max_new_tokens
         queries = self._queries(b)
@@ -362,7 +364,7 @@ class ReasoningCore(nn.Module):
         pieces = [self._run(seq, mask, ctx, cache)]  # hidden states, (B, P, d_vlm) first
         if use_cache and self.cfg.decode != "transformers":  # model/decoding.py
             # compiled: a fixed K/V capacity (the longest instruction), one compiled shape per batch size
-            fixed = mask.shape[1] - instruction_ids.shape[1] + self.cfg.max_instruction_tokens + n_new
+            fixed = mask.shape[1] - x.instruction_ids.shape[1] + self.cfg.max_instruction_tokens + n_new
             capacity = fixed if self.cfg.decode == "compiled" else None
             ids, valid, steps, cache = self.lean_decoder().greedy(
                 pieces[0], mask, cache, ctx, n_new, eos, pad, capacity
