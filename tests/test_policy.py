@@ -347,6 +347,40 @@ def test_missing_instruction_and_missing_dacot_are_clear_errors(built, dataset):
     assert b[OBS_STATE].shape[-1] == STATE_DIM
 
 
+@pytest.mark.parametrize(
+    ("stage", "use_cot", "cot_weight", "trains"),
+    [
+        (1, True, 0.5, False),
+        (2, True, 0.5, True),
+        (3, True, 0.5, True),
+        (2, False, 0.5, False),
+        (3, True, 0.0, False),
+    ],
+)
+def test_trains_cot_decides_both_the_dataset_check_and_the_cot_targets(
+    built, dataset, stage, use_cot, cot_weight, trains
+):
+    policy, pre, _ = built
+    cfg = copy.deepcopy(policy.config)  # with the dataset's features
+    cfg.stage = stage
+    cfg.reasoning = replace(cfg.reasoning, use_cot=use_cot)
+    cfg.loss = replace(cfg.loss, cot_weight=cot_weight)
+    assert cfg.trains_cot is trains
+    features = {k: v for k, v in dataset.meta.features.items() if not k.startswith("observation.dacot")}
+    if trains:  # training on a dataset without the DA-CoT annotations is refused at setup
+        with pytest.raises(ValueError, match="trains the DA-CoT"):
+            cfg.set_dataset_feature_metadata(features)
+    else:
+        cfg.set_dataset_feature_metadata(features)
+    saved = policy.config  # the same rule picks the CoT targets out of a training batch
+    try:
+        policy.config = cfg
+        x = policy._inputs(pre(raw_batch(dataset, n=2)), training=True)
+    finally:
+        policy.config = saved
+    assert (x.cot_ids is not None) is trains and (x.cot_mask is not None) is trains
+
+
 def test_a_checkpoint_that_does_not_match_the_config_is_an_error(built, tmp_path):
     from safetensors.torch import load_file, save_file
 

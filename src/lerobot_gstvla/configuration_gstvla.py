@@ -206,6 +206,13 @@ class GSTVLAConfig(PreTrainedConfig, ModelSections):
         return self.reasoning.lm_config is not None
 
     @property
+    def trains_cot(self) -> bool:
+        """This stage trains the DA-CoT: stages 2 and 3 (the stage table of docs/design.md), unless the
+        chain is off (``reasoning.use_cot=false``, the no-DA-CoT ablation) or L_CoT has no weight. The
+        training batches then carry the DA-CoT targets (``observation.dacot``, tokenised by the processor)."""
+        return self.stage >= 2 and self.reasoning.use_cot and self.loss.cot_weight > 0
+
+    @property
     def stage_lr(self) -> float:
         return {1: self.stage1_lr, 2: self.stage2_lr, 3: self.stage3_lr}[self.stage]
 
@@ -298,12 +305,7 @@ class GSTVLAConfig(PreTrainedConfig, ModelSections):
         any step: the camera's K and depth scale recorded in the dataset (``gstvla-intrinsics``) become
         the config's, so the checkpoint carries them; stages 2 and 3 train the DA-CoT, so the dataset must
         carry its annotations."""
-        if (
-            self.stage >= 2
-            and self.reasoning.use_cot
-            and self.loss.cot_weight > 0
-            and OBS_DACOT not in features
-        ):
+        if self.trains_cot and OBS_DACOT not in features:
             raise ValueError(
                 f"--policy.stage={self.stage} trains the DA-CoT but the dataset has no {OBS_DACOT}: annotate it "
                 f"with gstvla-annotate, or set --policy.reasoning.use_cot=false for the no-DA-CoT ablation"

@@ -237,7 +237,7 @@ class GSTVLAPolicy(PreTrainedPolicy):
                 no_robot = batch[FRAME_ACTION_IS_PAD].reshape(-1, 1).to(x.action_is_pad.device, torch.bool)
                 x.action_is_pad = x.action_is_pad | no_robot
             x.frame_ids = batch.get("index")  # the dataset's frame index: the feature cache's key
-            if self.config.stage >= 2 and self.config.reasoning.use_cot and self.config.loss.cot_weight > 0:
+            if self.config.trains_cot:
                 x.cot_ids = self._require(
                     batch,
                     OBS_DACOT_TOKENS,
