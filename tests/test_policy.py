@@ -206,6 +206,53 @@ def test_select_action_runs_inference_once_per_chunk_and_reset_clears_the_queue(
     assert len(policy.last_cot) == 2
 
 
+def test_cot_confidence_is_computed_only_when_read_or_logged(built, dataset, tmp_path, monkeypatch):
+    import json
+    import math
+
+    import lerobot_gstvla.modeling_gstvla as modeling
+    from lerobot_gstvla.dacot.confidence import depth_agreement
+    from lerobot_gstvla.dacot.schema import DaCoT, render
+
+    policy, pre, _ = built
+    policy.eval()
+    b = pre(raw_batch(dataset, n=2))
+    depth = b["observation.images.front_depth"][:, 0].numpy()  # (2, H, W) metres
+    Kb = b["observation.intrinsics.front"].double().numpy()
+    # row 0: a chain whose c1 lies on the observed surface at pixel (u, v); row 1: no c1
+    u, v = 70, 60
+    z = float(depth[0, v, u])
+    c1 = ((u + 0.5 - Kb[0, 0, 2]) * z / Kb[0, 0, 0], (v + 0.5 - Kb[0, 1, 2]) * z / Kb[0, 1, 1], z)
+    chains = [render(DaCoT(centroid=c1), decimals=4), "no thought here"]
+    original = policy.model.sample_actions
+
+    def sample_actions(*a, **k):  # the model's real output, with chains a trained policy could generate
+        out = original(*a, **k)
+        out.reasoning.cot_text = list(chains)
+        return out
+
+    scored = []
+    monkeypatch.setattr(policy.model, "sample_actions", sample_actions)
+    monkeypatch.setattr(modeling, "depth_agreement", lambda *a: scored.append(a) or depth_agreement(*a))
+    policy.predict_action_chunk(b)
+    assert scored == [] and policy._last_parsed is None  # nothing asked for them
+    conf = policy.last_cot_confidence
+    assert len(scored) == 2  # one score per row, on the first read
+    window = depth[0, v - 2 : v + 3, u - 2 : u + 3]
+    residual = abs(float(policy.last_cot_parsed[0].record.centroid[2]) - float(np.median(window)))
+    assert conf[0] == pytest.approx(math.exp(-residual / 0.05)) and conf[0] > 0.9 and conf[1] == 0.0
+    assert policy.last_cot_confidence == conf and len(scored) == 2  # once per inference
+    # with cot_log set, every inference scores its chains for the log
+    log = tmp_path / "cot.jsonl"
+    monkeypatch.setattr(policy.config, "cot_log", str(log))
+    policy.predict_action_chunk(b)
+    assert len(scored) == 4
+    rows = [json.loads(line) for line in log.read_text().splitlines()]
+    assert [r["row"] for r in rows] == [0, 1] and [r["text"] for r in rows] == chains
+    assert [r["confidence"] for r in rows] == policy.last_cot_confidence == conf
+    assert rows[1]["residual_m"] is None and len(scored) == 4
+
+
 def test_temporal_ensembling_queries_every_step(built, dataset):
     policy, pre, _ = built
     cfg = copy.deepcopy(policy.config)

@@ -25,7 +25,7 @@ from torch import Tensor, nn
 
 from .configuration_gstvla import ARCHITECTURE_FILE, GSTVLAConfig
 from .dacot.confidence import depth_agreement
-from .dacot.schema import parse
+from .dacot.schema import ParseResult, parse
 from .keys import FRAME_ACTION_IS_PAD, OBS_DACOT_MASK, OBS_DACOT_TOKENS, CameraKeys
 from .model.encoders import FrozenFeatureCache
 from .model.ensembling import TemporalEnsembler
@@ -59,7 +59,10 @@ class GSTVLAPolicy(PreTrainedPolicy):
             self.model.feature_cache = FrozenFeatureCache(config.feature_cache_mb * 2**20)
         self.apply_stage()
         self.last_cot: list[str] = []
-        self.last_cot_confidence: list[float] = []
+        # The last inference's depth map and K, kept for last_cot_confidence (computed only when read).
+        self._last_view: tuple[Tensor, Tensor] | None = None
+        self._last_parsed: list[ParseResult] | None = None
+        self._last_scores: list[tuple[float, float]] | None = None
         self._rollout = -1  # reset() counts rollouts: the cot_log's key, with the batch row
         self.init_rtc_processor()
         self.reset()
@@ -374,10 +377,9 @@ class GSTVLAPolicy(PreTrainedPolicy):
         With ``config.rtc_config`` set and the unexecuted rest of the previous chunk given
         (``prev_chunk_left_over``, (T', A) or (B, T', A), normalised), the flow is guided so the first
         ``inference_delay`` actions continue it (LeRobot's RTC). The generated DA-CoT of the call is kept in
-        ``self.last_cot`` (texts), ``self.last_cot_parsed`` (parsed records) and
-        ``self.last_cot_confidence`` (:func:`~lerobot_gstvla.dacot.confidence.depth_agreement` of each c1
-        with the observed depth), appended to ``config.cot_log`` when set; ``timings`` receives
-        milliseconds per phase."""
+        ``self.last_cot`` (texts); ``self.last_cot_parsed`` and ``self.last_cot_confidence`` are computed
+        from it when read, and with ``config.cot_log`` set every chain is appended to that file with its
+        confidence; ``timings`` receives milliseconds per phase."""
         integrate = self._rtc_integrator(inference_delay, prev_chunk_left_over, execution_horizon)
         x = self._inputs(batch, training=False)
         out = self.model.sample_actions(
@@ -388,21 +390,46 @@ class GSTVLAPolicy(PreTrainedPolicy):
             integrate=integrate,
         )
         self.last_cot = out.reasoning.cot_text or []
-        self.last_cot_parsed = [parse(t) for t in self.last_cot]
-        depth = out.perception.depth[:, 0].float().cpu().numpy()
-        K = x.intrinsics.double().cpu().numpy()
-        scores = [
-            depth_agreement(r.record.centroid, depth[i], K[i]) for i, r in enumerate(self.last_cot_parsed)
-        ]
-        self.last_cot_confidence = [c for c, _ in scores]
+        self._last_view = (out.perception.depth, x.intrinsics)
+        self._last_parsed = self._last_scores = None
         if self.config.cot_log and self.last_cot:
             with open(self.config.cot_log, "a") as f:
-                for i, (text, (conf, residual)) in enumerate(zip(self.last_cot, scores, strict=True)):
+                for i, (text, (conf, residual)) in enumerate(
+                    zip(self.last_cot, self._cot_scores(), strict=True)
+                ):
                     row = {"rollout": self._rollout, "row": i, "call": self._calls, "text": text}
                     row |= {"confidence": conf, "residual_m": None if math.isnan(residual) else residual}
                     f.write(json.dumps(row) + "\n")
         self._calls += 1
         return out.actions.float()
+
+    @property
+    def last_cot_parsed(self) -> list[ParseResult]:
+        """The last inference's DA-CoT texts parsed (:func:`~lerobot_gstvla.dacot.schema.parse`), one
+        per batch row; parsed on the first read after each inference."""
+        if self._last_parsed is None:
+            self._last_parsed = [parse(t) for t in self.last_cot]
+        return self._last_parsed
+
+    @property
+    def last_cot_confidence(self) -> list[float]:
+        """The run-time confidence of each chain of the last inference
+        (:func:`~lerobot_gstvla.dacot.confidence.depth_agreement` of its c1 with the observed depth), one
+        per batch row. Computed on the first read after each inference (it parses the chains and copies
+        the depth map to the CPU), so an inference that nothing asks it of does not pay for it."""
+        return [conf for conf, _ in self._cot_scores()]
+
+    def _cot_scores(self) -> list[tuple[float, float]]:
+        """(confidence, residual in metres or NaN) per chain of the last inference, computed once."""
+        if self._last_scores is None:
+            if self._last_view is None:  # no inference yet
+                return []
+            depth, K = self._last_view
+            depth, K = depth[:, 0].float().cpu().numpy(), K.double().cpu().numpy()
+            self._last_scores = [
+                depth_agreement(r.record.centroid, depth[i], K[i]) for i, r in enumerate(self.last_cot_parsed)
+            ]
+        return self._last_scores
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None, **kwargs) -> Tensor:

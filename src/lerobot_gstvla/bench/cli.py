@@ -4,7 +4,7 @@ Each section module exposes ``run(quick) -> list[dict]``; a row has at least ``n
 may carry ``flops`` (then the achieved GFLOP/s and its fraction of this machine's measured matmul
 peak are shown), ``peak_rss_mb`` and section-specific columns (tokens/s, speed-ups, ...).
 
-    gstvla-bench [--sections gst reasoning expert latency policies train] [--quick] [--out bench.json]
+    gstvla-bench [--sections gst reasoning expert latency policies confidence train] [--quick] [--out bench.json]
     python -m lerobot_gstvla.bench [...]            # the same
     python -m lerobot_gstvla.bench.<section> [--quick] [--out ...]   # one section
 """
@@ -29,6 +29,7 @@ SECTIONS = {
     "expert": "lerobot_gstvla.bench.expert",
     "latency": "lerobot_gstvla.bench.latency",
     "policies": "lerobot_gstvla.bench.policies",
+    "confidence": "lerobot_gstvla.bench.confidence",
     "train": "lerobot_gstvla.bench.train",
 }
 
