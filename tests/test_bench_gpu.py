@@ -32,6 +32,9 @@ def test_bench_gpu_reports_latency_decoding_render_and_training_rows(tmp_path):
     assert abs(decoding["lm_weights_mb"] - 2.24) < 0.05
     bound = decoding["bandwidth_gbs"] * 1e9 / (decoding["lm_weights_mb"] * 2**20)
     assert abs(decoding["bound_tokens_per_s"] - bound) < 1e-3 * bound
+    assert decoding["decode"] == "lean"  # the tiny preset's; the other path is timed beside it
+    other = rows[names.index("DA-CoT decoding, decode=transformers")]
+    assert "error" not in other and other["decode"] == "transformers" and other["tokens_per_s"] > 0
     assert any(n.startswith("render loss fwd+bwd (batch 2, 64 Gaussians)") for n in names)
     fused = rows[names.index("render loss fwd+bwd, render.fused (batch 2, 64 Gaussians)")]
     assert "error" not in fused and fused["compile_s"] > 0

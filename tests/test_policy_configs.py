@@ -2,6 +2,7 @@
 
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import draccus
@@ -10,6 +11,7 @@ from lerobot.configs.train import TrainPipelineConfig
 
 import lerobot_policy_gstvla  # noqa: F401
 from lerobot_gstvla.configuration_gstvla import GSTVLAConfig
+from lerobot_gstvla.model.presets import PAPER_DECODE, TINY_DECODE
 
 CONFIGS = Path(__file__).resolve().parents[1] / "policies_config"
 
@@ -54,3 +56,22 @@ def test_ablation_files_switch_exactly_what_their_name_says():
         and paper.gst.num_queries == 128
         and paper.encoder.semantic_name == "google/siglip-so400m-patch14-224"
     )
+
+
+def test_decode_is_set_per_preset_by_measurement():
+    """docs/speed.md §2: the lean step is measured faster on the tiny preset (CPU) only, so the tiny files
+    decode with it and the paper preset's files (stage 1 and every ablation) with the LM's own forward."""
+
+    def decode(path):
+        cfg = draccus.parse(TrainPipelineConfig, config_path=path, args=["--dataset.repo_id=local/x"])
+        return cfg.policy.reasoning.decode
+
+    assert (PAPER_DECODE, TINY_DECODE) == ("transformers", "lean")
+    assert decode(CONFIGS / "tiny_stage1.json") == "lean"
+    assert decode(CONFIGS / "paper_stage1.json") == "transformers"
+    assert {decode(p) for p in CONFIGS.glob("ablation_*.json")} == {"transformers"}
+    # the paper preset is the config defaults but for what the preset sets
+    paper, defaults = GSTVLAConfig.paper(), GSTVLAConfig()
+    assert paper.reasoning.decode == "transformers" and GSTVLAConfig.tiny().reasoning.decode == "lean"
+    assert paper.sections() == {**defaults.sections(), "reasoning": paper.reasoning}
+    assert paper.reasoning == replace(defaults.reasoning, decode="transformers")

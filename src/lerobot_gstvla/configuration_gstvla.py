@@ -5,9 +5,9 @@ defaults are the paper's numbers), so each is a CLI flag: ``--policy.gst.num_que
 ``--policy.reasoning.use_cot=false``. This file adds what LeRobot needs around the model: the
 training stage, per-stage learning rates, the action-chunk queue, the camera, and known intrinsics.
 
-Presets: the defaults are the ``paper`` preset (backbones by name from the Hub). ``GSTVLAConfig.tiny()``
-(and the ``policies_config/tiny_*.json`` files for ``lerobot-train --config_path``) give the offline
-CPU preset.
+Presets: ``GSTVLAConfig.paper()`` (the defaults, backbones by name from the Hub, with the preset's
+``reasoning.decode``) and ``GSTVLAConfig.tiny()``, the offline CPU preset; the
+``policies_config/{paper,tiny}_*.json`` files hold them for ``lerobot-train --config_path``.
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ from .keys import (
     CameraKeys,
 )
 from .model.config import GSTVLAModelConfig, ModelSections
-from .model.presets import TINY_POLICY, tiny_model_config
+from .model.presets import TINY_POLICY, paper_model_config, tiny_model_config
 
 DEPTH_UNITS = ("auto", "m", "mm")
 # A principal point this far from the image centre (as a fraction of the image size) is a K made for
@@ -174,6 +174,12 @@ class GSTVLAConfig(PreTrainedConfig, ModelSections):
                 f"{pretrained_name_or_path}/config.json cannot be read as a GST-VLA config "
                 f"({type(err).__name__}: {err}); download or save the checkpoint again"
             ) from err
+
+    @classmethod
+    def paper(cls, **overrides) -> GSTVLAConfig:
+        """The paper preset (lerobot_gstvla.model.presets): the defaults, with the preset's
+        ``reasoning.decode``; keyword arguments override fields."""
+        return cls(**{**paper_model_config().sections(), **overrides})
 
     @classmethod
     def tiny(cls, **overrides) -> GSTVLAConfig:

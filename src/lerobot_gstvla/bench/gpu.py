@@ -14,7 +14,9 @@ default) on ``--device`` and prints:
 - the same render loss with ``render.fused`` (compiled by torch.compile, Triton kernels on CUDA), last, so
   that a compile failure on a new machine loses only that row, which then shows the error.
 
-DA-CoT decoding uses the default ``reasoning.decode="lean"`` (model/decoding.py).
+The latency uses the preset's ``reasoning.decode`` (paper: ``transformers``, the LM's own forward; tiny:
+``lean``, model/decoding.py); the decoding rows time both ``lean`` and ``transformers``, the comparison
+that the paper preset's default waits for on a GPU (docs/speed.md §2).
 
     make bench-gpu            # = python -m lerobot_gstvla.bench.gpu
     python -m lerobot_gstvla.bench.gpu --device=cpu --preset=tiny --repeats=2   # a smoke run
@@ -99,6 +101,7 @@ def run(device: str, dtype: str, preset: str, cot_tokens: int, batch: int, repea
     # decode time per token: the DA-CoT phase minus a zero-token pass (prefix + action queries)
     prefix_only, _, _ = measure_latency(model, x, repeats, device=dev, generate_cot=False)
     per_token = max(med["cot"] - prefix_only["cot"], 1e-6) / max(tokens, 1)
+    decode = model.reasoning.cfg.decode
     rows.append(
         {
             "name": "DA-CoT decoding",
@@ -108,8 +111,10 @@ def run(device: str, dtype: str, preset: str, cot_tokens: int, batch: int, repea
             "of_bound": 1e3 / per_token / bound,
             "lm_weights_mb": lm_bytes / 2**20,
             "bandwidth_gbs": bw,
+            "decode": decode,
         }
     )
+    rows.append(_other_decode_row(model, x, repeats, dev, decode, prefix_only["cot"], bound))
 
     # render loss forward + backward at the paper's resolution and Gaussian count
     model.train()
@@ -163,6 +168,36 @@ def run(device: str, dtype: str, preset: str, cot_tokens: int, batch: int, repea
     for r in rows:
         r.update(section="gpu", preset=preset, dtype=dtype, device=device)
     return rows
+
+
+def _other_decode_row(model, x, repeats, dev, decode, prefix_ms, bound) -> dict:
+    """DA-CoT decoding per token with the other of ``lean`` and ``transformers`` (the same tokens, tested);
+    an error (a device the lean step does not run on) is reported in the row, not raised."""
+    other = "transformers" if decode == "lean" else "lean"
+    name = f"DA-CoT decoding, decode={other}"
+    core = model.reasoning
+    preset_cfg = core.cfg
+    core.cfg = replace(preset_cfg, decode=other)
+    try:
+        med, _, tokens = measure_latency(model, x, repeats, device=dev)
+        per_token = max(med["cot"] - prefix_ms, 1e-6) / max(tokens, 1)
+        return {
+            "name": name,
+            "ms": per_token,
+            "tokens_per_s": 1e3 / per_token,
+            "bound_tokens_per_s": bound,
+            "of_bound": 1e3 / per_token / bound,
+            "decode": other,
+        }
+    except Exception as err:  # reported in the table, never replaced by a number
+        return {
+            "name": name,
+            "ms": float("nan"),
+            "decode": other,
+            "error": f"{type(err).__name__}: {err}"[:200],
+        }
+    finally:
+        core.cfg = preset_cfg
 
 
 def _fused_render_row(render_step, cfg, dev, repeats, pairs, batch, n_gauss) -> dict:

@@ -2,13 +2,14 @@
 
 - ``paper``: the paper's numbers of docs/method.md (the config defaults) with backbones loaded by name
   from the Hub (SigLIP So400m/14-224, Qwen2.5-0.5B; depth from the observation, or Depth Anything V2
-  metric).
+  metric); the DA-CoT decoded through the LM's own forward (``PAPER_DECODE``).
   ``paper_model_config(random_init=True)`` builds the same architecture from configs with random
   weights, so shapes, parameter counts and latency can be checked offline.
 - ``tiny``: runs offline on a 2-core CPU in seconds: EfficientNet-Lite0 ImageNet features (weights
   shipped in a PyPI wheel) at 128 px (an 8 x 8 patch grid), small widths everywhere, a 2-block Qwen2
-  with random weights and the DA-CoT byte-level BPE tokenizer (no files), depth from the observation,
-  and the renderer's exact perpendicular ray distance on 1024 random rays per image.
+  with random weights and the DA-CoT byte-level BPE tokenizer (no files), decoded by the lean step
+  (``TINY_DECODE``), depth from the observation, and the renderer's exact perpendicular ray distance on
+  1024 random rays per image.
 """
 
 from __future__ import annotations
@@ -46,6 +47,20 @@ STAGE_SCHEDULES = {
 }
 
 
+# reasoning.decode of each preset, as measured (docs/speed.md §2): the lean step (model/decoding.py) is
+# 2.6x faster per token than transformers' forward on the tiny preset on the CPU, but only 10 % at the
+# paper size on the CPU, and it is unmeasured on a GPU, where the paper preset runs: that preset keeps
+# the LM's own forward until a GPU measurement (python -m lerobot_gstvla.bench.gpu) says otherwise.
+PAPER_DECODE = "transformers"
+TINY_DECODE = "lean"
+
+
+def paper_reasoning_config() -> ReasoningConfig:
+    """The paper preset's reasoning section: the config defaults (Qwen2.5-0.5B by name, LoRA 16/32, ...)
+    with ``decode=PAPER_DECODE``."""
+    return ReasoningConfig(decode=PAPER_DECODE)
+
+
 def tiny_reasoning_config() -> ReasoningConfig:
     """Offline preset: a 2-block Qwen2 of width 128 with random weights and the dacot_bpe tokenizer."""
     return ReasoningConfig(
@@ -67,6 +82,7 @@ def tiny_reasoning_config() -> ReasoningConfig:
         cot_cross_attn_heads=4,
         num_action_queries=8,
         max_cot_tokens=96,
+        decode=TINY_DECODE,
     )
 
 
@@ -88,7 +104,7 @@ QWEN25_05B_CONFIG = {
 def paper_model_config(
     state_dim: int = 7, action_dim: int = 7, random_init: bool = False
 ) -> GSTVLAModelConfig:
-    cfg = GSTVLAModelConfig(state_dim=state_dim, action_dim=action_dim)
+    cfg = GSTVLAModelConfig(state_dim=state_dim, action_dim=action_dim, reasoning=paper_reasoning_config())
     if random_init:
         cfg.encoder = replace(cfg.encoder, semantic_random_init=True, depth_random_init=True)
         cfg.reasoning = replace(cfg.reasoning, lm_config=dict(QWEN25_05B_CONFIG), tokenizer="dacot_bpe")

@@ -44,7 +44,7 @@ def _policy(cfg: GSTVLAConfig) -> dict:
 
 def ablations() -> dict[str, GSTVLAConfig]:
     """Paper-preset stage-1 configs, one per ablation row of Tables IV-VII."""
-    p = GSTVLAConfig()
+    p = GSTVLAConfig.paper()
     rows = {
         "pe_learned2d": {"gst": replace(p.gst, position_encoding="learned2d")},
         "pool_average": {"gst": replace(p.gst, pooling="average")},
@@ -64,13 +64,13 @@ def ablations() -> dict[str, GSTVLAConfig]:
     for thought in ("c1", "c2", "c3", "c4"):
         kept = tuple(t for t in p.reasoning.thoughts if t != thought)
         rows[f"no_{thought}"] = {"reasoning": replace(p.reasoning, thoughts=kept)}
-    return {name: GSTVLAConfig(**kw) for name, kw in rows.items()}
+    return {name: GSTVLAConfig.paper(**kw) for name, kw in rows.items()}
 
 
 def files() -> dict[str, dict]:
     out = {}
     for preset, stages, make in (
-        ("paper", PAPER_STAGES, GSTVLAConfig),
+        ("paper", PAPER_STAGES, GSTVLAConfig.paper),
         ("tiny", TINY_STAGES, GSTVLAConfig.tiny),
     ):
         for stage, (steps, batch) in stages.items():
