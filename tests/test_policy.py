@@ -62,8 +62,11 @@ def test_classes_resolve_by_lerobot_convention():
 def test_plugin_is_discovered_by_its_distribution_name():
     """Pins LeRobot's own discovery: in a clean interpreter that never imports the plugin, LeRobot's
     ``register_third_party_plugins`` (run by every lerobot-* command) finds the installed distribution by
-    its ``lerobot_policy_`` name and importing it registers ``gstvla`` as a policy type."""
+    its ``lerobot_policy_`` name, and importing it registers ``gstvla`` as a policy type, the processor
+    steps, the ``gstvla_fetch`` / ``gstvla_libero`` env types and the gymnasium ids. Importing
+    ``lerobot_gstvla`` (what ``lerobot_gstvla.model`` runs first) registers none of them."""
     import importlib.metadata
+    import json
     import subprocess
     import sys
 
@@ -71,16 +74,40 @@ def test_plugin_is_discovered_by_its_distribution_name():
         importlib.metadata.distribution("lerobot_policy_gstvla").metadata["Name"] == "lerobot_policy_gstvla"
     )
     probe = (
-        "import sys\n"
+        "import json, sys\n"
+        "import gymnasium as gym\n"
         "from lerobot.configs.policies import PreTrainedConfig\n"
-        "before = 'gstvla' in PreTrainedConfig.get_known_choices()\n"
+        "from lerobot.envs.configs import EnvConfig\n"
+        "from lerobot.processor import ProcessorStepRegistry\n"
+        "def known():\n"
+        "    return {'policy': 'gstvla' in PreTrainedConfig.get_known_choices(),\n"
+        "            'envs': sorted(set(EnvConfig.get_known_choices()) & {'gstvla_fetch', 'gstvla_libero'}),\n"
+        "            'steps': sorted(s for s in ProcessorStepRegistry.list() if s.startswith('gstvla_')),\n"
+        "            'gym': 'gstvla_fetch/pick_place' in gym.registry}\n"
+        "before = known()\n"
+        "import lerobot_gstvla\n"
+        "package = known()\n"
         "from lerobot.utils.import_utils import register_third_party_plugins\n"
         "register_third_party_plugins()\n"
-        "print(before, 'gstvla' in PreTrainedConfig.get_known_choices(), 'lerobot_policy_gstvla' in sys.modules)\n"
+        "print(json.dumps([before, package, known(), 'lerobot_policy_gstvla' in sys.modules]))\n"
     )
     run = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr[-3000:]
-    assert run.stdout.split()[-3:] == ["False", "True", "True"], run.stdout + run.stderr[-3000:]
+    before, package, after, imported = json.loads(run.stdout.strip().splitlines()[-1])
+    nothing = {"policy": False, "envs": [], "steps": [], "gym": False}
+    assert before == package == nothing, (before, package)
+    assert after == {
+        "policy": True,
+        "envs": ["gstvla_fetch", "gstvla_libero"],
+        "steps": [  # the policy's three, and the envs' RGB-D feature step
+            "gstvla_camera_processor",
+            "gstvla_observation_check",
+            "gstvla_rgbd_features",
+            "gstvla_text_processor",
+        ],
+        "gym": True,
+    }
+    assert imported
 
 
 def test_forward_gives_the_same_float_keys_every_step_and_does_not_mutate_the_batch(built, dataset):
@@ -177,6 +204,53 @@ def test_select_action_runs_inference_once_per_chunk_and_reset_clears_the_queue(
     finally:
         policy.model.sample_actions = original
     assert len(policy.last_cot) == 2
+
+
+def test_cot_confidence_is_computed_only_when_read_or_logged(built, dataset, tmp_path, monkeypatch):
+    import json
+    import math
+
+    import lerobot_gstvla.modeling_gstvla as modeling
+    from lerobot_gstvla.dacot.confidence import depth_agreement
+    from lerobot_gstvla.dacot.schema import DaCoT, render
+
+    policy, pre, _ = built
+    policy.eval()
+    b = pre(raw_batch(dataset, n=2))
+    depth = b["observation.images.front_depth"][:, 0].numpy()  # (2, H, W) metres
+    Kb = b["observation.intrinsics.front"].double().numpy()
+    # row 0: a chain whose c1 lies on the observed surface at pixel (u, v); row 1: no c1
+    u, v = 70, 60
+    z = float(depth[0, v, u])
+    c1 = ((u + 0.5 - Kb[0, 0, 2]) * z / Kb[0, 0, 0], (v + 0.5 - Kb[0, 1, 2]) * z / Kb[0, 1, 1], z)
+    chains = [render(DaCoT(centroid=c1), decimals=4), "no thought here"]
+    original = policy.model.sample_actions
+
+    def sample_actions(*a, **k):  # the model's real output, with chains a trained policy could generate
+        out = original(*a, **k)
+        out.reasoning.cot_text = list(chains)
+        return out
+
+    scored = []
+    monkeypatch.setattr(policy.model, "sample_actions", sample_actions)
+    monkeypatch.setattr(modeling, "depth_agreement", lambda *a: scored.append(a) or depth_agreement(*a))
+    policy.predict_action_chunk(b)
+    assert scored == [] and policy._last_parsed is None  # nothing asked for them
+    conf = policy.last_cot_confidence
+    assert len(scored) == 2  # one score per row, on the first read
+    window = depth[0, v - 2 : v + 3, u - 2 : u + 3]
+    residual = abs(float(policy.last_cot_parsed[0].record.centroid[2]) - float(np.median(window)))
+    assert conf[0] == pytest.approx(math.exp(-residual / 0.05)) and conf[0] > 0.9 and conf[1] == 0.0
+    assert policy.last_cot_confidence == conf and len(scored) == 2  # once per inference
+    # with cot_log set, every inference scores its chains for the log
+    log = tmp_path / "cot.jsonl"
+    monkeypatch.setattr(policy.config, "cot_log", str(log))
+    policy.predict_action_chunk(b)
+    assert len(scored) == 4
+    rows = [json.loads(line) for line in log.read_text().splitlines()]
+    assert [r["row"] for r in rows] == [0, 1] and [r["text"] for r in rows] == chains
+    assert [r["confidence"] for r in rows] == policy.last_cot_confidence == conf
+    assert rows[1]["residual_m"] is None and len(scored) == 4
 
 
 def test_temporal_ensembling_queries_every_step(built, dataset):
@@ -318,6 +392,40 @@ def test_missing_instruction_and_missing_dacot_are_clear_errors(built, dataset):
     with pytest.raises(KeyError, match="gstvla-annotate"):
         policy.forward(b)
     assert b[OBS_STATE].shape[-1] == STATE_DIM
+
+
+@pytest.mark.parametrize(
+    ("stage", "use_cot", "cot_weight", "trains"),
+    [
+        (1, True, 0.5, False),
+        (2, True, 0.5, True),
+        (3, True, 0.5, True),
+        (2, False, 0.5, False),
+        (3, True, 0.0, False),
+    ],
+)
+def test_trains_cot_decides_both_the_dataset_check_and_the_cot_targets(
+    built, dataset, stage, use_cot, cot_weight, trains
+):
+    policy, pre, _ = built
+    cfg = copy.deepcopy(policy.config)  # with the dataset's features
+    cfg.stage = stage
+    cfg.reasoning = replace(cfg.reasoning, use_cot=use_cot)
+    cfg.loss = replace(cfg.loss, cot_weight=cot_weight)
+    assert cfg.trains_cot is trains
+    features = {k: v for k, v in dataset.meta.features.items() if not k.startswith("observation.dacot")}
+    if trains:  # training on a dataset without the DA-CoT annotations is refused at setup
+        with pytest.raises(ValueError, match="trains the DA-CoT"):
+            cfg.set_dataset_feature_metadata(features)
+    else:
+        cfg.set_dataset_feature_metadata(features)
+    saved = policy.config  # the same rule picks the CoT targets out of a training batch
+    try:
+        policy.config = cfg
+        x = policy._inputs(pre(raw_batch(dataset, n=2)), training=True)
+    finally:
+        policy.config = saved
+    assert (x.cot_ids is not None) is trains and (x.cot_mask is not None) is trains
 
 
 def test_a_checkpoint_that_does_not_match_the_config_is_an_error(built, tmp_path):

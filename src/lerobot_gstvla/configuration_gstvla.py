@@ -5,9 +5,9 @@ defaults are the paper's numbers), so each is a CLI flag: ``--policy.gst.num_que
 ``--policy.reasoning.use_cot=false``. This file adds what LeRobot needs around the model: the
 training stage, per-stage learning rates, the action-chunk queue, the camera, and known intrinsics.
 
-Presets: the defaults are the ``paper`` preset (backbones by name from the Hub). ``GSTVLAConfig.tiny()``
-(and the ``policies_config/tiny_*.json`` files for ``lerobot-train --config_path``) give the offline
-CPU preset.
+Presets: ``GSTVLAConfig.paper()`` (the defaults, backbones by name from the Hub, with the preset's
+``reasoning.decode``) and ``GSTVLAConfig.tiny()``, the offline CPU preset; the
+``policies_config/{paper,tiny}_*.json`` files hold them for ``lerobot-train --config_path``.
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ from .keys import (
     CameraKeys,
 )
 from .model.config import GSTVLAModelConfig, ModelSections
-from .model.presets import TINY_POLICY, tiny_model_config
+from .model.presets import TINY_POLICY, paper_model_config, tiny_model_config
 
 DEPTH_UNITS = ("auto", "m", "mm")
 # A principal point this far from the image centre (as a fraction of the image size) is a K made for
@@ -176,6 +176,12 @@ class GSTVLAConfig(PreTrainedConfig, ModelSections):
             ) from err
 
     @classmethod
+    def paper(cls, **overrides) -> GSTVLAConfig:
+        """The paper preset (lerobot_gstvla.model.presets): the defaults, with the preset's
+        ``reasoning.decode``; keyword arguments override fields."""
+        return cls(**{**paper_model_config().sections(), **overrides})
+
+    @classmethod
     def tiny(cls, **overrides) -> GSTVLAConfig:
         """The offline CPU preset (lerobot_gstvla.model.presets); keyword arguments override fields."""
         return cls(**{**tiny_model_config().sections(), **TINY_POLICY, **overrides})
@@ -204,6 +210,13 @@ class GSTVLAConfig(PreTrainedConfig, ModelSections):
         if self.stage2_train_lm_base is not None:
             return self.stage2_train_lm_base
         return self.reasoning.lm_config is not None
+
+    @property
+    def trains_cot(self) -> bool:
+        """This stage trains the DA-CoT: stages 2 and 3 (the stage table of docs/design.md), unless the
+        chain is off (``reasoning.use_cot=false``, the no-DA-CoT ablation) or L_CoT has no weight. The
+        training batches then carry the DA-CoT targets (``observation.dacot``, tokenised by the processor)."""
+        return self.stage >= 2 and self.reasoning.use_cot and self.loss.cot_weight > 0
 
     @property
     def stage_lr(self) -> float:
@@ -298,12 +311,7 @@ class GSTVLAConfig(PreTrainedConfig, ModelSections):
         any step: the camera's K and depth scale recorded in the dataset (``gstvla-intrinsics``) become
         the config's, so the checkpoint carries them; stages 2 and 3 train the DA-CoT, so the dataset must
         carry its annotations."""
-        if (
-            self.stage >= 2
-            and self.reasoning.use_cot
-            and self.loss.cot_weight > 0
-            and OBS_DACOT not in features
-        ):
+        if self.trains_cot and OBS_DACOT not in features:
             raise ValueError(
                 f"--policy.stage={self.stage} trains the DA-CoT but the dataset has no {OBS_DACOT}: annotate it "
                 f"with gstvla-annotate, or set --policy.reasoning.use_cot=false for the no-DA-CoT ablation"
