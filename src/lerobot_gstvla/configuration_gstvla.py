@@ -216,7 +216,7 @@ class GSTVLAConfig(PreTrainedConfig, ModelSections):
         """This stage trains the DA-CoT: stages 2 and 3 (the stage table of docs/design.md), unless the
         chain is off (``reasoning.use_cot=false``, the no-DA-CoT ablation) or L_CoT has no weight. The
         training batches then carry the DA-CoT targets (``observation.dacot``, tokenised by the processor)."""
-        return self.stage >= 2 and self.reasoning.use_cot and self.loss.cot_weight > 0
+        return self.stage >= 2 and super().trains_cot
 
     @property
     def stage_lr(self) -> float:

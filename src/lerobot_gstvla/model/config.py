@@ -189,8 +189,10 @@ class ReasoningConfig:
     # Greedy decoding after the prefill: "lean" runs each token through model/decoding.py's short step
     # (merged LoRA, stacked Q/K/V, preallocated K/V; Llama-style LMs such as Qwen2), "compiled" the same
     # step through torch.compile (the first call of each batch size compiles for tens of seconds),
-    # "transformers" the LM's own forward with its DynamicCache. Same tokens; see docs/reasoning.md.
-    decode: str = "lean"
+    # "transformers" the LM's own forward with its DynamicCache. Same tokens; see docs/reasoning.md. The
+    # default is the paper preset's (lean is measured faster only for the tiny preset on the CPU, which
+    # sets it: model/presets.py).
+    decode: str = "transformers"
 
     def __post_init__(self):
         if self.decode not in ("lean", "compiled", "transformers"):
@@ -282,6 +284,11 @@ class ModelSections:
     def sections(self) -> dict:
         """{section name: section config} of the six sections."""
         return {f.name: getattr(self, f.name) for f in fields(ModelSections)}
+
+    @property
+    def trains_cot(self) -> bool:
+        """The DA-CoT is trained: the chain is on and L_CoT has weight (``GSTVLAConfig`` adds the stage)."""
+        return self.reasoning.use_cot and self.loss.cot_weight > 0
 
 
 @dataclass
