@@ -196,3 +196,29 @@ def test_random_shift_moves_the_views_in_training_only(model):
         model.train()
     with pytest.raises(ValueError, match="random_shift"):
         replace(old, random_shift=-1)
+
+
+def test_compiled_losses_equal_the_eager_ones():
+    """loss.compile (GSTVLAModel.losses through torch.compile, with the fused renderer and the dense MoE
+    dispatch of the fast path): the same loss terms and gradients as eager on the same draws."""
+    cfg = tiny_model_config(state_dim=S, action_dim=A)
+    cfg.render = replace(cfg.render, fused=True)
+    cfg.expert = replace(cfg.expert, moe_dispatch="dense")
+    torch.manual_seed(0)
+    m = GSTVLAModel(cfg).train()
+    x = batch(m)
+
+    def step(compiled: bool):
+        m.cfg.loss = replace(cfg.loss, compile=compiled)
+        m.zero_grad(set_to_none=True)
+        torch.manual_seed(7)
+        loss, terms = m(x)
+        loss.backward()
+        return terms, {n: p.grad.clone() for n, p in m.named_parameters() if p.grad is not None}
+
+    eager, compiled = step(False), step(True)
+    for k in LOSS_KEYS:
+        assert torch.allclose(eager[0][k], compiled[0][k], rtol=1e-4, atol=1e-6), k
+    assert eager[1].keys() == compiled[1].keys()
+    for name, g in eager[1].items():
+        assert torch.allclose(g, compiled[1][name], rtol=1e-3, atol=1e-6), name

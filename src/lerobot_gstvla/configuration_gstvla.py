@@ -224,7 +224,10 @@ class GSTVLAConfig(PreTrainedConfig, ModelSections):
 
     def get_optimizer_preset(self) -> AdamWConfig:
         return AdamWConfig(
-            lr=self.stage_lr, weight_decay=self.weight_decay, grad_clip_norm=self.grad_clip_norm
+            lr=self.stage_lr,
+            weight_decay=self.weight_decay,
+            grad_clip_norm=self.grad_clip_norm,
+            fused=self.loss.fused_adamw or None,  # None: torch's default implementation
         )
 
     def get_scheduler_preset(self) -> CosineDecayWithWarmupSchedulerConfig:

@@ -1,8 +1,8 @@
-"""The training step, as ``lerobot-train`` runs it, split into its parts.
+"""The training step, as ``lerobot-train`` runs it, split into its parts, on three paths side by side.
 
 Rows per stage (1, 2, 3) of the tiny preset at the demo's batch (scripts/demo.py: 16) and image size
-(128 px), with the feature cache the tiny preset sets (``feature_cache_mb``, warm: every frame of the timed
-batches was seen in the warm-up, as after the first epoch of a stage):
+(128 px), with the feature cache the tiny preset sets (``feature_cache_mb``), warm (one epoch through the
+frozen encoder first, as after a stage's first epoch):
 
 - ``data``: one batch from a DataLoader over a LeRobotDataset of the demo's layout (RGB PNG, depth as
   uint16 millimetre PNG as ``gstvla-record`` writes it, per-frame K, state 8, action 4, DA-CoT targets with
@@ -11,24 +11,33 @@ batches was seen in the warm-up, as after the first epoch of a stage):
 - ``preprocess``: the policy's preprocessor on that batch (checks, depth to metres, tokens, normaliser);
 - ``forward``, ``backward``, ``optimizer`` (gradient clipping, AdamW with the policy's parameter groups,
   zero_grad), as ``update_policy`` of lerobot/scripts/lerobot_train.py runs them; ``update`` is the three
-  timed together (what ``lerobot-train`` logs as ``updt_s``), ``step`` all five timed together;
-- ``forward <module>``: the forward by module (``gstvla.*`` ``record_function`` labels of
-  ``GSTVLAModel.forward``: encoder / cache, GST, render loss, reasoning, expert), from ``torch.profiler``
-  over the timed steps (the profiler's own overhead is in these rows, a few percent);
-- ``forward encoder, cache miss``: the frozen encoder on a batch it has not seen (the first epoch).
+  timed together (what ``lerobot-train`` logs as ``updt_s``), ``step`` all five;
+- ``forward <module>``: the forward by module (the ``gstvla.*`` ``record_function`` labels of
+  ``GSTVLAModel``: encoder / cache, GST, render loss, reasoning, expert) from ``torch.profiler`` over
+  the timed steps (its own overhead included; labels inside the compiled losses are not recorded);
+- ``forward encoder, cache miss``: the frozen encoder on a batch (what a frame costs in the first epoch).
 
-Each timing is the median (``ms``) and minimum (``min_ms``) over the repeats after warm-up. The paper
+Paths (``speed_overrides``, docs/speed.md §4): ``plain`` is the tiny preset as configured, the reference
+the tests compare against; ``fast`` switches on the fused renderer, the dense MoE dispatch and the fused
+AdamW (what ``gstvla-demo`` trains with); ``compiled`` adds ``loss.compile``. ``x_plain`` is
+the plain row over the row, ``first_update_s`` the first step (with the compiles). Each timing is the
+median (``ms``) and minimum (``min_ms``) over the repeats after warm-up; nothing asserts a time. The paper
 preset (``paper_model_config(random_init=True)``, random weights, nothing downloaded) is timed the same
-way with one block per stack (LM layers, expert layers, SigLIP layers), so its shape mix is seen, at a
-small batch, from tensors in the preprocessor's output shapes.
+way, plain and fast, with one block per stack (SigLIP, LM and expert layers), so its shape mix is seen,
+at batch 2, from tensors in the preprocessor's output shapes.
 
-    python -m lerobot_gstvla.bench.train [--quick]
+``loss_check`` trains 200 steps of each stage (chained as the demo chains them) on every path with the
+same seeds and data, and on the plain path with other random draws, and compares the loss curves.
+
+    python -m lerobot_gstvla.bench.train [--quick] [--out rows.json]
     python -m lerobot_gstvla.bench --sections train
+    python -m lerobot_gstvla.bench.train losses [steps] [paths]   # the loss check (paths: plain,fast,...)
 """
 
 from __future__ import annotations
 
 import statistics
+import sys
 import tempfile
 import time
 from collections.abc import Callable
@@ -137,13 +146,33 @@ def make_dataset(root: Path, episodes: int, frames: int, chunk: int):
 # ---- one training step ------------------------------------------------------------------------------
 
 
-def tiny_policy(ds, stage: int, **overrides):
-    """The tiny preset's policy for ``ds`` as lerobot-train makes it (make_policy), with its processors."""
+PATHS = ("plain", "fast", "compiled")
+
+
+def speed_overrides(cfg, path: str) -> dict:
+    """GSTVLAConfig overrides of the training step's speed switches (docs/speed.md §4): none on the plain
+    path (the preset as configured); the fused renderer, the dense MoE dispatch and the fused AdamW on the fast one;
+    and the compiled losses on top of those on the compiled one."""
+    if path not in PATHS:
+        raise ValueError(f"path {path!r}: expected one of {PATHS}")
+    if path == "plain":
+        return {}
+    return {
+        "render": replace(cfg.render, fused=True),
+        "expert": replace(cfg.expert, moe_dispatch="dense"),
+        "loss": replace(cfg.loss, fused_adamw=True, compile=path == "compiled"),
+    }
+
+
+def tiny_policy(ds, stage: int, path: str = "plain"):
+    """The tiny preset's policy for ``ds`` as lerobot-train makes it (make_policy), with its processors,
+    with the speed switches of ``path`` (speed_overrides)."""
     from lerobot.policies.factory import make_policy, make_pre_post_processors
 
     from lerobot_gstvla.configuration_gstvla import GSTVLAConfig
 
-    cfg = GSTVLAConfig.tiny(device="cpu", push_to_hub=False, stage=stage, **overrides)
+    cfg = GSTVLAConfig.tiny(device="cpu", push_to_hub=False, stage=stage)
+    cfg = GSTVLAConfig.tiny(device="cpu", push_to_hub=False, stage=stage, **speed_overrides(cfg, path))
     torch.manual_seed(0)
     policy = make_policy(cfg, ds_meta=ds.meta)
     pre, _ = make_pre_post_processors(cfg, dataset_stats=ds.meta.stats)
@@ -151,22 +180,24 @@ def tiny_policy(ds, stage: int, **overrides):
 
 
 def optimizer_for(policy) -> tuple[torch.optim.Optimizer, float]:
-    """AdamW on the policy's parameter groups with its preset (lerobot-train's make_optimizer_and_scheduler)."""
+    """AdamW on the policy's parameter groups with its preset (lerobot-train's make_optimizer_and_scheduler),
+    fused with ``loss.fused_adamw``."""
     preset = policy.config.get_optimizer_preset()
     return preset.build(policy.get_optim_params()), preset.grad_clip_norm
 
 
 class Step:
-    """lerobot-train's update_policy without the accelerator: forward, backward, clip, step, zero_grad;
-    each part callable on its own so it can be timed."""
+    """lerobot-train's update_policy without the accelerator (a no-op on one CPU): forward, backward,
+    gradient clipping, optimizer step, zero_grad; each part callable on its own so it can be timed."""
 
-    def __init__(self, policy, optimizer: torch.optim.Optimizer, clip: float):
-        self.policy, self.optimizer, self.clip = policy, optimizer, clip
-        self.loss = None
+    def __init__(self, policy):
+        self.policy = policy
+        self.optimizer, self.clip = optimizer_for(policy)
+        self.loss, self.terms = None, {}
 
     def forward(self, batch: dict) -> None:
         self.policy.train()
-        self.loss, _ = self.policy(batch)
+        self.loss, self.terms = self.policy(batch)
 
     def backward(self) -> None:
         self.loss.backward()
@@ -176,15 +207,47 @@ class Step:
         self.optimizer.step()
         self.optimizer.zero_grad()
 
-    def update(self, batch: dict) -> float:
+    def update(self, batch: dict) -> dict[str, float]:
+        """One optimizer step; the loss terms of its forward."""
         self.forward(batch)
         self.backward()
         self.optimize()
-        return float(self.loss.detach())
+        return self.terms
+
+
+class Batches:
+    """Batches of a DataLoader over ``ds`` as lerobot-train draws them (shuffled, seeded, cycling), raw
+    and preprocessed (uint8 RGB to [0, 1] first, as lerobot-train's _preprocess_dataset_batch)."""
+
+    def __init__(self, ds, pre, seed: int = 0):
+        self.pre = pre
+        self.loader = torch.utils.data.DataLoader(
+            ds, batch_size=BATCH, shuffle=True, num_workers=0, generator=torch.Generator().manual_seed(seed)
+        )
+        self.it = iter(self.loader)
+
+    def raw(self) -> dict:
+        try:
+            return next(self.it)
+        except StopIteration:
+            self.it = iter(self.loader)
+            return next(self.it)
+
+    def preprocess(self, raw: dict) -> dict:
+        from lerobot_gstvla.keys import CameraKeys
+
+        raw = dict(raw)
+        image = CameraKeys(CAMERA).image
+        if raw[image].dtype == torch.uint8:
+            raw[image] = raw[image].float() / 255.0
+        return self.pre(raw)
+
+    def next(self) -> dict:
+        return self.preprocess(self.raw())
 
 
 def _split_times(fns: dict[str, Callable[[], object]], repeats: int) -> dict[str, Timing]:
-    """Each part of one step timed within the same step, ``repeats`` steps (the parts run in order)."""
+    """The parts of one step, each timed, run in order ``repeats`` times."""
     times: dict[str, list[float]] = {name: [] for name in fns}
     for _ in range(repeats):
         for name, fn in fns.items():
@@ -195,7 +258,8 @@ def _split_times(fns: dict[str, Callable[[], object]], repeats: int) -> dict[str
 
 
 def module_times(step: Callable[[], object], steps: int) -> dict[str, float]:
-    """Median milliseconds per step of each ``gstvla.<module>`` label of the forward, from torch.profiler."""
+    """Median milliseconds per step of each ``gstvla.<module>`` label of the forward, from torch.profiler
+    (labels inside a compiled region are not recorded: 0)."""
     with profile(activities=[ProfilerActivity.CPU]) as prof:
         for _ in range(steps):
             step()
@@ -211,42 +275,28 @@ def _row(name: str, t: Timing, **extra) -> dict:
     return {"name": name, "ms": t.median_ms, "min_ms": t.min_ms, **extra}
 
 
-def stage_rows(ds, stage: int, repeats: int, warmup: int, label: str = "", **overrides) -> list[dict]:
-    """The rows of one stage (module docstring); ``overrides`` are GSTVLAConfig fields."""
+def stage_rows(ds, stage: int, path: str, repeats: int, warmup: int) -> list[dict]:
+    """The rows of one stage on one path (module docstring)."""
     from lerobot_gstvla.keys import CameraKeys
 
-    policy, pre = tiny_policy(ds, stage, **overrides)
-    optimizer, clip = optimizer_for(policy)
-    step = Step(policy, optimizer, clip)
-    loader = torch.utils.data.DataLoader(
-        ds, batch_size=BATCH, shuffle=True, num_workers=0, generator=torch.Generator().manual_seed(0)
-    )
-    batches, it = [], iter(loader)
-
-    def data():
-        nonlocal it
-        try:
-            return next(it)
-        except StopIteration:
-            it = iter(loader)
-            return next(it)
-
-    def preprocess(raw: dict) -> dict:
-        image = CameraKeys(CAMERA).image
-        if raw[image].dtype == torch.uint8:  # lerobot-train's _preprocess_dataset_batch
-            raw[image] = raw[image].float() / 255.0
-        return pre(raw)
-
-    data_t = time_ms(data, repeats, warmup=1)
-    pre_t = time_ms(lambda: preprocess(data()), repeats, warmup=0)
-    # a fixed set of batches, every frame seen once in the warm-up: the feature cache is warm
-    batches = [preprocess(data()) for _ in range(max(2, min(repeats, 4)))]
+    policy, pre = tiny_policy(ds, stage, path)
+    step, data = Step(policy), Batches(ds, pre)
+    keys = CameraKeys(CAMERA)
+    for _ in range(len(data.loader)):  # one epoch through the frozen encoders: the feature cache is warm
+        b = data.next()
+        policy.model.encode(b[keys.image], b[keys.depth], b["index"])
+    raws = [data.raw() for _ in range(repeats)]
+    data_t = time_ms(data.raw, repeats)
+    pre_t = time_ms(lambda: data.preprocess(raws[0]), repeats)
+    batches = [data.preprocess(r) for r in raws]
     cursor = iter(range(10**9))
 
     def next_batch() -> dict:
         return batches[next(cursor) % len(batches)]
 
-    miss = time_ms(lambda: policy.model.semantic_encoder(batches[0][CameraKeys(CAMERA).image]), 3, warmup=1)
+    start = time.perf_counter()
+    step.update(next_batch())  # the compiled path compiles here
+    first_ms = 1e3 * (time.perf_counter() - start)
     for _ in range(warmup):
         step.update(next_batch())
     current: dict = {}
@@ -259,9 +309,10 @@ def stage_rows(ds, stage: int, repeats: int, warmup: int, label: str = "", **ove
         repeats,
     )
     update = time_ms(lambda: step.update(next_batch()), repeats, warmup=0)
-    whole = time_ms(lambda: step.update(preprocess(data())), repeats, warmup=0)
+    whole = time_ms(lambda: step.update(data.next()), repeats, warmup=0)
     modules = module_times(lambda: step.update(next_batch()), max(2, repeats // 2))
-    tag = f"tiny s{stage}{label}"
+    miss = time_ms(lambda: policy.model.semantic_encoder(batches[0][keys.image]), 3)
+    tag = f"tiny s{stage} {path}"
     rows = [
         _row(f"{tag} data (DataLoader batch)", data_t, part="data"),
         _row(f"{tag} preprocess", pre_t, part="preprocess"),
@@ -271,8 +322,9 @@ def stage_rows(ds, stage: int, repeats: int, warmup: int, label: str = "", **ove
     ]
     rows += [{"name": f"{tag} forward {m}", "ms": ms, "part": f"forward.{m}"} for m, ms in modules.items()]
     rows.append(_row(f"{tag} forward encoder, cache miss (batch {BATCH})", miss, part="encoder_miss"))
+    rows[0]["first_update_s"] = first_ms / 1e3  # with the compiles of the fused renderer and the losses
     for r in rows:
-        r |= {"preset": "tiny", "stage": stage, "batch": BATCH}
+        r |= {"preset": "tiny", "stage": stage, "path": path, "batch": BATCH}
     return rows
 
 
@@ -309,8 +361,9 @@ def paper_model_inputs(model, batch: int):
     )
 
 
-def paper_rows(stage: int, repeats: int, warmup: int) -> list[dict]:
-    """The paper preset's step at PAPER_BATCH, one block per stack; the model's stage roles train."""
+def paper_rows(stage: int, path: str, repeats: int, warmup: int) -> list[dict]:
+    """The paper preset's step at PAPER_BATCH with one block per stack; the stage's roles train (stage 2
+    with the LM base, as for a random LM)."""
     from lerobot_gstvla.model.encoders import FrozenFeatureCache
     from lerobot_gstvla.model.gstvla import STAGE_ROLES, GSTVLAModel
     from lerobot_gstvla.model.presets import paper_model_config
@@ -319,15 +372,17 @@ def paper_rows(stage: int, repeats: int, warmup: int) -> list[dict]:
     cfg.encoder.semantic_config_overrides = {**cfg.encoder.semantic_config_overrides, "num_hidden_layers": 1}
     cfg.reasoning.lm_config = {**cfg.reasoning.lm_config, "num_hidden_layers": 1}
     cfg.expert = replace(cfg.expert, num_layers=1)
+    for name, section in speed_overrides(cfg, path).items():
+        setattr(cfg, name, section)
     torch.manual_seed(0)
     model = GSTVLAModel(cfg).train()
     model.feature_cache = FrozenFeatureCache(1 << 30)
     roles = model.parameter_roles()
-    trainable = STAGE_ROLES[stage] | ({"lm_base"} if stage == 2 else set())  # a random LM trains its base
-    params = [p for n, p in model.named_parameters() if roles[n] in trainable]
+    trainable = STAGE_ROLES[stage] | ({"lm_base"} if stage == 2 else set())
     for n, p in model.named_parameters():
         p.requires_grad_(roles[n] in trainable)
-    optimizer = torch.optim.AdamW(params, lr=1e-4, weight_decay=1e-2)
+    params = [p for p in model.parameters() if p.requires_grad]
+    optimizer = torch.optim.AdamW(params, lr=1e-4, weight_decay=1e-2, fused=cfg.loss.fused_adamw or None)
     x = paper_model_inputs(model, PAPER_BATCH)
     if stage == 1:
         x.cot_ids = x.cot_mask = None
@@ -346,6 +401,9 @@ def paper_rows(stage: int, repeats: int, warmup: int) -> list[dict]:
         state["loss"].backward()
         optimize()
 
+    start = time.perf_counter()
+    update()
+    first_s = time.perf_counter() - start
     for _ in range(warmup):
         update()
     parts = _split_times(
@@ -353,30 +411,123 @@ def paper_rows(stage: int, repeats: int, warmup: int) -> list[dict]:
     )
     whole = time_ms(update, repeats, warmup=0)
     modules = module_times(update, max(1, repeats // 2))
-    tag = f"paper s{stage} (1 block per stack)"
+    tag = f"paper s{stage} {path} (1 block per stack)"
     rows = [_row(f"{tag} {p}", parts[p], part=p) for p in ("forward", "backward", "optimizer")]
     rows.append(_row(f"{tag} update (forward+backward+optimizer)", whole, part="update"))
     rows += [{"name": f"{tag} forward {m}", "ms": ms, "part": f"forward.{m}"} for m, ms in modules.items()]
+    rows[0]["first_update_s"] = first_s
     for r in rows:
-        r |= {"preset": "paper", "stage": stage, "batch": PAPER_BATCH}
+        r |= {"preset": "paper", "stage": stage, "path": path, "batch": PAPER_BATCH}
     return rows
 
 
+def _speedups(rows: list[dict]) -> None:
+    """``x_plain`` on the rows of the other paths: the plain row of the same preset, stage and part over it."""
+    plain = {(r["preset"], r["stage"], r["part"]): r["ms"] for r in rows if r["path"] == "plain"}
+    for r in rows:
+        ref = plain.get((r["preset"], r["stage"], r["part"]))
+        if r["path"] != "plain" and ref and r["ms"]:
+            r["x_plain"] = ref / r["ms"]
+
+
+# (stage, path) of the rows. The full run times every stage on every path, side by side; the paper preset
+# is not compiled (minutes per stage). The quick run (the tests): stage 2, plain and fast (the fused
+# renderer compiles), and the paper preset's plain stage 2.
+TINY_RUNS = tuple((stage, path) for stage in (1, 2, 3) for path in PATHS)
+PAPER_RUNS = tuple((stage, path) for stage in (1, 2, 3) for path in ("plain", "fast"))
+QUICK_TINY = ((2, "plain"), (2, "fast"))
+QUICK_PAPER = ((2, "plain"),)
+
+
 def run(quick: bool = False) -> list[dict]:
-    repeats, warmup = (3, 2) if quick else (10, 4)
+    repeats, warmup = (3, 1) if quick else (10, 4)
     rows: list[dict] = []
     with tempfile.TemporaryDirectory() as tmp:
         ds = make_dataset(
             Path(tmp) / "data", episodes=2 if quick else 4, frames=24 if quick else 40, chunk=10
         )
-        for stage in (1, 2, 3):
-            rows += stage_rows(ds, stage, repeats, warmup)
-    for stage in (1, 2, 3):
-        rows += paper_rows(stage, 2 if quick else 4, 1)
+        for stage, path in QUICK_TINY if quick else TINY_RUNS:
+            rows += stage_rows(ds, stage, path, repeats, warmup)
+    for stage, path in QUICK_PAPER if quick else PAPER_RUNS:
+        rows += paper_rows(stage, path, 2 if quick else 4, 1)
+    _speedups(rows)
     for r in rows:
         r["section"] = "train"
     return rows
 
 
+# ---- the loss check: the fast paths train as the plain one --------------------------------------------
+
+
+def train_curves(ds, path: str, steps: int, draw_seed: int = 0) -> dict[int, list[dict[str, float]]]:
+    """The loss terms of ``steps`` optimizer steps of each stage on ``path``, the stages chained as the demo
+    chains them (stage s + 1 starts from stage s's weights), with the policy's cosine schedule over
+    ``steps``. The initial weights and the batch order are seeded; the random draws of step i (noise,
+    flow times, rays) come from a seed of ``(draw_seed, stage, i)``, so two paths with the same
+    ``draw_seed`` see the same numbers, and another ``draw_seed`` shows how far the draws alone move the
+    curves."""
+    curves, weights = {}, None
+    for stage in (1, 2, 3):
+        policy, pre = tiny_policy(ds, stage, path)
+        if weights is not None:
+            policy.load_state_dict(weights)
+        step, data = Step(policy), Batches(ds, pre, seed=stage)
+        schedule = policy.config.get_scheduler_preset().build(step.optimizer, steps)
+        curve = []
+        for i in range(steps):
+            batch = data.next()
+            torch.manual_seed(1_000_003 * draw_seed + 10_007 * stage + i)
+            curve.append(dict(step.update(batch)))
+            schedule.step()
+        curves[stage], weights = curve, policy.state_dict()
+    return curves
+
+
+COLUMNS = {
+    "name": "row",
+    "ms": "ms (median)",
+    "min_ms": "ms (min)",
+    "x_plain": "x plain",
+    "first_update_s": "first update (s)",
+}
+LOSS_TERMS = ("loss", "flow_loss", "cot_loss", "depth_loss")
+
+
+def loss_check(
+    steps: int = 200, episodes: int = 4, frames: int = 40, paths: tuple[str, ...] = PATHS
+) -> list[dict]:
+    """Rows per stage and loss term: the mean over the ``steps`` steps on every path and on the plain path
+    with other draws, the mean absolute step-by-step difference of each from the plain curve (that of the
+    other draws is the noise the others are read against), and the means over the last quarter."""
+    runs, seconds = {}, {}
+    with tempfile.TemporaryDirectory() as tmp:
+        ds = make_dataset(Path(tmp) / "data", episodes=episodes, frames=frames, chunk=10)
+        for name, path, draw_seed in (*((p, p, 0) for p in paths), ("other_draws", "plain", 1)):
+            start = time.perf_counter()
+            runs[name] = train_curves(ds, path, steps, draw_seed)
+            seconds[name] = time.perf_counter() - start
+    tail = slice(3 * steps // 4, steps)
+    rows = []
+    for stage in (1, 2, 3):
+        for term in LOSS_TERMS:
+            curve = {name: np.array([c[term] for c in run[stage]]) for name, run in runs.items()}
+            row = {"stage": stage, "term": term}
+            for name, c in curve.items():
+                row[name] = c.mean()
+                row[f"{name} last quarter"] = c[tail].mean()
+                if name != "plain":
+                    row[f"|{name} - plain|"] = np.abs(c - curve["plain"]).mean()
+            rows.append(row)
+    rows.append({"stage": "all", "term": "wall s (with compiles)", **seconds})
+    return rows
+
+
 if __name__ == "__main__":
-    section_main("train")
+    if sys.argv[1:2] == ["losses"]:  # python -m lerobot_gstvla.bench.train losses [steps]
+        from lerobot_gstvla.tables import format_table
+
+        steps = int(sys.argv[2]) if len(sys.argv) > 2 else 200
+        checked = loss_check(steps, paths=tuple(sys.argv[3].split(",")) if len(sys.argv) > 3 else PATHS)
+        print(format_table(checked, columns={k: k for k in dict.fromkeys(k for r in checked for k in r)}))
+    else:
+        section_main("train", COLUMNS)

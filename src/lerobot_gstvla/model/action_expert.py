@@ -98,13 +98,15 @@ class MoEFeedForward(nn.Module):
         weight, index = probs.topk(self.top_k, dim=-1)  # (N, k)
         weight = (weight / weight.sum(dim=-1, keepdim=True)).to(x.dtype)
         num_experts = probs.shape[-1]
-        counts = torch.bincount(index.reshape(-1), minlength=num_experts)  # (E,) assignments per expert
+        flat = index.reshape(-1)  # (N k,) expert of each assignment
+        counts = torch.zeros(num_experts, dtype=torch.long, device=x.device).index_add_(
+            0, flat, torch.ones_like(flat)
+        )  # (E,) assignments per expert (bincount's, with a static shape for torch.compile)
         if self.dispatch == "dense":
             combine = torch.zeros_like(probs, dtype=x.dtype).scatter(1, index, weight)  # (N, E)
             outs = torch.stack([expert(x) for expert in self.experts], dim=1)  # (N, E, d)
             y = torch.einsum("ne,ned->nd", combine, outs)
         else:
-            flat = index.reshape(-1)  # (N k,) expert of each assignment
             order = flat.argsort(stable=True)
             token = order // self.top_k  # (N k,) token of each assignment, grouped by expert
             groups = x[token].split(counts.tolist())  # E tensors (n_e, d); n_e may be 0

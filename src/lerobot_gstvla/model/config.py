@@ -260,6 +260,13 @@ class LossConfig:
     # frozen features are then recomputed every step (the feature cache is bypassed). Depth must come from
     # the observation (the shifted-in border has no measured depth).
     random_shift: int = 0
+    # Speed (docs/speed.md §4), same losses: the training losses after the frozen encoders
+    # (GSTVLAModel.losses) through torch.compile (inductor; C++ built by gcc on CPU), which fuses the
+    # step's thousands of small elementwise kernels; the first step of each batch shape compiles.
+    compile: bool = False
+    # Speed, same update: AdamW's fused kernel (torch.optim.AdamW(fused=True)), one pass over the
+    # parameters instead of a dozen per-tensor operations for each of them (GSTVLAConfig's optimizer).
+    fused_adamw: bool = False
 
     def __post_init__(self):
         if not 0.0 <= self.state_dropout <= 1.0:

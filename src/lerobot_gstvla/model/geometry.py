@@ -73,6 +73,15 @@ def pixel_rays(K: torch.Tensor, height: int, width: int) -> torch.Tensor:
     return torch.einsum("bij,hwj->bhwi", torch.linalg.inv(K), pix)
 
 
+def pixel_rays_at(K: torch.Tensor, index: torch.Tensor, width: int) -> torch.Tensor:
+    """The rays of ``pixel_rays`` at flat row-major pixel indices ``index`` (B, R) of images ``width``
+    pixels wide: (B, R, 3), z = 1, computed for those pixels only."""
+    u = (index % width).to(K.dtype) + 0.5
+    v = torch.div(index, width, rounding_mode="floor").to(K.dtype) + 0.5
+    pix = torch.stack([u, v, torch.ones_like(u)], dim=-1)  # (B, R, 3) homogeneous pixel centres
+    return pix @ torch.linalg.inv(K).transpose(1, 2)
+
+
 def valid_depth_mask(depth: torch.Tensor) -> torch.Tensor:
     """True where depth is a usable metric measurement (finite and > 0)."""
     return torch.isfinite(depth) & (depth > 0)

@@ -87,6 +87,42 @@ def multiscale_pyramid(
     return torch.cat(levels, dim=-1)
 
 
+def split_linear(linear: nn.Linear, *parts: torch.Tensor) -> torch.Tensor:
+    """``linear(torch.cat(parts, dim=-1))`` as a sum of products with the weight's column blocks: no
+    concatenated copy, and a constant part (the frozen features) gets no input gradient computed for it."""
+    widths = [p.shape[-1] for p in parts]
+    blocks = linear.weight.split(widths, dim=1)  # (out, width) per part
+    out = F.linear(parts[0], blocks[0], linear.bias)
+    for part, weight in zip(parts[1:], blocks[1:], strict=True):
+        out = out + F.linear(part, weight)
+    return out  # (..., out)
+
+
+def pyramid_linear(
+    features: torch.Tensor, grid: tuple[int, int], scales: tuple[int, ...], linear: nn.Linear
+) -> torch.Tensor:
+    """``linear(multiscale_pyramid(features, grid, scales))`` without the pyramid: each level's block of
+    the weight multiplies that level's coarse grid, and the product is repeated over the patches of each
+    block, which all share the block's pooled feature. The same map, with 1 + 1/4 + 1/16 of the first
+    level's products instead of 3 and no (B, N_p, 3C) copy.
+
+    features (B, N_p, C) -> (B, N_p, out).
+    """
+    B, N, C = features.shape
+    gh, gw = grid
+    fmap = features.transpose(1, 2).reshape(B, C, gh, gw)
+    out = linear.bias
+    for s, weight in zip(scales, linear.weight.split(C, dim=1), strict=True):  # weight (out, C)
+        if s == 1:
+            out = out + features @ weight.t()  # (B, N_p, out)
+            continue
+        pooled = F.avg_pool2d(fmap, s, s, ceil_mode=True, count_include_pad=False)  # (B, C, gh/s, gw/s)
+        y = torch.einsum("bchw,oc->bohw", pooled, weight)  # (B, out, gh/s, gw/s)
+        up = y.repeat_interleave(s, dim=2).repeat_interleave(s, dim=3)[:, :, :gh, :gw]  # (B, out, gh, gw)
+        out = out + up.flatten(2).transpose(1, 2)
+    return out
+
+
 def masked_softmax(logits: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """Softmax over the last dim restricted to ``mask``; rows with no valid entry give zeros."""
     logits = logits.masked_fill(~mask, float("-inf"))
@@ -178,8 +214,9 @@ class GaussianSpatialTokenizer(nn.Module):
             sigma = sigma.mean(dim=-1, keepdim=True).expand_as(sigma)
         sigma = sigma.clamp(cfg.log_scale_min, cfg.log_scale_max)
         if cfg.learn_opacity:
-            mip = multiscale_pyramid(features, self.grid, cfg.pyramid_scales)  # (B, N_p, 3C)
-            alpha = torch.sigmoid(self.opacity_head(mip)[..., 0])
+            first, rest = self.opacity_head[0], self.opacity_head[1:]  # f_exp on the pyramid MIP(F)
+            hidden = pyramid_linear(features, self.grid, cfg.pyramid_scales, first)  # (B, N_p, hidden)
+            alpha = torch.sigmoid(rest(hidden)[..., 0])
         else:
             alpha = torch.ones_like(params[..., 6])
         means = (anchors + mu) * valid[..., None]
@@ -206,8 +243,9 @@ class GaussianSpatialTokenizer(nn.Module):
         else:  # dense_depth
             extra = [self.depth_bins(depth, pix_valid)]
         # Geometry (anchors, means, Fourier codes) stays float32; tokens take the features' dtype (bf16 runs).
-        extra = [e.to(features.dtype) for e in extra]
-        raw = self.token_proj(torch.cat([features, *extra], dim=-1)) * valid[..., None]  # (B, N_p, d_g)
+        extra = torch.cat([e.to(features.dtype) for e in extra], dim=-1)  # (B, N_p, extra)
+        # W_tok [F_k; extra_k]: (B, N_p, d_g)
+        raw = split_linear(self.token_proj, features, extra) * valid[..., None]
         if self.cfg.pooling == "attention":
             pooled, attn = self.pool(raw, valid)
         else:

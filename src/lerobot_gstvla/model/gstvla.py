@@ -12,6 +12,7 @@ Euler steps integrate the flow. ``sample_actions`` can record how long each phas
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass
 
@@ -25,7 +26,7 @@ from .encoders import FrozenFeatureCache, build_depth_expert, build_semantic_enc
 from .geometry import shift_views
 from .gst import GaussianSpatialTokenizer, GSTOutput
 from .reasoning import ReasoningCore, ReasoningInputs, ReasoningOutput
-from .render import depth_render_loss
+from .render import depth_render_loss, draw_rays
 
 LOSS_KEYS = ("loss", "flow_loss", "cot_loss", "depth_loss", "load_balance")
 # Parameter roles that train in each stage (the stage table of docs/design.md); "encoder" never trains.
@@ -163,63 +164,103 @@ class GSTVLAModel(nn.Module):
         L_depth is taken on every frame. A frame whose whole action chunk is padding (a depth-only RGB-D
         scene of stage 1, which has no robot: NaN state and actions) has nothing for the reasoning or the
         expert to learn, so both run on the other frames only; on those frames nothing changes (L_flow
-        already masks padded steps). A batch of scenes only gives L_flow = L_CoT = 0."""
+        already masks padded steps). A batch of scenes only gives L_flow = L_CoT = 0.
+
+        The frozen encoders (and their cache) and every random draw of the step run first, in the order
+        they always ran (state dropout, the expert's noise and times, the rays of L_depth); the losses are
+        then a pure function of those (:meth:`losses`), compiled with ``loss.compile``."""
         if x.actions is None or x.action_is_pad is None:
             raise ValueError("training needs actions and action_is_pad")
-        w = self.cfg.loss
         images, depth_in, K, frame_ids = self.augment_views(x)
         # record_function labels: the forward by module in a profile (bench/train.py); free otherwise
         with record_function("gstvla.encode"):
-            semantic, depth_used = self.encode(images, depth_in, frame_ids)
-        with record_function("gstvla.gst"):
-            p = self.tokenize(semantic, depth_used, K)
-        zero = p.gst.pooled.new_zeros(())
-        use_cot = self.cfg.reasoning.use_cot and x.cot_ids is not None and w.cot_weight > 0
+            semantic, depth = self.encode(images, depth_in, frame_ids)
         robot = ~x.action_is_pad.all(dim=1)  # (B,) frames with at least one action target
+        rows = None if bool(robot.all()) else robot.nonzero()[:, 0]  # (B_r,) those frames; None: all
         state = self.drop_state(x.state)
+        noise = time = None
+        if rows is None or rows.numel():
+            actions = x.actions if rows is None else x.actions[rows]
+            noise = torch.randn_like(actions)  # a_0 (B_r, T, A)
+            time = self.expert.sample_time(actions.shape[0], actions.device)  # (B_r,)
+        rays = draw_rays(depth, K, self.cfg.render) if self.renders_depth else None
+        losses = self.losses
+        if self.cfg.loss.compile and rows is None:  # a batch with scene frames runs eagerly: rare shapes
+            losses = functools.partial(_compiled_losses(), self)
+            for t in (x.instruction_ids, x.instruction_mask, x.cot_ids, x.cot_mask):
+                if t is not None:  # padded to each batch's longest text: one graph for every length
+                    torch._dynamo.maybe_mark_dynamic(t, 1)
+        return losses(semantic, depth, K, x, state, noise, time, rays, rows)
+
+    @property
+    def renders_depth(self) -> bool:
+        """Whether the loss has an L_depth term: Gaussians to render and a non-zero weight."""
+        return self.gst.has_gaussians and self.cfg.loss.depth_weight > 0
+
+    def losses(
+        self,
+        semantic: Tensor,
+        depth: Tensor,
+        K: Tensor,
+        x: ModelInputs,
+        state: Tensor,
+        noise: Tensor | None,
+        time: Tensor | None,
+        rays: Tensor | None,
+        rows: Tensor | None,
+    ) -> tuple[Tensor, dict[str, Tensor]]:
+        """The composite loss from the frozen features (B, N_p, C), the depth (B, 1, H, W) and K of the
+        views, the (dropped-out) state (B, S), the expert's noise (B_r, T, A) and times (B_r,) (None: no
+        frame has an action target), the rays of L_depth (B, R) and the frames with an action target
+        (``rows`` (B_r,), None: all)."""
+        w = self.cfg.loss
+        with record_function("gstvla.gst"):
+            g = self.gst(semantic, depth, K)
+        zero = g.pooled.new_zeros(())
+        use_cot = self.cfg.trains_cot and x.cot_ids is not None
         flow = cot = balance = balance_loss = zero
-        if robot.any():
-            keep = None if robot.all() else robot
+        if noise is not None:
 
-            def rows(t: Tensor | None) -> Tensor | None:
-                return t if t is None or keep is None else t[keep]
+            def pick(t: Tensor | None) -> Tensor | None:
+                return t if t is None or rows is None else t[rows]
 
-            g = p.gst
             with record_function("gstvla.reasoning"):
                 r = self.reasoning(
                     ReasoningInputs(
-                        pooled=rows(g.pooled),
-                        semantic=rows(p.semantic),
-                        raw_tokens=rows(g.raw_tokens),
-                        raw_mask=rows(g.raw_mask),
-                        instruction_ids=rows(x.instruction_ids),
-                        instruction_mask=rows(x.instruction_mask),
-                        state=rows(state),
-                        cot_ids=rows(x.cot_ids) if use_cot else None,
-                        cot_mask=rows(x.cot_mask) if use_cot else None,
+                        pooled=pick(g.pooled),
+                        semantic=pick(semantic),
+                        raw_tokens=pick(g.raw_tokens),
+                        raw_mask=pick(g.raw_mask),
+                        instruction_ids=pick(x.instruction_ids),
+                        instruction_mask=pick(x.instruction_mask),
+                        state=pick(state),
+                        cot_ids=pick(x.cot_ids) if use_cot else None,
+                        cot_mask=pick(x.cot_mask) if use_cot else None,
                     )
                 )
             with record_function("gstvla.expert"):
                 flow, aux = self.expert.loss(
-                    rows(x.actions),
-                    rows(x.action_is_pad),
-                    rows(state),
+                    pick(x.actions),
+                    pick(x.action_is_pad),
+                    pick(state),
                     r.hidden,
                     r.hidden_mask,
                     r.action_tokens,
+                    noise=noise,
+                    time=time,
                 )
             balance, balance_loss = aux["load_balance"], aux["load_balance_loss"]
             cot = r.cot_loss if use_cot else zero
-        depth = zero  # after the expert: its noise and times are drawn first, whatever the depth settings
-        if p.gst.field is not None and w.depth_weight > 0:
+        depth_loss = zero
+        if self.renders_depth:
             with record_function("gstvla.render_loss"):
-                depth, _ = depth_render_loss(p.gst.field, p.depth, K, self.cfg.render)
-        total = w.flow_weight * flow + w.cot_weight * cot + w.depth_weight * depth + balance_loss
+                depth_loss, _ = depth_render_loss(g.field, depth, K, self.cfg.render, rays=rays)
+        total = w.flow_weight * flow + w.cot_weight * cot + w.depth_weight * depth_loss + balance_loss
         terms = {
             "loss": total,
             "flow_loss": flow,
             "cot_loss": cot,
-            "depth_loss": depth,
+            "depth_loss": depth_loss,
             "load_balance": balance,
         }
         return total, terms
@@ -288,6 +329,13 @@ class GSTVLAModel(nn.Module):
         )
         clock.lap("ode")
         return ActionSample(actions, r, p)
+
+
+@functools.cache
+def _compiled_losses():
+    """:meth:`GSTVLAModel.losses` through torch.compile (``loss.compile``), built once per process; its
+    graphs are guarded on the model they were traced with."""
+    return torch.compile(GSTVLAModel.losses)
 
 
 class _Clock:

@@ -78,6 +78,13 @@ class SpatialProjector(nn.Module):
         return self.proj(z)  # (B, N_g, d_vlm)
 
 
+def all_true(mask: torch.Tensor) -> bool:
+    """Whether every entry of ``mask`` is True: eager calls then skip masking work. Always False under
+    torch.compile (``loss.compile``), whose graph keeps the masked path, which computes the same, instead
+    of breaking on a data-dependent branch."""
+    return not torch.compiler.is_compiling() and bool(mask.all())
+
+
 class DaCoTContext:
     """The raw Gaussian tokens at the LM width, shared by every block; caches each block's K/V so a
     generation step does not re-project the N_p tokens."""
@@ -85,10 +92,10 @@ class DaCoTContext:
     def __init__(self, tokens: torch.Tensor, mask: torch.Tensor):
         self.tokens = tokens  # (B, N_p, d_vlm)
         self.key_mask, self.row_scale = None, None  # all valid: no masking work per block
-        if not bool(mask.all()):
+        if not all_true(mask):
             any_valid = mask.any(dim=1)  # (B,); a sample with no valid token gets a zero update
             self.key_mask = (mask | ~any_valid[:, None])[:, None, None, :]  # (B, 1, 1, N_p)
-            if not bool(any_valid.all()):
+            if not all_true(any_valid):
                 self.row_scale = any_valid[:, None, None].to(tokens.dtype)  # (B, 1, 1)
         self._kv: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
 
@@ -285,7 +292,7 @@ class ReasoningCore(nn.Module):
         positions = (full_mask.long().cumsum(dim=1) - 1).clamp(min=0)[:, -embeds.shape[1] :]  # (B, L)
         out = self.decoder(
             inputs_embeds=embeds,
-            attention_mask=None if bool(full_mask.all()) else full_mask.long(),  # None: plain causal
+            attention_mask=None if all_true(full_mask) else full_mask.long(),  # None: plain causal
             position_ids=positions,
             past_key_values=cache,
             use_cache=cache is not None,

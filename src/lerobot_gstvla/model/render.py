@@ -31,7 +31,7 @@ import torch
 import torch.nn.functional as F
 
 from .config import RenderConfig
-from .geometry import pixel_rays, valid_depth_mask
+from .geometry import pixel_rays_at, valid_depth_mask
 from .gst import GaussianField
 
 
@@ -299,33 +299,52 @@ def downsample_depth(depth: torch.Tensor, K: torch.Tensor, factor: int) -> tuple
     return pooled, K * scale[:, None]
 
 
+def sample_rays(valid: torch.Tensor, num_rays: int | None, generator=None) -> torch.Tensor | None:
+    """(B, R) flat indices of the target pixels L_depth renders: a uniform sample of ``num_rays`` valid
+    pixels of each image (valid (B, P) bool), the ``num_rays`` smallest random keys with invalid pixels
+    pushed to the end (topk instead of a full argsort: 2 ms instead of 13 ms for 16 images of 128 x 128);
+    None (every pixel) when ``num_rays`` is None or covers the image."""
+    if num_rays is None or num_rays >= valid.shape[1]:
+        return None
+    keys = torch.rand(valid.shape, generator=generator, device=valid.device) + (~valid).float() * 2
+    return keys.topk(num_rays, dim=-1, largest=False).indices
+
+
+def draw_rays(depth: torch.Tensor, K: torch.Tensor, cfg: RenderConfig, generator=None) -> torch.Tensor | None:
+    """The rays ``depth_render_loss(field, depth, K, cfg)`` draws for the target depth (B, 1, H, W), drawn
+    ahead (its ``rays``), so that the loss itself is a pure function."""
+    target, _ = downsample_depth(depth, K, cfg.target_downsample)
+    return sample_rays(valid_depth_mask(target.flatten(1)), cfg.num_rays, generator)
+
+
 def depth_render_loss(
     field: GaussianField,
     depth: torch.Tensor,
     K: torch.Tensor,
     cfg: RenderConfig,
     generator: torch.Generator | None = None,
+    rays: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """L_depth between the field's rendered depth and the target depth (B, 1, H, W) seen with K.
+    """L_depth between the field's rendered depth and the target depth (B, 1, H, W) seen with K, on the
+    target pixels ``rays`` (B, R) (flat indices, :func:`draw_rays`), drawn here when None.
 
     Returns the loss and {"rendered": (B, R), "target": (B, R), "valid": (B, R)} for inspection.
     """
     depth, K = downsample_depth(depth, K, cfg.target_downsample)
     B, _, H, W = depth.shape
-    rays = pixel_rays(K, H, W).reshape(B, H * W, 3)  # z = 1, (B, HW, 3)
     target = depth.reshape(B, H * W)
     valid = valid_depth_mask(target)
-    if cfg.num_rays is not None and cfg.num_rays < H * W:
-        # Uniform sample of valid pixels: the num_rays smallest random keys, invalid pixels pushed to the end
-        # (topk instead of a full argsort: 2 ms instead of 13 ms for 16 images of 128 x 128).
-        keys = torch.rand(B, H * W, generator=generator, device=depth.device) + (~valid).to(depth.dtype) * 2
-        idx = keys.topk(cfg.num_rays, dim=-1, largest=False).indices  # (B, R)
-        rays = torch.gather(rays, 1, idx[..., None].expand(-1, -1, 3))
-        target, valid = torch.gather(target, 1, idx), torch.gather(valid, 1, idx)
-    # Unit rays, normalised after the sampling and on a contiguous copy: pixel_rays' einsum output is
-    # strided, and the norm over its last axis took 40 ms of a 370 ms training step (16 images, 128 px).
-    dirs = F.normalize(rays.contiguous(), dim=-1)  # (B, R, 3)
+    if rays is None:
+        rays = sample_rays(valid, cfg.num_rays, generator)
+    if rays is None:  # every pixel
+        rays = torch.arange(H * W, device=depth.device).expand(B, -1)
+    else:
+        target, valid = torch.gather(target, 1, rays), torch.gather(valid, 1, rays)
+    # Rays of the sampled pixels only, normalised there: normalising the rays of every pixel (16 x 16384)
+    # on the strided output of an einsum took 40 ms of a 370 ms training step (speed.md §4).
+    dirs = F.normalize(pixel_rays_at(K, rays, W), dim=-1)  # (B, R, 3)
     target = torch.where(valid, target, torch.ones_like(target))
-    rendered, _ = render_rays(field, dirs, cfg)
+    # inside a compiled caller (loss.compile) the fused functions are traced into its graph, not compiled apart
+    rendered, _ = render_rays(field, dirs, cfg, compiled=not torch.compiler.is_compiling())
     loss = silog_loss(rendered, target, valid, cfg.silog_lambda, cfg.min_depth)
     return loss, {"rendered": rendered, "target": target, "valid": valid}

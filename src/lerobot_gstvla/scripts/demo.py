@@ -44,6 +44,12 @@ DEMO_SEED, DAGGER_SEED, HELDOUT_SEED, EVAL_SEED = 0, 20_000, 50_000, 100_000
 # the child commands' own progress bars ("recording ...:  33%|...| 1/3 [...]"): a step's bar follows them
 CHILD_BAR = re.compile(r"^\s*(?P<desc>[^|\n]*?):?\s+\d+%\|[^|]*\|\s*(?P<n>\d+)/(?P<total>\d+)")
 # progress bars of datasets (a "Map:" bar per episode saved) and huggingface_hub, in the children and here
+# GST-VLA's fast training step (DemoConfig.fast_step; docs/speed.md §4)
+FAST_STEP_FLAGS = (
+    "--policy.render.fused=true",
+    "--policy.expert.moe_dispatch=dense",
+    "--policy.loss.fused_adamw=true",
+)
 QUIET_ENV = {"HF_DATASETS_DISABLE_PROGRESS_BARS": "1", "HF_HUB_DISABLE_PROGRESS_BARS": "1"}
 
 
@@ -74,9 +80,14 @@ class DemoConfig:
     # the DA-CoT needs stage 2's 1200 (c1 3.1 cm on held-out frames), L_flow still falls at the end
     steps: list[int] = field(default_factory=lambda: [600, 1200, 600])
     batch_size: int = 16
-    # lerobot-train's data workers: 1 overlaps sample loading with the update; its spawned process costs
-    # about 20 s of imports per stage, which only a run of a few steps (the tests) notices
-    num_workers: int = 1
+    # lerobot-train's data workers. 0 loads each batch in the training process (about 0.05 s of a 0.28 s
+    # step): on two cores a worker competes with the update's two threads and its update took 0.25-0.28 s
+    # instead of 0.22 s, about what it saved, and its spawned process costs about 20 s per stage
+    # (docs/speed.md §4)
+    num_workers: int = 0
+    # GST-VLA's fast training step (docs/speed.md §4): the fused renderer, the dense MoE dispatch and the
+    # fused AdamW; the same losses, 1.3x faster per step here. false trains with the preset's plain path.
+    fast_step: bool = True
     # actions executed per inference, for GST-VLA and ACT alike (stored in their checkpoints; lerobot-eval
     # --policy.n_action_steps overrides it). 1 re-plans every control step: on four GST-VLA checkpoints
     # and the same 80 seeds it changed overall success by +5, +11, -3, -1 points (docs/experiments.md),
@@ -308,10 +319,10 @@ class Demo:
             remove_feature(ds, masks, output_dir=dst, repo_id=repo_id)
 
     def train_gstvla(self, tag: str, extra: list[str] = ()) -> Path:
-        """The three stages; returns stage 3's checkpoint. One data worker (--num_workers) overlaps sample
-        loading (about 0.6 s per batch of 16 here) with the optimizer step."""
+        """The three stages, each from the previous one's checkpoint; returns stage 3's checkpoint."""
         prev = None
         stage1_data = self.stage1_scenes()
+        fast = list(FAST_STEP_FLAGS) if self.cfg.fast_step else []
         for stage, steps in zip((1, 2, 3), self.cfg.steps, strict=True):
             if steps == 0:
                 continue  # a skipped stage (no S1: stage 2 starts from random GST and expert)
@@ -322,12 +333,14 @@ class Demo:
                     f"--policy.n_action_steps={self.cfg.n_action_steps}",
                     *extra,
                     f"--policy.stage={stage}",
+                    *fast,
                 ]
             else:
                 policy = [
                     f"--config_path={REPO_CONFIGS / f'tiny_stage{stage}.json'}",
                     f"--policy.path={prev}",
                     f"--policy.stage={stage}",
+                    *fast,
                 ]
             self.run(
                 f"train_{tag}_s{stage}",
