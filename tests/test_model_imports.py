@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import json
 import pkgutil
-import subprocess
-import sys
 from pathlib import Path
+
+from paths import fresh_interpreter
 
 import lerobot_gstvla.model
 
@@ -31,9 +31,7 @@ def _loaded_after(imports: list[str]) -> dict:
         "    importlib.import_module(name)\n"
         f"print(json.dumps(sorted({{m.split('.')[0] for m in sys.modules}} & set({FORBIDDEN!r}))))\n"
     )
-    run = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=300)
-    assert run.returncode == 0, run.stderr[-3000:]
-    return json.loads(run.stdout.strip().splitlines()[-1])
+    return json.loads(fresh_interpreter(probe))
 
 
 def test_model_modules_are_found():
@@ -63,6 +61,4 @@ def test_a_model_runs_without_lerobot():
         "print(tuple(out.actions.shape), bool(torch.isfinite(out.actions).all()),\n"
         "      sorted({k.split('.')[0] for k in sys.modules} & {'lerobot', 'gymnasium'}))\n"
     )
-    run = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=300)
-    assert run.returncode == 0, run.stderr[-3000:]
-    assert run.stdout.strip().splitlines()[-1] == "(1, 10, 4) True []"
+    assert fresh_interpreter(probe) == "(1, 10, 4) True []"

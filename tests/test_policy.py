@@ -67,8 +67,8 @@ def test_plugin_is_discovered_by_its_distribution_name():
     ``lerobot_gstvla`` (what ``lerobot_gstvla.model`` runs first) registers none of them."""
     import importlib.metadata
     import json
-    import subprocess
-    import sys
+
+    from paths import fresh_interpreter
 
     assert (
         importlib.metadata.distribution("lerobot_policy_gstvla").metadata["Name"] == "lerobot_policy_gstvla"
@@ -91,9 +91,7 @@ def test_plugin_is_discovered_by_its_distribution_name():
         "register_third_party_plugins()\n"
         "print(json.dumps([before, package, known(), 'lerobot_policy_gstvla' in sys.modules]))\n"
     )
-    run = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=300)
-    assert run.returncode == 0, run.stderr[-3000:]
-    before, package, after, imported = json.loads(run.stdout.strip().splitlines()[-1])
+    before, package, after, imported = json.loads(fresh_interpreter(probe))
     nothing = {"policy": False, "envs": [], "steps": [], "gym": False}
     assert before == package == nothing, (before, package)
     assert after == {
