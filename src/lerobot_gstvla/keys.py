@@ -11,6 +11,9 @@ camera ``<cam>``:
 - ``observation.intrinsics.<cam>``: pinhole K (3, 3) in pixels of the image as stored, per frame (the
   simulated recordings); a real dataset holds K once per camera in its RGB feature's ``info``
   (``camera.intrinsics``, written by ``gstvla-intrinsics``);
+- ``observation.extrinsics.<cam>``: the camera's pose ``world_from_camera`` (4, 4), OpenCV axes, metres,
+  per frame (a wrist camera moves with the arm); with several cameras the policy expresses every
+  camera's Gaussians in the first camera's frame from these (docs/method.md §8);
 - ``sim.segmentation.<cam>``: instance ids of a simulated recording (0 background, i + 1 object i),
   read only by the annotator.
 
@@ -33,6 +36,7 @@ DEPTH_SUFFIX = "_depth"
 # processor (envs.configs.RGBDFeaturesStep) and the policy's camera step rename it to CameraKeys.depth.
 OBS_DEPTH_TENSOR = "observation.depth"
 OBS_INTRINSICS = "observation.intrinsics"
+OBS_EXTRINSICS = "observation.extrinsics"
 # Fields of a feature's info in meta/info.json (gstvla-intrinsics): K of the RGB camera as stored, where
 # it came from, and the depth sensor's metres per raw unit where it is not LeRobot's assumed 1 mm.
 INFO_INTRINSICS = "camera.intrinsics"
@@ -77,6 +81,7 @@ __all__ = [
     "OBS_DACOT_TOKENS",
     "OBS_DACOT_VALID",
     "OBS_IMAGES",
+    "OBS_EXTRINSICS",
     "OBS_INTRINSICS",
     "OBS_STATE",
     "SIM_CAMERA_EXTRINSICS",
@@ -116,6 +121,11 @@ class CameraKeys:
     @property
     def intrinsics(self) -> str:
         return f"{OBS_INTRINSICS}.{self.camera}"
+
+    @property
+    def pose(self) -> str:
+        """The camera's world_from_camera (4, 4) per frame, an observation (a wrist camera's moves)."""
+        return f"{OBS_EXTRINSICS}.{self.camera}"
 
     @property
     def segmentation(self) -> str:
