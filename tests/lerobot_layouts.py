@@ -179,3 +179,70 @@ def add_end_effector_poses(
         output_dir=dst,
         repo_id=repo_id,
     )
+
+
+def wrist_pose(t: int) -> np.ndarray:
+    """world_from_camera of the wrist camera of :func:`two_camera_rgbd_dataset` at frame ``t``: it looks
+    down like the front camera, 0.3 m lower, and moves 1 cm along world x per frame."""
+    T = np.array(DOWN_LOOKING_CAMERA, np.float32)
+    T[0, 3] += 0.01 * t
+    T[2, 3] -= 0.3
+    return T
+
+
+def two_camera_rgbd_dataset(
+    root: Path,
+    episodes: int = 2,
+    frames: int = 8,
+    height: int = 48,
+    width: int = 64,
+    poses: bool = True,
+    repo_id: str = "local/so101_two_realsense",
+):
+    """What ``lerobot-record`` writes for an SO-101 follower with two RealSense cameras with depth,
+    ``front`` and ``wrist`` (SO-101's usual pair): joints, ``<cam>`` RGB and ``<cam>_depth`` raw uint16 mm
+    (videos), no intrinsics; with ``poses``, each camera's per-frame world_from_camera as
+    ``observation.extrinsics.<cam>`` (added next to the robot's features: the fixed front camera's
+    calibration, the wrist camera's from forward kinematics), the front one :data:`DOWN_LOOKING_CAMERA`
+    and the wrist one :func:`wrist_pose`."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.utils.feature_utils import hw_to_dataset_features
+
+    joints = {f"{m}.pos": float for m in SO101_MOTORS}
+    cameras = {
+        "front": (height, width, 3),
+        "front_depth": (height, width, 1),
+        "wrist": (height, width, 3),
+        "wrist_depth": (height, width, 1),
+    }
+    features = {
+        **hw_to_dataset_features(joints, "action"),
+        **hw_to_dataset_features({**joints, **cameras}, "observation"),
+    }
+    if poses:
+        for cam in ("front", "wrist"):
+            features[f"observation.extrinsics.{cam}"] = {"dtype": "float32", "shape": (4, 4), "names": None}
+    ds = LeRobotDataset.create(
+        repo_id, fps=SO101_FPS, features=features, root=root, robot_type="so101_follower", use_videos=True
+    )
+    for e in range(episodes):
+        for t in range(frames):
+            rgb, depth_mm, _ = box_scene(height, width, t, e)
+            wrist_rgb, wrist_mm, _ = box_scene(height, width, t + 2, e + 1)
+            q = np.array([0.1 * t, -0.2 + 0.05 * e, 0.3, 0.0, 0.1, 20.0 - t], np.float32)
+            frame = {
+                "observation.images.front": rgb,
+                "observation.images.front_depth": depth_mm.astype(np.uint16)[..., None],
+                "observation.images.wrist": wrist_rgb,
+                "observation.images.wrist_depth": (wrist_mm - 300).clip(0).astype(np.uint16)[..., None],
+                "observation.state": q,
+                "action": q + np.float32(0.05),
+                "task": "pick up the red cube" if e % 2 == 0 else "pick up the blue cube",
+            }
+            if poses:
+                frame["observation.extrinsics.front"] = np.array(DOWN_LOOKING_CAMERA, np.float32)
+                frame["observation.extrinsics.wrist"] = wrist_pose(t)
+            ds.add_frame(frame)
+        ds.save_episode()
+    ds.finalize()
+    return ds

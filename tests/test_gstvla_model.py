@@ -178,7 +178,7 @@ def test_random_shift_moves_the_views_in_training_only(model):
     try:
         model.train()
         torch.manual_seed(5)
-        images, depth, K, ids = model.augment_views(x)
+        images, depth, K, ids = model.augment_views(x.images, x.depth, x.intrinsics, x.frame_ids)
         shifts = (K[:, :2, 2] - x.intrinsics[:, :2, 2]).round().long()
         assert ids is None and (shifts.abs() <= 4).all() and shifts.abs().sum() > 0
         ref_images, ref_depth, _ = shift_views(x.images, x.depth, x.intrinsics, shifts)
@@ -188,9 +188,9 @@ def test_random_shift_moves_the_views_in_training_only(model):
         assert model.feature_cache.hits + model.feature_cache.misses == 0  # shifted frames are not cached
         x.depth = None  # the depth expert's case: refused, its depth of the shifted-in border is not measured
         with pytest.raises(ValueError, match="random_shift"):
-            model.augment_views(x)
+            model.augment_views(x.images, None, x.intrinsics, x.frame_ids)
         model.eval()
-        assert model.augment_views(x)[0] is x.images
+        assert model.augment_views(x.images, x.depth, x.intrinsics, x.frame_ids)[0] is x.images
     finally:
         model.cfg.loss, model.feature_cache = old, old_cache
         model.train()

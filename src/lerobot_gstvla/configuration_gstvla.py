@@ -3,7 +3,8 @@
 The model's sizes live in the nested dataclasses of :mod:`lerobot_gstvla.model.config` (their
 defaults are the paper's numbers), so each is a CLI flag: ``--policy.gst.num_queries=64``,
 ``--policy.reasoning.use_cot=false``. This file adds what LeRobot needs around the model: the
-training stage, per-stage learning rates, the action-chunk queue, the camera, and known intrinsics.
+training stage, per-stage learning rates, the action-chunk queue, the cameras, and known intrinsics
+and camera poses.
 
 Presets: ``GSTVLAConfig.paper()`` (the defaults, backbones by name from the Hub, with the preset's
 ``reasoning.decode``) and ``GSTVLAConfig.tiny()``, the offline CPU preset; the
@@ -101,14 +102,22 @@ class GSTVLAConfig(PreTrainedConfig, ModelSections):
     # --- LeRobot plumbing ---
     # Chunk length comes from expert.chunk_size (L_act = 10); actions executed per inference:
     n_action_steps: int = 1
-    # The RGB camera the model reads: its depth is LeRobot's observation.images.<camera>_depth, its K
-    # observation.intrinsics.<camera> (per frame), the dataset's camera.intrinsics (gstvla-intrinsics) or
-    # --policy.intrinsics. None picks the only RGB camera of the input features.
+    # The RGB cameras the model reads (--policy.cameras='[front,wrist]'; docs/method.md §8): each one's
+    # depth is LeRobot's observation.images.<cam>_depth, its K observation.intrinsics.<cam> (per frame),
+    # the dataset's camera.intrinsics (gstvla-intrinsics) or --policy.intrinsics. The first is the
+    # reference camera: the DA-CoT's and the state's frame, into which the other cameras' Gaussians are
+    # moved where every camera's pose is known (observation.extrinsics.<cam> per frame, or
+    # --policy.extrinsics). None: every RGB camera of the input features, in dataset order.
+    cameras: list[str] | None = None
+    # The one-camera form of ``cameras`` (checkpoints saved before it): camera=front is cameras=[front].
     camera: str | None = None
     # Constant pinhole K per camera, [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] in pixels of the image as
     # stored in the dataset, for datasets and envs without per-frame K. lerobot-train fills it from the
     # dataset's camera.intrinsics, so the checkpoint carries K to a robot, whose cameras give none.
     intrinsics: dict[str, list[list[float]]] = field(default_factory=dict)
+    # Constant pose world_from_camera (4 x 4, OpenCV axes, metres) per camera, for fixed cameras of data
+    # without per-frame poses (observation.extrinsics.<cam>): a calibrated front + side rig.
+    extrinsics: dict[str, list[list[float]]] = field(default_factory=dict)
     # Metres per raw depth unit of a camera whose sensor does not count millimetres, as LeRobot assumes
     # for integer depth (RealSense D405: 0.0001); filled from the dataset's camera.depth_scale.
     depth_scale: dict[str, float] = field(default_factory=dict)
@@ -152,6 +161,15 @@ class GSTVLAConfig(PreTrainedConfig, ModelSections):
                 raise ValueError(
                     f"--policy.intrinsics[{cam!r}]={K!r}: give a finite 3 x 3 K, "
                     f"[[fx, 0, cx], [0, fy, cy], [0, 0, 1]] in pixels"
+                )
+        for cam, T in self.extrinsics.items():
+            check_pose(T, f"--policy.extrinsics[{cam!r}]")
+        if self.cameras is not None:
+            if not self.cameras or len(set(self.cameras)) != len(self.cameras):
+                raise ValueError(f"--policy.cameras={self.cameras}: give one or more distinct camera names")
+            if self.camera is not None and [self.camera] != list(self.cameras):
+                raise ValueError(
+                    f"--policy.camera={self.camera!r} and --policy.cameras={self.cameras} disagree: give cameras only"
                 )
         if self.depth_unit not in DEPTH_UNITS:
             raise ValueError(f"depth_unit={self.depth_unit!r}; expected one of {DEPTH_UNITS}")
@@ -247,14 +265,43 @@ class GSTVLAConfig(PreTrainedConfig, ModelSections):
         return [k for k, f in self.input_features.items() if f.type is FeatureType.VISUAL and f.shape[0] == 1]
 
     @property
-    def camera_name(self) -> str:
-        """The camera the model reads: ``camera`` or the only RGB camera of the input features."""
+    def camera_names(self) -> list[str]:
+        """The cameras the model reads: ``cameras``, ``camera``, or every RGB camera of the input
+        features in their order."""
+        if self.cameras is not None:
+            return list(self.cameras)
         if self.camera is not None:
-            return self.camera
-        cams = self.rgb_camera_keys()
-        if len(cams) != 1:
-            raise ValueError(f"RGB cameras {cams}: set --policy.camera=<name> to pick the one GST-VLA reads")
-        return CameraKeys.camera_of(cams[0])
+            return [self.camera]
+        cams = [CameraKeys.camera_of(k) for k in self.rgb_camera_keys()]
+        if not cams:
+            raise ValueError(
+                f"no RGB camera among the input features {sorted(self.input_features)}: GST-VLA reads "
+                "observation.images.<cam> (3 channels) with its depth observation.images.<cam>_depth"
+            )
+        return cams
+
+    @property
+    def camera_name(self) -> str:
+        """The reference camera: the first of ``camera_names``, whose frame the DA-CoT and the state use."""
+        return self.camera_names[0]
+
+    def camera_pose_sources(self) -> dict[str, str]:
+        """Where each camera's pose comes from: its per-frame observation.extrinsics.<cam> or the constant
+        --policy.extrinsics entry; cameras with neither are left out."""
+        out = {}
+        for cam in self.camera_names:
+            if CameraKeys(cam).pose in self.input_features:
+                out[cam] = CameraKeys(cam).pose
+            elif cam in self.extrinsics:
+                out[cam] = f"--policy.extrinsics[{cam!r}]"
+        return out
+
+    @property
+    def fuses_cameras(self) -> bool:
+        """Several cameras, every one with a pose: their Gaussians are moved into the first camera's
+        frame. Otherwise each camera's Gaussians stay in its own frame (the camera embedding says which)."""
+        cams = self.camera_names
+        return len(cams) > 1 and len(self.camera_pose_sources()) == len(cams)
 
     def adopt_tensor_depth_key(self) -> None:
         """Checkpoints of GST-VLA before it took LeRobot's depth key, and the envs through LeRobot's
@@ -283,20 +330,40 @@ class GSTVLAConfig(PreTrainedConfig, ModelSections):
                     f"is not an RGB input (RGB cameras: {self.rgb_camera_keys()}); record the camera's colour "
                     "stream too, or drop the depth map from the dataset"
                 )
-        cam = self.camera_name
+        for cam in self.camera_names:
+            self.validate_camera(cam)
+        if OBS_STATE not in self.input_features:
+            raise ValueError(f"GST-VLA needs {OBS_STATE} (proprioception); the dataset/env has none")
+        poses = self.camera_pose_sources()
+        if len(self.camera_names) > 1 and 0 < len(poses) < len(self.camera_names):
+            logging.warning(
+                "cameras %s: only %s have a pose (observation.extrinsics.<cam> or --policy.extrinsics), so "
+                "every camera's Gaussians stay in its own frame; give every camera's pose to fuse them",
+                self.camera_names,
+                sorted(poses),
+            )
+
+    def validate_camera(self, cam: str) -> None:
+        """One camera's RGB, depth and K are there (or configured), with the fix named if not."""
         keys = CameraKeys(cam)
         image_key = keys.image
         if image_key not in self.input_features:
             raise ValueError(
-                f"camera {cam!r}: {image_key} is not among the input features {sorted(self.input_features)}"
+                f"camera {cam!r}: {image_key} is not among the input features {sorted(self.input_features)}; "
+                f"--policy.cameras names the RGB cameras to read (the data has "
+                f"{[CameraKeys.camera_of(k) for k in self.rgb_camera_keys()]})"
             )
-        if OBS_STATE not in self.input_features:
-            raise ValueError(f"GST-VLA needs {OBS_STATE} (proprioception); the dataset/env has none")
         if self.encoder.depth_source == "observation" and keys.depth not in self.input_features:
+            with_depth = [c for c in self.camera_names if CameraKeys(c).depth in self.input_features]
+            leave_out = (
+                f"read only the cameras with depth (--policy.cameras=[{','.join(with_depth)}]), "
+                if with_depth
+                else ""
+            )
             raise ValueError(
                 f"encoder.depth_source='observation' but the data has no depth of camera {cam!r} "
                 f"({keys.depth}, LeRobot's depth-camera key); record the camera with depth (a RealSense with "
-                "use_depth: true), or set --policy.encoder.depth_source=expert to predict it"
+                f"use_depth: true), {leave_out}or set --policy.encoder.depth_source=expert to predict it"
             )
         if keys.intrinsics not in self.input_features and cam not in self.intrinsics:
             raise ValueError(
@@ -341,7 +408,8 @@ class GSTVLAConfig(PreTrainedConfig, ModelSections):
                 self.depth_scale[cam] = float(scale)
 
     def architecture(self) -> dict:
-        """Flat {"section.field": value} of the model config minus NOT_ARCHITECTURE (JSON-ready)."""
+        """Flat {"section.field": value} of the model config minus NOT_ARCHITECTURE (JSON-ready); a
+        one-camera model records no camera fields (it is the model of checkpoints before them)."""
         flat = {}
         for section, value in asdict(self.model_config()).items():
             items = value.items() if isinstance(value, dict) else [(None, value)]
@@ -349,12 +417,20 @@ class GSTVLAConfig(PreTrainedConfig, ModelSections):
                 key = section if name is None else f"{section}.{name}"
                 if section not in NOT_ARCHITECTURE and key not in NOT_ARCHITECTURE:
                     flat[key] = json.loads(json.dumps(v, default=str))
+        if flat["num_cameras"] == 1:
+            del flat["num_cameras"], flat["camera_poses"]
         return flat
 
     def model_config(self) -> GSTVLAModelConfig:
         state = self.input_features[OBS_STATE].shape[0]
         action = self.output_features[ACTION].shape[0]
-        return GSTVLAModelConfig(**self.sections(), state_dim=state, action_dim=action)
+        return GSTVLAModelConfig(
+            **self.sections(),
+            state_dim=state,
+            action_dim=action,
+            num_cameras=len(self.camera_names),
+            camera_poses=self.fuses_cameras,
+        )
 
 
 def check_principal_point(K, height: int, width: int, where: str) -> None:
@@ -368,4 +444,24 @@ def check_principal_point(K, height: int, width: int, where: str) -> None:
             f"{where}: principal point (cx, cy) = ({cx:.1f}, {cy:.1f}) is far from the centre of the "
             f"{width} x {height} images: K for images of about {2 * cx:.0f} x {2 * cy:.0f} px? Give K for "
             f"the images as stored (gstvla-intrinsics rescales a calibration to them)"
+        )
+
+
+def check_pose(T, where: str) -> None:
+    """A world_from_camera pose: a finite 4 x 4 rigid transform, [[R, t], [0, 0, 0, 1]] with R a rotation
+    (orthonormal, det +1, to 1e-3), named in the error."""
+    import numpy as np
+
+    M = np.asarray(T, dtype=np.float64) if isinstance(T, (list, tuple)) else None
+    fix = "give world_from_camera as [[R, t], [0, 0, 0, 1]] in metres, OpenCV camera axes (x right, y down, z forward)"
+    if M is None or M.shape != (4, 4) or not np.isfinite(M).all():
+        raise ValueError(f"{where}={T!r}: not a finite 4 x 4 matrix; {fix}")
+    R = M[:3, :3]
+    if (
+        np.abs(M[3] - [0, 0, 0, 1]).max() > 1e-6
+        or np.abs(R @ R.T - np.eye(3)).max() > 1e-3
+        or np.linalg.det(R) < 0
+    ):
+        raise ValueError(
+            f"{where}: not a rigid transform (rotation orthonormal with det +1, last row 0 0 0 1); {fix}"
         )

@@ -29,6 +29,7 @@ from .dacot.schema import ParseResult, parse
 from .keys import FRAME_ACTION_IS_PAD, OBS_DACOT_MASK, OBS_DACOT_TOKENS, CameraKeys
 from .model.encoders import FrozenFeatureCache
 from .model.ensembling import TemporalEnsembler
+from .model.geometry import reference_from_cameras
 from .model.gstvla import LOSS_KEYS, STAGE_ROLES, GSTVLAModel, ModelInputs
 
 # Optimizer groups (all at the stage learning rate; named so logs and checkpoints say what is what).
@@ -212,18 +213,54 @@ class GSTVLAPolicy(PreTrainedPolicy):
             raise KeyError(f"{key} missing from the batch ({fix}); keys: {sorted(batch)}")
         return batch[key]
 
+    def _views(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor, Tensor | None, Tensor | None]:
+        """Images, K and depth of the policy's cameras ((B, ...) for one camera, (B, V, ...) stacked for
+        several), and the cameras' reference_from_camera poses (B, V, 4, 4) when the policy fuses them."""
+        cams = [CameraKeys(c) for c in self.config.camera_names]
+        images = [
+            self._require(batch, k.image, f"camera {k.camera!r}, an RGB camera the policy reads")
+            for k in cams
+        ]
+        Ks = [self._require(batch, k.intrinsics, "run the gstvla preprocessor") for k in cams]
+        # with encoder.depth_source=expert the depth expert's prediction, even where the data has depth
+        observed = self.config.encoder.depth_source == "observation"
+        depth = [batch.get(k.depth) for k in cams] if observed else None
+        if depth is not None and any(d is None for d in depth):
+            missing = [k.depth for k, d in zip(cams, depth, strict=True) if d is None]
+            raise KeyError(
+                f"{missing[0]} missing from the batch (run the gstvla preprocessor); keys: {sorted(batch)}"
+            )
+        poses = None
+        if self.config.fuses_cameras:
+            world = torch.stack(
+                [
+                    self._require(batch, k.pose, "the camera's pose, run the gstvla preprocessor")
+                    for k in cams
+                ],
+                1,
+            )
+            poses = reference_from_cameras(world.float())
+        if len(cams) == 1:
+            return images[0], Ks[0], None if depth is None else depth[0], poses
+        return (
+            torch.stack(images, 1),
+            torch.stack(Ks, 1),
+            None if depth is None else torch.stack(depth, 1),
+            poses,
+        )
+
     def _inputs(self, batch: dict[str, Tensor], training: bool) -> ModelInputs:
-        keys = CameraKeys(self.config.camera_name)
+        images, K, depth, poses = self._views(batch)
         x = ModelInputs(
-            images=self._require(batch, keys.image, "the RGB camera GST-VLA reads"),
-            intrinsics=self._require(batch, keys.intrinsics, "run the gstvla preprocessor"),
+            images=images,
+            intrinsics=K,
             state=self._require(batch, OBS_STATE, "proprioception"),
             instruction_ids=self._require(
                 batch, OBS_LANGUAGE_TOKENS, "run the gstvla preprocessor on a batch with 'task'"
             ),
             instruction_mask=self._require(batch, OBS_LANGUAGE_ATTENTION_MASK, "run the gstvla preprocessor"),
-            # with encoder.depth_source=expert the depth expert's prediction, even where the data has depth
-            depth=batch.get(keys.depth) if self.config.encoder.depth_source == "observation" else None,
+            depth=depth,
+            camera_poses=poses,
         )
         dtype = self.config.dtype
         if dtype is not None:  # float inputs in the model's dtype; token ids and masks stay as they are
@@ -390,7 +427,8 @@ class GSTVLAPolicy(PreTrainedPolicy):
             integrate=integrate,
         )
         self.last_cot = out.reasoning.cot_text or []
-        self._last_view = (out.perception.depth, x.intrinsics)
+        K0 = x.intrinsics if x.intrinsics.dim() == 3 else x.intrinsics[:, 0]  # the reference camera's
+        self._last_view = (out.perception.reference_depth, K0)
         self._last_parsed = self._last_scores = None
         if self.config.cot_log and self.last_cot:
             with open(self.config.cot_log, "a") as f:

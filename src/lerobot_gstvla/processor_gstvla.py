@@ -1,8 +1,9 @@
 """Pre- and post-processing pipelines of the ``gstvla`` policy.
 
-Pre:  rename_observations -> to_batch -> gstvla_observation_check (RGB dtype, layout, range and
-      finiteness; state width and finiteness) -> gstvla_camera (intrinsics checked, depth unit and
-      validity, resize to the model resolution with K rescaled) -> gstvla_text (instruction and DA-CoT
+Pre:  rename_observations -> to_batch -> gstvla_observation_check (every camera there; RGB dtype,
+      layout, range and finiteness; state width and finiteness) -> gstvla_camera, one per camera
+      (intrinsics and pose checked, depth unit and validity, resize to the model resolution with K
+      rescaled) -> gstvla_text (instruction and DA-CoT
       target tokens) -> device -> normalizer (observation.state and action only)
 Post: unnormalizer -> cpu
 
@@ -37,7 +38,7 @@ from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TO
 from tokenizers import Tokenizer
 from transformers import PreTrainedTokenizerFast
 
-from .configuration_gstvla import MAX_PRINCIPAL_POINT_OFFSET, GSTVLAConfig
+from .configuration_gstvla import MAX_PRINCIPAL_POINT_OFFSET, GSTVLAConfig, check_pose
 from .depth import INVALID_RETURN_MM, LEROBOT_INVALID_DEPTH_M, MM_PER_M
 from .keys import (
     DEPTH_SUFFIX,
@@ -126,6 +127,8 @@ def check_intrinsics(K: torch.Tensor, key: str, height: int, width: int) -> None
 class GSTVLAObservationCheckStep(ObservationProcessorStep):
     """The policy's input boundary for RGB and state, before anything is resized or normalised.
 
+    - every camera the policy reads is in the observation (a missing one is an error naming it and
+      the cameras the policy was trained with: GST-VLA does not act on a partial view);
     - RGB ``observation.images.<cam>``: uint8 becomes float in [0, 1] (its one meaning); float16/64
       become float32; anything else, channels-last layouts, values outside [0, 1] (0-255 floats) and
       non-finite pixels are errors naming the key.
@@ -134,13 +137,27 @@ class GSTVLAObservationCheckStep(ObservationProcessorStep):
     - an empty batch is an error.
     """
 
-    camera: str = "front"
+    cameras: list[str] = field(default_factory=lambda: ["front"])
     state_dim: int | None = None
+    camera: str | None = None  # the one-camera form of a step saved before ``cameras``
+
+    def __post_init__(self):
+        if self.camera is not None:
+            self.cameras, self.camera = [self.camera], None
 
     def observation(self, obs: dict[str, Any]) -> dict[str, Any]:
-        key = CameraKeys(self.camera).image
-        if key in obs:
-            obs[key] = self.check_rgb(obs[key], key)
+        missing = [c for c in self.cameras if CameraKeys(c).image not in obs]
+        if missing:
+            raise KeyError(
+                f"camera {missing[0]!r} ({CameraKeys(missing[0]).image}) is missing from the observation: "
+                f"this policy reads the cameras {self.cameras} and acts only on all of them; connect it, "
+                f"map its key with --rename_map, or train a policy with --policy.cameras="
+                f"[{','.join(c for c in self.cameras if c not in missing)}] (keys: {sorted(obs)})"
+            )
+        for cam in self.cameras:
+            key = CameraKeys(cam).image
+            if key in obs:
+                obs[key] = self.check_rgb(obs[key], key)
         if OBS_STATE in obs:
             comp = self.transition.get(TransitionKey.COMPLEMENTARY_DATA) or {}
             self.check_state(obs[OBS_STATE], comp.get(FRAME_ACTION_IS_PAD))
@@ -190,7 +207,7 @@ class GSTVLAObservationCheckStep(ObservationProcessorStep):
             raise ValueError(f"{OBS_STATE}: non-finite values in rows {rows}")
 
     def get_config(self) -> dict[str, Any]:
-        return {"camera": self.camera, "state_dim": self.state_dim}
+        return {"cameras": list(self.cameras), "state_dim": self.state_dim}
 
     def transform_features(self, features):
         return features
@@ -204,6 +221,8 @@ class GSTVLACameraProcessorStep(ObservationProcessorStep):
     - K: ``observation.intrinsics.<cam>`` from the data, else the configured constant K (given for
       the image size as stored; lerobot-train takes it from the dataset's ``camera.intrinsics``); no K
       at all is an error.
+    - pose (a policy of several cameras): ``observation.extrinsics.<cam>`` (world_from_camera) from the
+      data, else the configured constant one; checked to be a rigid transform.
     - depth: LeRobot's ``observation.images.<cam>_depth`` (``observation.depth.<cam>``, an env's plain
       tensor or GST-VLA datasets' former key, is renamed to it), converted to metres: in ``depth_unit`` "auto" each image is read as metres or
       millimetres, whichever puts its median in PLAUSIBLE_MEDIAN_DEPTH_M; a declared "m" or "mm" is
@@ -222,6 +241,9 @@ class GSTVLACameraProcessorStep(ObservationProcessorStep):
     depth_unit: str = "auto"
     intrinsics: list[list[float]] | None = None
     require_depth: bool = True
+    # The pose is read (a policy that fuses its cameras), and its constant value (None: per frame).
+    require_pose: bool = False
+    extrinsics: list[list[float]] | None = None
     # Metres per raw depth unit of a sensor that does not count millimetres (None: LeRobot's 1 mm).
     depth_scale: float | None = None
     # Median depth (metres) and unit of the first good batch this step processed, kept in the
@@ -236,7 +258,9 @@ class GSTVLACameraProcessorStep(ObservationProcessorStep):
         keys = CameraKeys(cam)
         key_img, key_depth, key_k = keys.image, keys.depth, keys.intrinsics
         if key_img not in obs:
-            raise KeyError(f"{key_img} missing from the observation (keys: {sorted(obs)})")
+            raise KeyError(
+                f"{key_img} missing from the observation: the policy reads camera {cam!r} (keys: {sorted(obs)})"
+            )
         if keys.depth_tensor in obs and key_depth not in obs:
             obs[key_depth] = obs.pop(keys.depth_tensor)  # an env's plain tensor, or the former dataset key
         img = obs[key_img]  # (B, 3, H, W) in [0, 1]
@@ -278,7 +302,27 @@ class GSTVLACameraProcessorStep(ObservationProcessorStep):
             )
             K = resize_intrinsics(K, (H, W), size)
         obs[key_img], obs[key_k] = img, K
+        if self.require_pose:
+            obs[keys.pose] = self.pose(obs.get(keys.pose), B, img.device)
         return obs
+
+    def pose(self, T: torch.Tensor | None, B: int, device) -> torch.Tensor:
+        """world_from_camera (B, 4, 4) float32: the observation's, else the constant one; a rigid transform."""
+        key = CameraKeys(self.camera).pose
+        if T is None:
+            if self.extrinsics is None:
+                raise KeyError(
+                    f"{key} missing and no --policy.extrinsics entry for camera {self.camera!r}: this policy "
+                    "moves every camera's Gaussians into the first camera's frame, so it needs each camera's "
+                    "pose per frame"
+                )
+            return torch.tensor(self.extrinsics, dtype=torch.float32, device=device).expand(B, 4, 4)
+        if T.numel() != B * 16:
+            raise ValueError(f"{key}: shape {tuple(T.shape)}; expected (B, 4, 4) for a batch of {B}")
+        T = T.to(torch.float32).reshape(B, 4, 4)
+        for i in range(B):  # a few 4 x 4 checks per frame
+            check_pose(T[i].tolist(), f"{key}[{i}]")
+        return T
 
     def read_unit(self, median: float, key: str, i: int) -> str:
         """The unit ("m" or "mm") in which an image of this raw median depth is a plausible scene."""
@@ -367,6 +411,8 @@ class GSTVLACameraProcessorStep(ObservationProcessorStep):
             "depth_scale": self.depth_scale,
             "reference_median_m": self.reference_median_m,
             "trained_depth_unit": self.trained_depth_unit,
+            "require_pose": self.require_pose,
+            "extrinsics": self.extrinsics,
         }
 
     def transform_features(self, features):
@@ -376,6 +422,8 @@ class GSTVLACameraProcessorStep(ObservationProcessorStep):
             if key in obs:
                 obs[key] = PolicyFeature(obs[key].type, shape)
         obs[keys.intrinsics] = PolicyFeature(FeatureType.STATE, (3, 3))
+        if self.require_pose:
+            obs[keys.pose] = PolicyFeature(FeatureType.STATE, (4, 4))
         return features
 
 
@@ -501,10 +549,13 @@ class GSTVLATextProcessorStep(ObservationProcessorStep):
         return features
 
 
-def camera_step(config: GSTVLAConfig, depth_unit: str | None = None) -> GSTVLACameraProcessorStep:
-    """The policy's camera step: its camera, resolution, constant K and depth unit (``depth_unit``
-    overrides the config's, for depth already read in another unit)."""
-    cam = config.camera_name
+def camera_step(
+    config: GSTVLAConfig, depth_unit: str | None = None, camera: str | None = None
+) -> GSTVLACameraProcessorStep:
+    """The camera step of one of the policy's cameras (default: the first): its resolution, constant K
+    and pose, and depth unit (``depth_unit`` overrides the config's, for depth already read in another
+    unit)."""
+    cam = camera or config.camera_name
     return GSTVLACameraProcessorStep(
         camera=cam,
         image_size=config.encoder.image_size,
@@ -512,7 +563,14 @@ def camera_step(config: GSTVLAConfig, depth_unit: str | None = None) -> GSTVLACa
         intrinsics=config.intrinsics.get(cam),
         depth_scale=config.depth_scale.get(cam),
         require_depth=config.encoder.depth_source == "observation",
+        require_pose=config.fuses_cameras,
+        extrinsics=config.extrinsics.get(cam),
     )
+
+
+def camera_steps(config: GSTVLAConfig, depth_unit: str | None = None) -> list[GSTVLACameraProcessorStep]:
+    """One camera step per camera of the policy, in its order."""
+    return [camera_step(config, depth_unit, cam) for cam in config.camera_names]
 
 
 def make_gstvla_pre_post_processors(
@@ -524,11 +582,10 @@ def make_gstvla_pre_post_processors(
     PolicyProcessorPipeline[dict[str, Any], dict[str, Any]],
     PolicyProcessorPipeline[PolicyAction, PolicyAction],
 ]:
-    cam = config.camera_name
     steps = make_default_policy_processor_steps(config, dataset_stats)
     steps.normalize.normalize_observation_keys = set(NORMALIZED_OBSERVATION_KEYS)
     check_step = GSTVLAObservationCheckStep(
-        camera=cam,
+        cameras=config.camera_names,
         state_dim=config.input_features[OBS_STATE].shape[0] if OBS_STATE in config.input_features else None,
     )
     text_step = GSTVLATextProcessorStep.from_tokenizer(
@@ -538,7 +595,7 @@ def make_gstvla_pre_post_processors(
         steps.rename_observations,
         steps.add_batch_dim,
         check_step,
-        camera_step(config),
+        *camera_steps(config),
         text_step,
         steps.to_device,
         steps.normalize,

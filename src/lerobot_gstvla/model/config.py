@@ -300,7 +300,11 @@ class ModelSections:
 
 @dataclass
 class GSTVLAModelConfig(ModelSections):
-    """The whole model; ``state_dim`` and ``action_dim`` come from the dataset."""
+    """The whole model; ``state_dim``, ``action_dim`` and the cameras come from the dataset."""
 
     state_dim: int = 7
     action_dim: int = 7
+    # Cameras read per frame (docs/method.md §8; the paper's model reads one), and whether their poses
+    # are given, so every camera's Gaussians are in the first camera's frame (else each in its own).
+    num_cameras: int = 1
+    camera_poses: bool = False

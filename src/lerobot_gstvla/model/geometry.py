@@ -57,6 +57,23 @@ def shift_views(
     return torch.stack(out_rgb), None if dep is None else torch.stack(out_dep), K
 
 
+def transform_points(points: torch.Tensor, T: torch.Tensor) -> torch.Tensor:
+    """Points (B, N, 3) through the rigid transforms T (B, 4, 4): R p + t per row of the batch."""
+    return points @ T[:, :3, :3].transpose(1, 2) + T[:, None, :3, 3]
+
+
+def reference_from_cameras(world_from_camera: torch.Tensor) -> torch.Tensor:
+    """Each camera's pose in the first camera's frame: world_from_camera (B, V, 4, 4) ->
+    reference_from_camera (B, V, 4, 4) = inv(world_from_camera[:, 0]) @ world_from_camera[:, v] (the
+    first is the identity). The inverse of a rigid transform is taken in closed form, [R^T, -R^T t]."""
+    T0 = world_from_camera[:, 0]
+    inv = torch.zeros_like(T0)
+    inv[:, :3, :3] = T0[:, :3, :3].transpose(1, 2)
+    inv[:, :3, 3] = -(inv[:, :3, :3] @ T0[:, :3, 3:4])[..., 0]
+    inv[:, 3, 3] = 1.0
+    return inv[:, None] @ world_from_camera
+
+
 def pixel_grid(height: int, width: int, device=None, dtype=torch.float32) -> torch.Tensor:
     """Homogeneous pixel centres (H, W, 3): [j + 0.5, i + 0.5, 1]."""
     v, u = torch.meshgrid(

@@ -12,6 +12,12 @@ From frozen patch features F_sem (B, N_p, C), metric depth D (B, 1, H, W) and in
 
 Patches with no valid depth pixel are invalid: they are excluded from pooling and rendering and
 their tokens are zero. Every ablation of the paper's GST tables is a field of ``GSTConfig``.
+
+Several cameras (beyond the paper, docs/method.md §8): each camera's patches are lifted with its own
+depth and K into Gaussians in its own frame (the field, which L_depth renders per camera); with the
+cameras' poses their centroids are moved into the first camera's frame before the Fourier code, and
+each camera's tokens carry a learned camera embedding. Pooling runs over the union of all cameras'
+tokens, and T_raw is that union.
 """
 
 from __future__ import annotations
@@ -24,7 +30,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from .config import GSTConfig
-from .geometry import backproject, patch_anchors, patch_normals
+from .geometry import backproject, patch_anchors, patch_normals, transform_points
 
 TOKEN_TYPES = ("gaussian", "dense_depth", "surface_normal", "point")
 # Side of the square grid of depth bins per patch in the dense-depth token ablation.
@@ -32,7 +38,8 @@ DENSE_DEPTH_BINS = 4
 
 
 class GaussianField(NamedTuple):
-    """One 3D Gaussian per patch, camera frame."""
+    """One 3D Gaussian per patch, in its camera's frame (with several cameras the rows are (frame,
+    camera) pairs, B x V of them, camera-minor)."""
 
     means: torch.Tensor  # (B, N_p, 3) centroids c_k, metres
     log_scales: torch.Tensor  # (B, N_p, 3) sigma_k, std = exp(sigma_k)
@@ -41,11 +48,12 @@ class GaussianField(NamedTuple):
 
 
 class GSTOutput(NamedTuple):
-    raw_tokens: torch.Tensor  # (B, N_p, d_g) T_raw
-    raw_mask: torch.Tensor  # (B, N_p) bool, valid raw tokens
+    raw_tokens: torch.Tensor  # (B, V N_p, d_g) T_raw, the cameras' tokens one after the other
+    raw_mask: torch.Tensor  # (B, V N_p) bool, valid raw tokens
     pooled: torch.Tensor  # (B, N_g, d_g) Z_spatial
-    pool_attention: torch.Tensor | None  # (B, N_g, N_p) pooling weights (None for average pooling)
-    field: GaussianField | None  # None for token types without Gaussians
+    pool_attention: torch.Tensor | None  # (B, N_g, V N_p) pooling weights (None for average pooling)
+    field: GaussianField | None  # (B V, N_p) per camera, own frames; None for token types without Gaussians
+    positions: torch.Tensor | None = None  # (B, V N_p, 3) what the position code encodes, reference frame
 
 
 def fourier_encode(x: torch.Tensor, octaves: int) -> torch.Tensor:
@@ -167,7 +175,9 @@ class GaussianSpatialTokenizer(nn.Module):
     """docs/method.md §2. ``feature_dim`` (C), ``grid`` (gh, gw) and ``patch_size`` come from the
     semantic encoder."""
 
-    def __init__(self, cfg: GSTConfig, feature_dim: int, grid: tuple[int, int], patch_size: int):
+    def __init__(
+        self, cfg: GSTConfig, feature_dim: int, grid: tuple[int, int], patch_size: int, num_cameras: int = 1
+    ):
         super().__init__()
         if cfg.token_type not in TOKEN_TYPES:
             raise ValueError(f"gst.token_type={cfg.token_type!r}; expected one of {TOKEN_TYPES}")
@@ -178,6 +188,7 @@ class GaussianSpatialTokenizer(nn.Module):
         if cfg.pooling not in ("attention", "average"):
             raise ValueError(f"gst.pooling={cfg.pooling!r}; expected attention or average")
         self.cfg, self.grid, self.patch_size = cfg, tuple(grid), patch_size
+        self.num_cameras = num_cameras
         num_patches = grid[0] * grid[1]
         pe_dim = 6 * cfg.fourier_octaves
         self.has_gaussians = cfg.token_type == "gaussian"
@@ -196,6 +207,8 @@ class GaussianSpatialTokenizer(nn.Module):
         self.token_proj = nn.Linear(feature_dim + extra, cfg.token_dim)  # W_tok
         if cfg.pooling == "attention":
             self.pool = AttentionPooling(cfg.token_dim, cfg.num_queries, cfg.pool_heads)
+        if num_cameras > 1:  # which camera a token comes from (a one-camera model has no such weight)
+            self.camera_embed = nn.Parameter(torch.randn(num_cameras, cfg.token_dim) * 0.02)
 
     def position_code(self, positions: torch.Tensor) -> torch.Tensor:
         if self.cfg.position_encoding == "learned2d":
@@ -222,35 +235,64 @@ class GaussianSpatialTokenizer(nn.Module):
         means = (anchors + mu) * valid[..., None]
         return GaussianField(means, sigma, alpha * valid, valid)
 
-    def forward(self, features: torch.Tensor, depth: torch.Tensor, K: torch.Tensor) -> GSTOutput:
-        """features (B, N_p, C); depth (B, 1, H, W) metres; K (B, 3, 3) of the depth image."""
-        B, N, _ = features.shape
+    def forward(
+        self,
+        features: torch.Tensor,
+        depth: torch.Tensor,
+        K: torch.Tensor,
+        poses: torch.Tensor | None = None,
+    ) -> GSTOutput:
+        """features (B V, N_p, C); depth (B V, 1, H, W) metres; K (B V, 3, 3) of the depth images, the
+        rows of each frame's V = ``num_cameras`` cameras one after the other; poses (B, V, 4, 4) each
+        camera's reference_from_camera (the first camera's frame), None: every camera in its own frame."""
+        BV, N, _ = features.shape
+        V = self.num_cameras
         if self.grid[0] * self.grid[1] != N:
             raise ValueError(f"got {N} patch features for a {self.grid[0]}x{self.grid[1]} grid")
-        points, pix_valid = backproject(depth, K)  # (B, H, W, 3), (B, H, W)
-        anchors, valid, _ = patch_anchors(points, pix_valid, self.patch_size)  # (B, N_p, 3), (B, N_p)
-        field = None
+        if BV % V:
+            raise ValueError(f"{BV} views are not a whole number of frames of {V} cameras")
+        if poses is not None and tuple(poses.shape) != (BV // V, V, 4, 4):
+            raise ValueError(f"poses {tuple(poses.shape)}; expected ({BV // V}, {V}, 4, 4)")
+        points, pix_valid = backproject(depth, K)  # (BV, H, W, 3), (BV, H, W)
+        anchors, valid, _ = patch_anchors(points, pix_valid, self.patch_size)  # (BV, N_p, 3), (BV, N_p)
+        T = None if poses is None else poses.reshape(BV, 4, 4).to(anchors.dtype)
+
+        def to_reference(p: torch.Tensor) -> torch.Tensor:  # camera-frame points -> reference frame
+            return p if T is None else transform_points(p, T) * valid[..., None]
+
+        field = positions = None
         t = self.cfg.token_type
         if t == "gaussian":
             field = self.gaussians(features, anchors, valid)
-            extra = [self.position_code(field.means), field.log_scales, field.opacities[..., None]]
+            positions = to_reference(field.means)
+            extra = [self.position_code(positions), field.log_scales, field.opacities[..., None]]
         elif t == "point":
-            extra = [self.position_code(anchors)]
+            positions = to_reference(anchors)
+            extra = [self.position_code(positions)]
         elif t == "surface_normal":
             normals, normal_valid = patch_normals(points, pix_valid, self.patch_size)
             valid = valid & normal_valid
-            extra = [self.position_code(anchors), normals]
+            positions = to_reference(anchors)
+            if T is not None:
+                normals = normals @ T[:, :3, :3].transpose(1, 2)
+            extra = [self.position_code(positions), normals]
         else:  # dense_depth
             extra = [self.depth_bins(depth, pix_valid)]
         # Geometry (anchors, means, Fourier codes) stays float32; tokens take the features' dtype (bf16 runs).
-        extra = torch.cat([e.to(features.dtype) for e in extra], dim=-1)  # (B, N_p, extra)
-        # W_tok [F_k; extra_k]: (B, N_p, d_g)
-        raw = split_linear(self.token_proj, features, extra) * valid[..., None]
+        extra = torch.cat([e.to(features.dtype) for e in extra], dim=-1)  # (BV, N_p, extra)
+        # W_tok [F_k; extra_k]: (BV, N_p, d_g)
+        raw = split_linear(self.token_proj, features, extra)
+        if V > 1:  # each camera's tokens carry its embedding
+            raw = raw + self.camera_embed.to(raw.dtype).repeat(BV // V, 1)[:, None]
+        raw = raw * valid[..., None]
+        if V > 1:  # one token set per frame: the cameras' tokens one after the other
+            raw, valid = raw.reshape(BV // V, V * N, -1), valid.reshape(BV // V, V * N)
+            positions = None if positions is None else positions.reshape(BV // V, V * N, 3)
         if self.cfg.pooling == "attention":
             pooled, attn = self.pool(raw, valid)
         else:
             pooled, attn = average_pooling(raw, valid, self.cfg.num_queries), None
-        return GSTOutput(raw, valid, pooled, attn, field)
+        return GSTOutput(raw, valid, pooled, attn, field, positions)
 
     def depth_bins(self, depth: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
         """Dense-depth ablation: the patch's depth as DENSE_DEPTH_BINS^2 masked-mean log-depth scalars,

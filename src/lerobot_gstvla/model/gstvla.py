@@ -6,6 +6,10 @@
     action expert(noisy chunk, t, e_s | H_vlm, L_action) -> L_flow
     L = w_flow L_flow + w_cot L_CoT + w_depth L_depth (+ the MoE load-balancing term)
 
+With several cameras (docs/method.md §8) the images, depth and K of each frame's cameras are stacked
+in dim 1 ((B, V, 3, H, W)); the encoders and the GST's lifting run on the B V views, the GST's tokens
+and the reasoning's inputs are per frame (B), and L_depth is taken on every camera in its own frame.
+
 At inference the DA-CoT is generated with a KV cache, the action queries give L_action, and 10
 Euler steps integrate the flow. ``sample_actions`` can record how long each phase took.
 """
@@ -54,12 +58,13 @@ STAGE_ROLES = {
 class ModelInputs:
     """One batch as the model sees it (the policy's processors produce it)."""
 
-    images: Tensor  # (B, 3, H, W) float in [0, 1], H = W = encoder.image_size
-    intrinsics: Tensor  # (B, 3, 3) K of that image
+    images: Tensor  # (B, 3, H, W) float in [0, 1], H = W = encoder.image_size; (B, V, 3, H, W) for V cameras
+    intrinsics: Tensor  # (B, 3, 3) K of that image; (B, V, 3, 3)
     state: Tensor  # (B, S) normalised proprioception
     instruction_ids: Tensor  # (B, Li) long
     instruction_mask: Tensor  # (B, Li) bool
-    depth: Tensor | None = None  # (B, 1, H, W) metres; None -> the depth expert
+    depth: Tensor | None = None  # (B, 1, H, W) metres ((B, V, 1, H, W)); None -> the depth expert
+    camera_poses: Tensor | None = None  # (B, V, 4, 4) reference_from_camera; None: each camera's own frame
     cot_ids: Tensor | None = None  # (B, Lc) DA-CoT target tokens (training)
     cot_mask: Tensor | None = None  # (B, Lc) bool
     actions: Tensor | None = None  # (B, T, A) normalised targets (training)
@@ -69,9 +74,15 @@ class ModelInputs:
 
 @dataclass
 class Perception:
-    semantic: Tensor  # (B, N_p, C) frozen patch features
-    depth: Tensor  # (B, 1, H, W) metres used for the tokens
-    gst: GSTOutput
+    semantic: Tensor  # (B V, N_p, C) frozen patch features, per camera
+    depth: Tensor  # (B V, 1, H, W) metres used for the tokens, per camera
+    gst: GSTOutput  # tokens per frame (B), the field per camera (B V)
+    views: int = 1  # V, the cameras of each frame
+
+    @property
+    def reference_depth(self) -> Tensor:
+        """(B, 1, H, W) the first camera's depth: the DA-CoT's frame."""
+        return self.depth[:: self.views]
 
 
 @dataclass
@@ -90,7 +101,9 @@ class GSTVLAModel(nn.Module):
         size = cfg.encoder.image_size
         grid = self.semantic_encoder.grid_size(size, size)
         C = self.semantic_encoder.feature_dim
-        self.gst = GaussianSpatialTokenizer(cfg.gst, C, grid, self.semantic_encoder.patch_size)
+        self.gst = GaussianSpatialTokenizer(
+            cfg.gst, C, grid, self.semantic_encoder.patch_size, num_cameras=cfg.num_cameras
+        )
         self.reasoning = ReasoningCore(cfg.reasoning, cfg.gst.token_dim, C, cfg.state_dim, tokenizer)
         self.expert = FlowMatchingActionExpert(
             cfg.expert, cfg.action_dim, cfg.state_dim, self.reasoning.hidden_size
@@ -148,13 +161,65 @@ class GSTVLAModel(nn.Module):
             )
         return semantic, depth
 
-    def tokenize(self, semantic: Tensor, depth: Tensor, intrinsics: Tensor) -> Perception:
-        return Perception(semantic, depth, self.gst(semantic, depth, intrinsics))
+    def tokenize(
+        self, semantic: Tensor, depth: Tensor, intrinsics: Tensor, poses: Tensor | None = None
+    ) -> Perception:
+        """The GST on the views' features (B V, N_p, C), depth (B V, 1, H, W) and K (B V, 3, 3), with the
+        cameras' reference_from_camera poses (B, V, 4, 4) or None."""
+        return Perception(
+            semantic, depth, self.spatial_tokens(semantic, depth, intrinsics, poses), self.cfg.num_cameras
+        )
+
+    def spatial_tokens(self, semantic: Tensor, depth: Tensor, K: Tensor, poses: Tensor | None) -> GSTOutput:
+        """The GST, with the camera poses a model that fuses its cameras needs (and no other model takes)."""
+        if self.cfg.camera_poses != (poses is not None):
+            need = "needs the cameras' poses" if self.cfg.camera_poses else "was built without camera poses"
+            raise ValueError(
+                f"this model {need} (camera_poses={self.cfg.camera_poses}), got "
+                f"{None if poses is None else tuple(poses.shape)}: give ModelInputs.camera_poses (B, V, 4, 4) "
+                "exactly when the model fuses its cameras"
+            )
+        return self.gst(semantic, depth, K, poses)
 
     def perceive(
-        self, images: Tensor, intrinsics: Tensor, depth: Tensor | None, frame_ids: Tensor | None = None
+        self,
+        images: Tensor,
+        intrinsics: Tensor,
+        depth: Tensor | None,
+        frame_ids: Tensor | None = None,
+        poses: Tensor | None = None,
     ) -> Perception:
-        return self.tokenize(*self.encode(images, depth, frame_ids), intrinsics)
+        """Encoders and GST on one batch of frames, in ModelInputs' shapes (one camera or (B, V, ...))."""
+        images, depth, intrinsics, frame_ids = self.flat_views(images, depth, intrinsics, frame_ids)
+        return self.tokenize(*self.encode(images, depth, frame_ids), intrinsics, poses)
+
+    def flat_views(
+        self, images: Tensor, depth: Tensor | None, K: Tensor, frame_ids: Tensor | None = None
+    ) -> tuple[Tensor, Tensor | None, Tensor, Tensor | None]:
+        """A frame's cameras as consecutive rows: (B, V, ...) -> (B V, ...), and the frame ids of the
+        feature cache one per view (id V + camera). One camera's (B, 3, H, W) inputs pass unchanged."""
+        V = self.cfg.num_cameras
+        if images.dim() == 4 and V == 1:
+            return images, depth, K, frame_ids
+        if images.dim() != 5 or images.shape[1] != V:
+            raise ValueError(f"images {tuple(images.shape)}: this model reads {V} cameras, (B, {V}, 3, H, W)")
+        B = images.shape[0]
+        ids = (
+            None
+            if frame_ids is None
+            else (frame_ids.reshape(B, 1) * V + torch.arange(V, device=frame_ids.device))
+        )
+        return (
+            images.flatten(0, 1),
+            None if depth is None else depth.flatten(0, 1),
+            K.flatten(0, 1),
+            None if ids is None else ids.reshape(-1),
+        )
+
+    def frame_semantic(self, semantic: Tensor) -> Tensor:
+        """Per-view patch features (B V, N_p, C) as one context per frame (B, V N_p, C) (Psi's)."""
+        V = self.cfg.num_cameras
+        return semantic if V == 1 else semantic.reshape(semantic.shape[0] // V, -1, semantic.shape[-1])
 
     # ---- training ------------------------------------------------------------------------------------
 
@@ -171,7 +236,9 @@ class GSTVLAModel(nn.Module):
         then a pure function of those (:meth:`losses`), compiled with ``loss.compile``."""
         if x.actions is None or x.action_is_pad is None:
             raise ValueError("training needs actions and action_is_pad")
-        images, depth_in, K, frame_ids = self.augment_views(x)
+        images, depth_in, K, frame_ids = self.augment_views(
+            *self.flat_views(x.images, x.depth, x.intrinsics, x.frame_ids)
+        )
         # record_function labels: the forward by module in a profile (bench/train.py); free otherwise
         with record_function("gstvla.encode"):
             semantic, depth = self.encode(images, depth_in, frame_ids)
@@ -215,7 +282,8 @@ class GSTVLAModel(nn.Module):
         (``rows`` (B_r,), None: all)."""
         w = self.cfg.loss
         with record_function("gstvla.gst"):
-            g = self.gst(semantic, depth, K)
+            g = self.spatial_tokens(semantic, depth, K, x.camera_poses)
+        semantic = self.frame_semantic(semantic)
         zero = g.pooled.new_zeros(())
         use_cot = self.cfg.trains_cot and x.cot_ids is not None
         flow = cot = balance = balance_loss = zero
@@ -265,20 +333,22 @@ class GSTVLAModel(nn.Module):
         }
         return total, terms
 
-    def augment_views(self, x: ModelInputs) -> tuple[Tensor, Tensor | None, Tensor, Tensor | None]:
-        """``loss.random_shift``: in training, the images, depth and K of each frame shifted together by
-        a random whole number of pixels (geometry.shift_views), with no frame ids for the feature cache
-        (a shifted image has other features); the inputs themselves otherwise."""
+    def augment_views(
+        self, images: Tensor, depth: Tensor | None, K: Tensor, frame_ids: Tensor | None
+    ) -> tuple[Tensor, Tensor | None, Tensor, Tensor | None]:
+        """``loss.random_shift``: in training, the images, depth and K of each view (B V, ...) shifted
+        together by a random whole number of pixels (geometry.shift_views), with no frame ids for the
+        feature cache (a shifted image has other features); the inputs themselves otherwise."""
         s = self.cfg.loss.random_shift
         if not self.training or s <= 0:
-            return x.images, x.depth, x.intrinsics, x.frame_ids
-        if x.depth is None:  # the depth expert would give the repeated border pixels a depth of their own
+            return images, depth, K, frame_ids
+        if depth is None:  # the depth expert would give the repeated border pixels a depth of their own
             raise ValueError(
                 "loss.random_shift needs the depth from the observation (encoder.depth_source='observation'): "
                 "the border it shifts in has no measured depth; set --policy.loss.random_shift=0"
             )
-        shifts = torch.randint(-s, s + 1, (x.images.shape[0], 2), device=x.images.device)
-        images, depth, K = shift_views(x.images, x.depth, x.intrinsics, shifts)
+        shifts = torch.randint(-s, s + 1, (images.shape[0], 2), device=images.device)
+        images, depth, K = shift_views(images, depth, K, shifts)
         return images, depth, K, None
 
     def drop_state(self, state: Tensor) -> Tensor:
@@ -305,16 +375,17 @@ class GSTVLAModel(nn.Module):
         encode (frozen encoders), gst, cot (DA-CoT generation + action queries), ode (Euler steps).
         ``integrate`` replaces the expert's Euler loop (FlowMatchingActionExpert.sample)."""
         clock = _Clock(timings, x.images.device)
-        semantic, depth = self.encode(x.images, x.depth)
+        images, depth, K, _ = self.flat_views(x.images, x.depth, x.intrinsics)
+        semantic, depth = self.encode(images, depth)
         clock.lap("encode")
-        p = self.tokenize(semantic, depth, x.intrinsics)
+        p = self.tokenize(semantic, depth, K, x.camera_poses)
         clock.lap("gst")
         g = p.gst
         max_new = None if generate_cot else 0
         r = self.reasoning.generate(
             ReasoningInputs(
                 pooled=g.pooled,
-                semantic=p.semantic,
+                semantic=self.frame_semantic(p.semantic),
                 raw_tokens=g.raw_tokens,
                 raw_mask=g.raw_mask,
                 instruction_ids=x.instruction_ids,
