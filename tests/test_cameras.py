@@ -1,4 +1,4 @@
-"""Several cameras (docs/method.md §8): each camera lifted with its own depth and K, the Gaussians moved
+"""Several cameras (docs/method.md §9): each camera lifted with its own depth and K, the Gaussians moved
 into the first camera's frame with the cameras' poses, one token set per frame, LeRobot recordings of
 two RGB-D cameras training as they are, and a missing camera an error that names it."""
 

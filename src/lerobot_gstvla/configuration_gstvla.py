@@ -102,7 +102,7 @@ class GSTVLAConfig(PreTrainedConfig, ModelSections):
     # --- LeRobot plumbing ---
     # Chunk length comes from expert.chunk_size (L_act = 10); actions executed per inference:
     n_action_steps: int = 1
-    # The RGB cameras the model reads (--policy.cameras='[front,wrist]'; docs/method.md §8): each one's
+    # The RGB cameras the model reads (--policy.cameras='[front,wrist]'; docs/method.md §9): each one's
     # depth is LeRobot's observation.images.<cam>_depth, its K observation.intrinsics.<cam> (per frame),
     # the dataset's camera.intrinsics (gstvla-intrinsics) or --policy.intrinsics. The first is the
     # reference camera: the DA-CoT's and the state's frame, into which the other cameras' Gaussians are

@@ -134,8 +134,8 @@ def capture(
 ) -> FieldView:
     """Run ``policy`` (a GSTVLAPolicy) on one preprocessed ``batch`` (batch size 1) and collect its field,
     pooling attention and generated DA-CoT. ``image`` (H, W, 3) in [0, 1] is the picture to draw on (any
-    resolution of the same camera: K is rescaled to it)."""
-    import torch
+    resolution of the same camera: K is rescaled to it). With several cameras, what is drawn is the
+    reference (first) camera's: its Gaussians and the pooling attention on its patches."""
 
     from .keys import CameraKeys
     from .model.geometry import resize_intrinsics
@@ -144,8 +144,7 @@ def capture(
     images, K = batch[keys.image], batch[keys.intrinsics]
     if images.shape[0] != 1:
         raise ValueError(f"capture draws one observation; the batch holds {images.shape[0]}")
-    with torch.no_grad():
-        perception = policy.model.perceive(images, K, batch.get(keys.depth))
+    perception = policy.perceive(batch)
     g = perception.gst
     if g.field is None:
         raise ValueError(
@@ -157,6 +156,7 @@ def capture(
     image = np.asarray(image, np.float32)
     K_image = resize_intrinsics(K[0].detach().cpu().double(), tuple(images.shape[-2:]), image.shape[:2])
     f = g.field
+    n = f.valid.shape[1]  # the reference camera's tokens come first
     return FieldView(
         image=image,
         K=K_image.numpy(),
@@ -165,7 +165,7 @@ def capture(
         opacities=f.opacities[0].cpu().numpy(),
         valid=f.valid[0].cpu().numpy(),
         grid=tuple(policy.model.gst.grid),
-        attention=None if g.pool_attention is None else g.pool_attention[0].cpu().numpy(),
+        attention=None if g.pool_attention is None else g.pool_attention[0, :, :n].cpu().numpy(),
         task=batch["task"][0] if "task" in batch else "",
         cot_text=text,
         cot=parse(text).record,

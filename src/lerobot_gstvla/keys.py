@@ -13,7 +13,7 @@ camera ``<cam>``:
   (``camera.intrinsics``, written by ``gstvla-intrinsics``);
 - ``observation.extrinsics.<cam>``: the camera's pose ``world_from_camera`` (4, 4), OpenCV axes, metres,
   per frame (a wrist camera moves with the arm); with several cameras the policy expresses every
-  camera's Gaussians in the first camera's frame from these (docs/method.md §8);
+  camera's Gaussians in the first camera's frame from these (docs/method.md §9);
 - ``sim.segmentation.<cam>``: instance ids of a simulated recording (0 background, i + 1 object i),
   read only by the annotator.
 

@@ -30,7 +30,7 @@ from .keys import FRAME_ACTION_IS_PAD, OBS_DACOT_MASK, OBS_DACOT_TOKENS, CameraK
 from .model.encoders import FrozenFeatureCache
 from .model.ensembling import TemporalEnsembler
 from .model.geometry import reference_from_cameras
-from .model.gstvla import LOSS_KEYS, STAGE_ROLES, GSTVLAModel, ModelInputs
+from .model.gstvla import LOSS_KEYS, STAGE_ROLES, GSTVLAModel, ModelInputs, Perception
 
 # Optimizer groups (all at the stage learning rate; named so logs and checkpoints say what is what).
 OPTIM_GROUPS = {
@@ -248,6 +248,13 @@ class GSTVLAPolicy(PreTrainedPolicy):
             None if depth is None else torch.stack(depth, 1),
             poses,
         )
+
+    @torch.no_grad()
+    def perceive(self, batch: dict[str, Tensor]) -> Perception:
+        """The frozen encoders and the GST on a preprocessed batch (every camera of the policy): the
+        tokens, and per camera the depth, K and Gaussian field (gstvla-visualize, -analyze, -probe)."""
+        images, K, depth, poses = self._views(batch)
+        return self.model.perceive(images, K, depth, poses=poses)
 
     def _inputs(self, batch: dict[str, Tensor], training: bool) -> ModelInputs:
         images, K, depth, poses = self._views(batch)

@@ -573,6 +573,18 @@ def camera_steps(config: GSTVLAConfig, depth_unit: str | None = None) -> list[GS
     return [camera_step(config, depth_unit, cam) for cam in config.camera_names]
 
 
+def camera_inputs(config: GSTVLAConfig, frame: dict, depth_unit: str | None = "m") -> dict[str, torch.Tensor]:
+    """The camera steps of the policy's preprocessor on one dataset frame, as a batch of one: every
+    camera's RGB, depth, K (and pose, for a policy that fuses its cameras) at the model's resolution. A
+    dataset read with ``depth_output_unit="m"`` is in metres (the default here)."""
+    keys = [CameraKeys(c) for c in config.camera_names]
+    wanted = [k for c in keys for k in (c.image, c.depth, c.intrinsics, c.pose)]
+    obs = {k: torch.as_tensor(frame[k])[None] for k in wanted if k in frame}
+    for step in camera_steps(config, depth_unit):
+        obs = step.observation(obs)
+    return obs
+
+
 def make_gstvla_pre_post_processors(
     config: GSTVLAConfig,
     dataset_stats: dict[str, dict[str, torch.Tensor]] | None = None,

@@ -34,7 +34,7 @@ from tqdm import tqdm
 
 import lerobot_policy_gstvla  # noqa: F401  (registers the policy config)
 from lerobot_gstvla.dacot.schema import SLICES, DaCoT, median_errors, parse, thought_errors
-from lerobot_gstvla.keys import OBS_DACOT, OBS_DACOT_VALID, CameraKeys
+from lerobot_gstvla.keys import OBS_DACOT, OBS_DACOT_VALID
 from lerobot_gstvla.scripts.cli_args import CheckpointArg, LocalDatasetArg
 from lerobot_gstvla.tables import format_table
 
@@ -90,21 +90,18 @@ class Tokens(NamedTuple):
 
 def frame_tokens(policy, ds, indices: list[int]) -> Tokens:
     """The raw tokens, their Gaussians' means and the annotated c1 of these frames."""
-    from lerobot_gstvla.processor_gstvla import camera_step
+    from lerobot_gstvla.processor_gstvla import camera_inputs
 
-    keys = CameraKeys(policy.config.camera_name)
-    camera = camera_step(policy.config, depth_unit="m")  # the dataset is read in metres
     rows = []
     for i in tqdm(indices, desc=f"tokens of {Path(ds.root).name}", unit="frame"):
         frame = ds[i]
-        obs = camera.observation({k: frame[k][None] for k in (keys.image, keys.depth, keys.intrinsics)})
-        with torch.no_grad():
-            g = policy.model.perceive(obs[keys.image], obs[keys.intrinsics], obs[keys.depth]).gst
+        g = policy.perceive(camera_inputs(policy.config, frame)).gst  # the dataset is read in metres
         if g.field is None:
             raise ValueError(
                 "the checkpoint's tokens carry no Gaussian field (an ablation): nothing to probe"
             )
-        rows.append((g.raw_tokens[0], g.raw_mask[0], g.field.means[0], frame[OBS_DACOT][SLICES["centroid"]]))
+        # every camera's tokens, and their centroids in the reference (DA-CoT) frame
+        rows.append((g.raw_tokens[0], g.raw_mask[0], g.positions[0], frame[OBS_DACOT][SLICES["centroid"]]))
     tokens, mask, means, c1 = (torch.stack(column) for column in zip(*rows, strict=True))
     return Tokens(tokens.float(), mask.bool(), means.float(), c1.float())
 

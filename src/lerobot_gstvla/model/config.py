@@ -304,7 +304,7 @@ class GSTVLAModelConfig(ModelSections):
 
     state_dim: int = 7
     action_dim: int = 7
-    # Cameras read per frame (docs/method.md §8; the paper's model reads one), and whether their poses
+    # Cameras read per frame (docs/method.md §9; the paper's model reads one), and whether their poses
     # are given, so every camera's Gaussians are in the first camera's frame (else each in its own).
     num_cameras: int = 1
     camera_poses: bool = False

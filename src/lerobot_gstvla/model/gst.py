@@ -13,7 +13,7 @@ From frozen patch features F_sem (B, N_p, C), metric depth D (B, 1, H, W) and in
 Patches with no valid depth pixel are invalid: they are excluded from pooling and rendering and
 their tokens are zero. Every ablation of the paper's GST tables is a field of ``GSTConfig``.
 
-Several cameras (beyond the paper, docs/method.md §8): each camera's patches are lifted with its own
+Several cameras (beyond the paper, docs/method.md §9): each camera's patches are lifted with its own
 depth and K into Gaussians in its own frame (the field, which L_depth renders per camera); with the
 cameras' poses their centroids are moved into the first camera's frame before the Fourier code, and
 each camera's tokens carry a learned camera embedding. Pooling runs over the union of all cameras'

@@ -6,7 +6,7 @@
     action expert(noisy chunk, t, e_s | H_vlm, L_action) -> L_flow
     L = w_flow L_flow + w_cot L_CoT + w_depth L_depth (+ the MoE load-balancing term)
 
-With several cameras (docs/method.md §8) the images, depth and K of each frame's cameras are stacked
+With several cameras (docs/method.md §9) the images, depth and K of each frame's cameras are stacked
 in dim 1 ((B, V, 3, H, W)); the encoders and the GST's lifting run on the B V views, the GST's tokens
 and the reasoning's inputs are per frame (B), and L_depth is taken on every camera in its own frame.
 
@@ -78,6 +78,7 @@ class Perception:
     depth: Tensor  # (B V, 1, H, W) metres used for the tokens, per camera
     gst: GSTOutput  # tokens per frame (B), the field per camera (B V)
     views: int = 1  # V, the cameras of each frame
+    intrinsics: Tensor | None = None  # (B V, 3, 3) K of each camera's depth
 
     @property
     def reference_depth(self) -> Tensor:
@@ -166,9 +167,8 @@ class GSTVLAModel(nn.Module):
     ) -> Perception:
         """The GST on the views' features (B V, N_p, C), depth (B V, 1, H, W) and K (B V, 3, 3), with the
         cameras' reference_from_camera poses (B, V, 4, 4) or None."""
-        return Perception(
-            semantic, depth, self.spatial_tokens(semantic, depth, intrinsics, poses), self.cfg.num_cameras
-        )
+        g = self.spatial_tokens(semantic, depth, intrinsics, poses)
+        return Perception(semantic, depth, g, self.cfg.num_cameras, intrinsics)
 
     def spatial_tokens(self, semantic: Tensor, depth: Tensor, K: Tensor, poses: Tensor | None) -> GSTOutput:
         """The GST, with the camera poses a model that fuses its cameras needs (and no other model takes)."""

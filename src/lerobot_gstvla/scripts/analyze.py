@@ -51,7 +51,7 @@ def analyze(cfg: AnalyzeConfig) -> tuple[list[dict], Path]:
     cfg.validate()
     from lerobot_gstvla.model.render import depth_render_loss
     from lerobot_gstvla.modeling_gstvla import GSTVLAPolicy
-    from lerobot_gstvla.processor_gstvla import camera_step
+    from lerobot_gstvla.processor_gstvla import camera_inputs
 
     policy = GSTVLAPolicy.from_pretrained(cfg.policy.pretrained_path, config=cfg.policy).to(cfg.device).eval()
     pc = policy.config
@@ -70,8 +70,6 @@ def analyze(cfg: AnalyzeConfig) -> tuple[list[dict], Path]:
                 f"{keys.segmentation} has no recorded object names: give --labels='[\"red cube\", ...]'"
             )
         locator = SegmentationLocator(labels)
-    # The camera step of the policy's preprocessor: RGB, depth and K at the model's resolution.
-    camera = camera_step(pc, depth_unit="m")  # the dataset is read in metres
     size, patch = pc.encoder.image_size, policy.model.semantic_encoder.patch_size
     render = replace(pc.render, num_rays=None)  # every pixel of L_depth's target resolution
     stats, depth_stats, skipped = AttentionStats(), DepthStats(), 0
@@ -79,22 +77,18 @@ def analyze(cfg: AnalyzeConfig) -> tuple[list[dict], Path]:
         np.linspace(0, len(ds) - 1, cfg.frames).round().astype(int), desc="gstvla-analyze", unit="frame"
     ):
         frame = ds[int(i)]
-        obs = {k: frame[k][None] for k in (keys.image, keys.depth, keys.intrinsics) if k in frame}
-        obs = camera.observation(obs)
-        depth = obs.get(keys.depth)
+        # the camera steps of the policy's preprocessor: RGB, depth and K at the model's resolution
+        obs = {k: v.to(cfg.device) for k, v in camera_inputs(pc, frame).items()}
         with torch.no_grad():
-            p = policy.model.perceive(
-                obs[keys.image].to(cfg.device),
-                obs[keys.intrinsics].to(cfg.device),
-                None if depth is None else depth.to(cfg.device),
-            )
+            p = policy.perceive(obs)
             g = p.gst
             if g.field is None:
                 raise ValueError(
                     "the checkpoint's tokens carry no Gaussian field (an ablation): nothing to analyse"
                 )
-            _, out = depth_render_loss(g.field, p.depth, obs[keys.intrinsics].to(cfg.device), render)
-        depth_stats.add(out["rendered"][0].cpu(), out["target"][0].cpu(), out["valid"][0].cpu())
+            _, out = depth_render_loss(g.field, p.depth, p.intrinsics, render)
+        for v in range(p.views):  # the depth errors of every camera's Gaussians in its own frame
+            depth_stats.add(out["rendered"][v].cpu(), out["target"][v].cpu(), out["valid"][v].cpu())
         if locator is None:
             continue
         target, _ = parse_instruction(frame["task"])
@@ -107,10 +101,11 @@ def analyze(cfg: AnalyzeConfig) -> tuple[list[dict], Path]:
                 "the checkpoint has no attention pooling over Gaussians (an ablation): give --attention=false"
             )
         surface = patch_surfaces(frame[keys.segmentation], index + 1, size, patch)
+        n = g.field.valid.shape[1]  # the reference camera's patches: the first n tokens
         stats.add(
-            g.pool_attention[0].cpu(),
+            g.pool_attention[0, :, :n].cpu(),
             g.field.opacities[0].cpu(),
-            (g.field.valid[0] & g.raw_mask[0]).cpu(),
+            (g.field.valid[0] & g.raw_mask[0, :n]).cpu(),
             surface,
         )
     if locator is not None and not stats.object_patches:
