@@ -7,6 +7,13 @@ Observation (``obs_type="pixels_depth_agent_pos"``, the LeRobot-facing layout)::
      "depth.front": (1, H, W) float32,   # z-depth in metres, OpenCV camera; 0 where nothing is hit
      "intrinsics.front": (3, 3) float32} # pinhole K of that image (pixel centres at j + 0.5)
 
+``cameras`` (default ``("front",)``, see :data:`lerobot_gstvla.envs.tasks.CAMERAS`) names the cameras: each
+gives ``pixels/<cam>``, ``depth.<cam>`` and ``intrinsics.<cam>``, and with several cameras also
+``extrinsics.<cam>`` (4, 4) float32, the camera's world_from_camera (OpenCV axes, metres) at that
+frame: ``wrist`` rides on the gripper and moves with it. With one camera the observation is the one above,
+exactly. The first camera (a fixed one, ``front``) is the reference frame of the state, and
+:meth:`GstvlaFetchEnv.render` returns its RGB.
+
 ``obs_type="agent_pos"`` skips rendering (fast, for expert checks). The action is Fetch's native
 ``(dx, dy, dz, gripper)`` in [-1, 1]: end-effector displacement in the *world* frame, 5 cm per unit,
 and +1 opens / -1 closes the fingers. An episode terminates on success and truncates after
@@ -22,12 +29,12 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from lerobot_gstvla.envs.fetch_scene import CAMERA as MJ_CAMERA, FetchScene
+from lerobot_gstvla.envs.fetch_scene import MJ_CAMERAS, FetchScene
 from lerobot_gstvla.envs.poses import camera_from_world, world_from_mujoco_camera
-from lerobot_gstvla.envs.tasks import CUBE_HALF, FPS, task_spec
+from lerobot_gstvla.envs.tasks import CUBE_HALF, FPS, check_cameras, task_spec
 from lerobot_gstvla.model.geometry import intrinsics_from_fovy
 
-CAMERA = "front"
+CAMERA = "front"  # the default (and first) camera
 POSITION_STATE_NAMES = ("ee_x", "ee_y", "ee_z", "gripper_width")
 STATE_NAMES = (
     "ee_x",
@@ -60,6 +67,7 @@ class GstvlaFetchEnv(gym.Env):
         episode_length: int | None = None,
         render_mode: str = "rgb_array",
         state_velocity: bool = True,
+        cameras: tuple[str, ...] | list[str] = (CAMERA,),
     ):
         if obs_type not in ("pixels_depth_agent_pos", "agent_pos"):
             raise ValueError(f"obs_type={obs_type!r}; use 'pixels_depth_agent_pos' or 'agent_pos'")
@@ -69,9 +77,12 @@ class GstvlaFetchEnv(gym.Env):
         self.render_mode = render_mode
         self.state_velocity = state_velocity
         self.state_names = state_names(state_velocity)
+        self.cameras = check_cameras(cameras)
         self.height, self.width = observation_height, observation_width
         self._max_episode_steps = episode_length or self.spec_task.episode_length
-        self.scene = FetchScene(self.spec_task.scene, width=self.width, height=self.height)
+        self.scene = FetchScene(
+            self.spec_task.scene, width=self.width, height=self.height, wrist_camera="wrist" in self.cameras
+        )
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
         spaces = {
             "agent_pos": gym.spaces.Box(-np.inf, np.inf, shape=(len(self.state_names),), dtype=np.float32)
@@ -79,12 +90,24 @@ class GstvlaFetchEnv(gym.Env):
         if obs_type == "pixels_depth_agent_pos":
             hw = (self.height, self.width)
             spaces["pixels"] = gym.spaces.Dict(
-                {CAMERA: gym.spaces.Box(0, 255, shape=(*hw, 3), dtype=np.uint8)}
+                {cam: gym.spaces.Box(0, 255, shape=(*hw, 3), dtype=np.uint8) for cam in self.cameras}
             )
-            spaces[f"depth.{CAMERA}"] = gym.spaces.Box(0.0, np.inf, shape=(1, *hw), dtype=np.float32)
-            spaces[f"intrinsics.{CAMERA}"] = gym.spaces.Box(-np.inf, np.inf, shape=(3, 3), dtype=np.float32)
+            for cam in self.cameras:
+                spaces[f"depth.{cam}"] = gym.spaces.Box(0.0, np.inf, shape=(1, *hw), dtype=np.float32)
+                spaces[f"intrinsics.{cam}"] = gym.spaces.Box(-np.inf, np.inf, shape=(3, 3), dtype=np.float32)
+                if len(self.cameras) > 1:
+                    spaces[f"extrinsics.{cam}"] = gym.spaces.Box(
+                        -np.inf, np.inf, shape=(4, 4), dtype=np.float32
+                    )
         self.observation_space = gym.spaces.Dict(spaces)
-        self.intrinsics = intrinsics_from_fovy(self.scene.camera_fovy(), self.height, self.width).numpy()
+        # K of each camera; ``intrinsics`` is the first camera's
+        self.camera_intrinsics = {
+            cam: intrinsics_from_fovy(
+                self.scene.camera_fovy(MJ_CAMERAS[cam]), self.height, self.width
+            ).numpy()
+            for cam in self.cameras
+        }
+        self.intrinsics = self.camera_intrinsics[self.cameras[0]]
         self.task_description = self._instruction()
         self._renderer = None  # created on first use: the GL context must live in the process that renders
         self._frame = None
@@ -109,7 +132,7 @@ class GstvlaFetchEnv(gym.Env):
         return obs, float(success), success, truncated, {"is_success": success, "task": self.task_description}
 
     def render(self) -> np.ndarray:
-        """RGB of the front camera at the current state, (H, W, 3) uint8."""
+        """RGB of the first camera (front) at the current state, (H, W, 3) uint8."""
         if self._frame is None:
             self._frame = self.render_rgbd()[0]
         return self._frame
@@ -126,9 +149,10 @@ class GstvlaFetchEnv(gym.Env):
         point = s.grip_pos() if s.n_objects == 0 else s.object_pos(s.target_object)
         return bool(np.linalg.norm(point - s.goal) < s.distance_threshold)
 
-    def world_from_camera(self) -> np.ndarray:
-        """4x4 world_from_camera of the front camera, OpenCV axes."""
-        return world_from_mujoco_camera(*self.scene.camera_pose())
+    def world_from_camera(self, camera: str | None = None) -> np.ndarray:
+        """4x4 world_from_camera of ``camera`` (default the first, front), OpenCV axes, at the current
+        kinematics (MuJoCo's ``cam_xpos`` / ``cam_xmat``)."""
+        return world_from_mujoco_camera(*self.scene.camera_pose(self._mj_camera(camera)))
 
     def sim_state(self) -> dict:
         """Ground truth in the world frame (metres, quaternions w-first) for experts and the recorder."""
@@ -145,7 +169,7 @@ class GstvlaFetchEnv(gym.Env):
             "object_half_extents": np.full((n, 3), CUBE_HALF),
             "target_object": s.target_object,
             "goal": s.goal.copy(),
-            "world_from_camera": self.world_from_camera(),
+            "world_from_camera": self.world_from_camera(),  # the first camera's: the state's frame
         }
 
     def agent_pos(self, state: dict | None = None) -> np.ndarray:
@@ -167,10 +191,18 @@ class GstvlaFetchEnv(gym.Env):
             self._far = float(m.vis.map.zfar * m.stat.extent)
         return self._renderer
 
-    def render_rgbd(self) -> tuple[np.ndarray, np.ndarray]:
-        """RGB (H, W, 3) uint8 and z-depth (1, H, W) float32 metres (0 = nothing hit) of the front camera."""
+    def _mj_camera(self, camera: str | None) -> str:
+        """The MuJoCo name of one of this env's cameras (None: the first)."""
+        camera = self.cameras[0] if camera is None else camera
+        if camera not in self.cameras:
+            raise ValueError(f"camera {camera!r} is not one of this env's cameras {list(self.cameras)}")
+        return MJ_CAMERAS[camera]
+
+    def render_rgbd(self, camera: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """RGB (H, W, 3) uint8 and z-depth (1, H, W) float32 metres (0 = nothing hit) of ``camera``
+        (default the first, front)."""
         r = self._ensure_renderer()
-        r.update_scene(self.scene.data, camera=MJ_CAMERA)
+        r.update_scene(self.scene.data, camera=self._mj_camera(camera))
         rgb = r.render().copy()
         r.enable_depth_rendering()
         depth = r.render().astype(np.float32)
@@ -178,37 +210,38 @@ class GstvlaFetchEnv(gym.Env):
         depth[~np.isfinite(depth) | (depth >= 0.999 * self._far)] = 0.0
         return rgb, depth[None]
 
-    def _render_ids(self) -> np.ndarray:
-        """MuJoCo's segmentation of the front camera: (H, W, 2) of (object id, object type)."""
+    def _render_ids(self, camera: str | None = None) -> np.ndarray:
+        """MuJoCo's segmentation of ``camera`` (default the first): (H, W, 2) of (object id, object type)."""
         r = self._ensure_renderer()
-        r.update_scene(self.scene.data, camera=MJ_CAMERA)
+        r.update_scene(self.scene.data, camera=self._mj_camera(camera))
         r.enable_segmentation_rendering()
         seg = r.render()
         r.disable_segmentation_rendering()
         return seg
 
-    def render_segmentation(self) -> np.ndarray:
-        """Object ids (H, W) int32 of the front camera: 0 background, i + 1 for cube i."""
-        seg = self._render_ids()
+    def render_segmentation(self, camera: str | None = None) -> np.ndarray:
+        """Object ids (H, W) int32 of ``camera`` (default the first): 0 background, i + 1 for cube i."""
+        seg = self._render_ids(camera)
         lut = np.zeros(self.scene.model.ngeom + 1, dtype=np.int32)
         for i, gid in enumerate(self.scene.object_geom_ids):
             lut[gid] = i + 1
         is_geom = seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM)
         return np.where(is_geom, lut[np.clip(seg[..., 0], 0, None)], 0).astype(np.int32)
 
-    def visible_pixels(self) -> dict[str, int]:
-        """How many pixels of the front camera show the purple goal marker (``"target"``) and the cube the
-        instruction names (``"object"``, 0 for reach, which has none), and whether the goal's centre
-        projects inside the image (``"target_in_frame"``, 0 or 1): does the scene show where to go."""
-        seg = self._render_ids()
+    def visible_pixels(self, camera: str | None = None) -> dict[str, int]:
+        """How many pixels of ``camera`` (default the first, front) show the purple goal marker
+        (``"target"``) and the cube the instruction names (``"object"``, 0 for reach, which has none), and
+        whether the goal's centre projects inside the image (``"target_in_frame"``, 0 or 1): does the
+        scene show where to go."""
+        seg = self._render_ids(camera)
         site, geom = int(mujoco.mjtObj.mjOBJ_SITE), int(mujoco.mjtObj.mjOBJ_GEOM)
         target = int(((seg[..., 1] == site) & (seg[..., 0] == self.scene.target_site)).sum())
         obj = 0
         if self.scene.n_objects:
             gid = self.scene.object_geom_ids[self.scene.target_object]
             obj = int(((seg[..., 1] == geom) & (seg[..., 0] == gid)).sum())
-        p = camera_from_world(self.scene.goal, self.world_from_camera())
-        u, v = (self.intrinsics @ p)[:2] / p[2]
+        p = camera_from_world(self.scene.goal, self.world_from_camera(camera))
+        u, v = (self.camera_intrinsics[camera or self.cameras[0]] @ p)[:2] / p[2]
         in_frame = int(p[2] > 0 and 0 <= u < self.width and 0 <= v < self.height)
         return {"target": target, "object": obj, "target_in_frame": in_frame}
 
@@ -230,9 +263,13 @@ class GstvlaFetchEnv(gym.Env):
         obs = {"agent_pos": self.agent_pos(state)}
         self._frame = None
         if self.obs_type == "pixels_depth_agent_pos":
-            rgb, depth = self.render_rgbd()
-            self._frame = rgb
-            obs["pixels"] = {CAMERA: rgb}
-            obs[f"depth.{CAMERA}"] = depth
-            obs[f"intrinsics.{CAMERA}"] = self.intrinsics.copy()
+            obs["pixels"] = {}
+            for cam in self.cameras:
+                rgb, depth = self.render_rgbd(cam)
+                obs["pixels"][cam] = rgb
+                obs[f"depth.{cam}"] = depth
+                obs[f"intrinsics.{cam}"] = self.camera_intrinsics[cam].copy()
+                if len(self.cameras) > 1:
+                    obs[f"extrinsics.{cam}"] = self.world_from_camera(cam).astype(np.float32)
+            self._frame = obs["pixels"][self.cameras[0]]
         return obs

@@ -4,10 +4,17 @@
 20 substeps of 2 ms per step) and replaces its scene: ``n_objects`` coloured 5 cm cubes placed apart on
 the table, a target marker, and which cube the instruction names. Rendering is not done here (see
 :mod:`lerobot_gstvla.envs.fetch`).
+
+Cameras (MuJoCo names in :data:`MJ_CAMERAS`): ``front`` is Fetch's fixed ``external_camera_0``; ``wrist``
+is a camera this module adds to the gripper body (``robot0:gripper_link``) of a patched copy of
+gymnasium-robotics' ``robot.xml`` (:func:`robot_xml_path`), only in scenes built with ``wrist_camera=True``:
+a scene without it is the one it has always been, file for file. A camera has no mass and no geometry, so
+physics is the same with or without it.
 """
 
 import hashlib
 import os
+import re
 import tempfile
 from pathlib import Path
 
@@ -20,6 +27,19 @@ from lerobot_gstvla.envs.tasks import CUBE_HALF, TABLE_TOP_Z, SceneSpec
 
 ASSETS = Path(gymnasium_robotics.__file__).parent / "envs" / "assets"
 CAMERA = "external_camera_0"  # the fixed external camera of Fetch's robot.xml, called "front" here
+WRIST_CAMERA = "gstvla:wrist_camera"  # the camera added to the gripper, called "wrist" here
+MJ_CAMERAS = {"front": CAMERA, "wrist": WRIST_CAMERA}  # the env's camera names -> MuJoCo camera names
+# The wrist camera in the gripper link's frame. Fetch holds the gripper pointing down: its x axis is the
+# world's -z (towards the table), y the world's y (the fingers open along it), z the world's +x (away from
+# the robot). The camera sits 8 cm behind the fingers (robot side), level with their tops and just below
+# the gripper's housing, and looks down and forward at 45 degrees: the closed finger tips a little below the
+# image centre (open, at its sides), the cube between them, and the table from under the gripper to 15-25
+# cm ahead of it (about 14 cm across at the centre row when grasping, 32 cm at the start height).
+WRIST_CAMERA_XML = '<camera name="{name}" mode="fixed" pos="{pos}" xyaxes="{xyaxes}" fovy="{fovy}"/>'
+WRIST_CAMERA_POS = (-0.04, 0.0, -0.08)  # metres, gripper frame (the grip site is at (0.02, 0, 0))
+WRIST_CAMERA_PITCH = 45.0  # degrees from straight down (the gripper's x) towards forward (its z)
+WRIST_CAMERA_FOVY = 60.0  # degrees, vertical
+GRIPPER_BODY = re.compile(r'<body\b[^>]*\bname="robot0:gripper_link"[^>]*>')
 HIDDEN_GROUP = 5  # a geom group MuJoCo does not draw by default
 COLORS = {"red": "0.85 0.1 0.1 1", "green": "0.1 0.65 0.15 1", "yellow": "0.95 0.8 0.1 1"}
 
@@ -33,7 +53,7 @@ SCENE_XML = """<?xml version="1.0" encoding="utf-8"?>
     <body name="floor0" pos="0.8 0.75 0">
       <site name="target0" pos="0 0 0.5" size="0.02 0.02 0.02" rgba="0.6 0.1 0.8 1" type="sphere"/>
     </body>
-    <include file="{assets}/fetch/robot.xml"/>
+    <include file="{robot}"/>
     <body pos="1.3 0.75 0.2" name="table0">
       <geom size="0.25 0.35 0.2" type="box" mass="2000" material="table_mat"/>
     </body>
@@ -57,28 +77,62 @@ OBJECT_XML = """    <body name="object{i}" pos="{x} 0.5 {z}">
     </body>"""
 
 
-def scene_xml_path(colors: tuple[str, ...]) -> str:
-    """Write the scene MJCF for these cubes to a cache file (content-addressed) and return its path."""
-    objects = "\n".join(
-        OBJECT_XML.format(i=i, x=1.1 + 0.1 * i, z=TABLE_TOP_Z + CUBE_HALF, h=CUBE_HALF, rgba=COLORS[c])
-        for i, c in enumerate(colors)
-    )
-    xml = SCENE_XML.format(assets=ASSETS.as_posix(), objects=objects)
+def _cached(prefix: str, xml: str) -> str:
+    """Write ``xml`` to a content-addressed cache file ``<prefix>_<digest>.xml`` and return its path."""
     digest = hashlib.sha1(xml.encode()).hexdigest()[:12]
     out_dir = Path(tempfile.gettempdir()) / "lerobot_gstvla_fetch"
     out_dir.mkdir(parents=True, exist_ok=True)
-    path = out_dir / f"scene_{digest}.xml"
+    path = out_dir / f"{prefix}_{digest}.xml"
     if not path.exists():
-        tmp = out_dir / f".scene_{digest}.{os.getpid()}.xml"
+        tmp = out_dir / f".{prefix}_{digest}.{os.getpid()}.xml"
         tmp.write_text(xml)
         os.replace(tmp, path)
     return str(path)
 
 
+def wrist_camera_xml() -> str:
+    """The ``<camera>`` element of the wrist camera, in the gripper link's frame (see WRIST_CAMERA_POS)."""
+    a = np.deg2rad(WRIST_CAMERA_PITCH)
+    # MuJoCo cameras look along their -z with y up: forward = (cos a, 0, sin a) in the gripper frame, so
+    # the camera's x (image right) is -y and its y (image up) is z_cam x x_cam = (-sin a, 0, cos a).
+    right, up = (0.0, -1.0, 0.0), (-np.sin(a), 0.0, np.cos(a))
+    return WRIST_CAMERA_XML.format(
+        name=WRIST_CAMERA,
+        pos=" ".join(f"{v:g}" for v in WRIST_CAMERA_POS),
+        xyaxes=" ".join(f"{v:.6f}" for v in (*right, *up)),
+        fovy=f"{WRIST_CAMERA_FOVY:g}",
+    )
+
+
+def robot_xml_path(wrist_camera: bool) -> str:
+    """gymnasium-robotics' Fetch ``robot.xml``, or with ``wrist_camera`` a cached copy with the wrist camera
+    added as the first child of the gripper body (nothing else changed)."""
+    robot = ASSETS / "fetch" / "robot.xml"
+    if not wrist_camera:
+        return robot.as_posix()
+    text = robot.read_text()
+    found = GRIPPER_BODY.findall(text)
+    if len(found) != 1:
+        raise RuntimeError(f"{robot}: expected one robot0:gripper_link body to attach the wrist camera to")
+    patched = GRIPPER_BODY.sub(lambda m: f"{m.group(0)}\n{wrist_camera_xml()}", text, count=1)
+    return _cached("robot", patched)
+
+
+def scene_xml_path(colors: tuple[str, ...], wrist_camera: bool = False) -> str:
+    """Write the scene MJCF for these cubes (and the wrist camera) to a cache file (content-addressed) and
+    return its path."""
+    objects = "\n".join(
+        OBJECT_XML.format(i=i, x=1.1 + 0.1 * i, z=TABLE_TOP_Z + CUBE_HALF, h=CUBE_HALF, rgba=COLORS[c])
+        for i, c in enumerate(colors)
+    )
+    xml = SCENE_XML.format(assets=ASSETS.as_posix(), robot=robot_xml_path(wrist_camera), objects=objects)
+    return _cached("scene", xml)
+
+
 class FetchScene(MujocoFetchEnv):
     """gymnasium-robotics Fetch physics on a scene with ``len(spec.colors)`` cubes and a target cube index."""
 
-    def __init__(self, spec: SceneSpec, width: int, height: int):
+    def __init__(self, spec: SceneSpec, width: int, height: int, wrist_camera: bool = False):
         self.spec_scene = spec
         self.n_objects = len(spec.colors)
         self.target_object = -1 if self.n_objects == 0 else 0
@@ -86,7 +140,7 @@ class FetchScene(MujocoFetchEnv):
         for i in range(self.n_objects):
             initial_qpos[f"object{i}:joint"] = [1.1 + 0.1 * i, 0.5, TABLE_TOP_Z + CUBE_HALF, 1, 0, 0, 0]
         super().__init__(
-            model_path=scene_xml_path(spec.colors),
+            model_path=scene_xml_path(spec.colors, wrist_camera),
             has_object=self.n_objects > 0,
             block_gripper=spec.block_gripper,
             n_substeps=20,

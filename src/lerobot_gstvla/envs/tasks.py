@@ -6,6 +6,11 @@ Pure Python (no MuJoCo import), so the LeRobot EnvConfig can validate ``--env.ta
 from dataclasses import dataclass
 
 FPS = 25  # Fetch: 20 substeps of 2 ms per step
+# The cameras of the Fetch scene (lerobot_gstvla.envs.fetch_scene.MJ_CAMERAS): the fixed external camera, and
+# one on the gripper that moves with it. The first camera of an env is the reference frame of its state
+# (and of a multi-camera policy), so it must be a fixed one.
+CAMERAS = ("front", "wrist")
+FIXED_CAMERAS = ("front",)
 TABLE_TOP_Z = 0.4  # the table body sits at z = 0.2 with a 0.2 half-height box (fetch_scene.SCENE_XML)
 CUBE_HALF = 0.025  # cubes are 5 cm
 
@@ -76,6 +81,25 @@ TASKS = {
         100,
     ),
 }
+
+
+def check_cameras(cameras) -> tuple[str, ...]:
+    """The cameras of an env as a tuple, or a ValueError that says what is wrong with them."""
+    cameras = (cameras,) if isinstance(cameras, str) else tuple(cameras)
+    unknown = [c for c in cameras if c not in CAMERAS]
+    if unknown:
+        raise ValueError(
+            f"cameras={list(cameras)}: unknown camera(s) {unknown}; the Fetch scene has {list(CAMERAS)} "
+            "(--env.cameras='[front,wrist]')"
+        )
+    if not cameras or len(set(cameras)) != len(cameras):
+        raise ValueError(f"cameras={list(cameras)}: name one or more cameras, each once")
+    if cameras[0] not in FIXED_CAMERAS:
+        raise ValueError(
+            f"cameras={list(cameras)}: the first camera is the reference frame of the state and must be a fixed "
+            f"camera, one of {list(FIXED_CAMERAS)} (e.g. --env.cameras='[front,{cameras[0]}]')"
+        )
+    return cameras
 
 
 def task_spec(task: str) -> TaskSpec:
