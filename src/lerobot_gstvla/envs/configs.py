@@ -4,6 +4,8 @@ The Fetch env's raw keys reach the policy as ``observation.images.front`` (RGB),
 ``observation.images.front_depth`` (metres, LeRobot's depth-camera key, renamed from the env's
 ``observation.depth.front`` by :class:`RGBDFeaturesStep`), ``observation.intrinsics.front`` (3x3 K) and ``observation.state`` (see
 :mod:`lerobot_gstvla.envs.fetch`); actions are Fetch's 4-D world-frame end-effector deltas + gripper.
+``--env.cameras='[front,wrist]'`` adds the same keys for the wrist camera and, with several cameras, each
+camera's pose ``observation.extrinsics.<cam>`` (4x4 world_from_camera, per frame).
 
 LeRobot 0.7 builds every env from ``EnvConfig.sim_settings()`` through one of its simulator integrations.
 These configs use the EnvHub integration on a local folder (the route LeRobot documents for an env
@@ -26,7 +28,7 @@ from lerobot.configs.types import PipelineFeatureType
 from lerobot.envs.configs import EnvConfig
 from lerobot.processor import ObservationProcessorStep, PolicyProcessorPipeline, ProcessorStepRegistry
 
-from lerobot_gstvla.envs.tasks import FPS, TASKS
+from lerobot_gstvla.envs.tasks import FPS, TASKS, check_cameras
 from lerobot_gstvla.keys import ACTION, OBS_DEPTH_TENSOR, OBS_STATE, CameraKeys
 
 ENVHUB_FILE = Path(__file__).with_name("env.py")  # the EnvHub entry LeRobot loads (make_env)
@@ -34,30 +36,38 @@ ENVHUB_FILE = Path(__file__).with_name("env.py")  # the EnvHub entry LeRobot loa
 CAMERA = "front"
 
 
-def rgbd_features_map(camera: str) -> dict[str, str]:
-    """Raw env keys of an RGB-D camera env -> the policy keys LeRobot gives them."""
+def rgbd_features_map(camera: str, extrinsics: bool = False) -> dict[str, str]:
+    """Raw env keys of an RGB-D camera env -> the policy keys LeRobot gives them; with ``extrinsics`` also
+    the camera's pose (a multi-camera env's ``extrinsics.<cam>``)."""
     keys = CameraKeys(camera)
-    return {
+    out = {
         ACTION: ACTION,
         "agent_pos": OBS_STATE,
         f"pixels/{camera}": keys.image,
         f"depth.{camera}": keys.depth_tensor,  # renamed to keys.depth by RGBDFeaturesStep
         f"intrinsics.{camera}": keys.intrinsics,
     }
+    if extrinsics:
+        out[f"extrinsics.{camera}"] = keys.pose
+    return out
 
 
 def rgbd_sim_features(
-    camera: str, height: int, width: int, state_dim: int, action_dim: int
+    camera: str, height: int, width: int, state_dim: int, action_dim: int, extrinsics: bool = False
 ) -> dict[str, list[int]]:
-    """The env's observation and action shapes in LeRobot keys (SimSettings.features)."""
+    """The env's observation and action shapes in LeRobot keys (SimSettings.features); with
+    ``extrinsics`` also the camera's pose."""
     keys = CameraKeys(camera)
-    return {
+    out = {
         keys.image: [height, width, 3],  # uint8 HWC, as LeRobot's sims give RGB
         keys.depth_tensor: [1, height, width],  # float32 metres, 0 = invalid
         keys.intrinsics: [3, 3],
         OBS_STATE: [state_dim],
         ACTION: [action_dim],
     }
+    if extrinsics:
+        out[keys.pose] = [4, 4]  # float32 world_from_camera, OpenCV axes, metres
+    return out
 
 
 def envhub_settings(
@@ -131,6 +141,9 @@ class GstvlaFetchEnvConfig(EnvConfig):
     render_mode: str = "rgb_array"  # render() returns the front RGB
     # the end-effector and finger velocities in the state (8-D); false: positions only (4-D)
     state_velocity: bool = True
+    # cameras rendered, of lerobot_gstvla.envs.tasks.CAMERAS: '[front,wrist]' adds the gripper's camera (and
+    # every camera's pose, observation.extrinsics.<cam>); the first is the state's frame and must be front
+    cameras: list[str] = field(default_factory=lambda: [CAMERA])
     features: dict[str, PolicyFeature] = field(
         default_factory=lambda: {
             ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(4,)),
@@ -148,12 +161,21 @@ class GstvlaFetchEnvConfig(EnvConfig):
             )
         if self.obs_type not in ("pixels_depth_agent_pos", "agent_pos"):
             raise ValueError(f"--env.obs_type={self.obs_type!r}; use 'pixels_depth_agent_pos' or 'agent_pos'")
+        try:
+            self.cameras = list(check_cameras(self.cameras))
+        except ValueError as e:
+            raise ValueError(f"--env.{e}") from None
+        several = len(self.cameras) > 1
         self.features["agent_pos"] = PolicyFeature(type=FeatureType.STATE, shape=(self.state_dim,))
-        if self.obs_type == "pixels_depth_agent_pos":
-            hw = (self.observation_height, self.observation_width)
-            self.features[f"pixels/{CAMERA}"] = PolicyFeature(type=FeatureType.VISUAL, shape=(*hw, 3))
-            self.features[f"depth.{CAMERA}"] = PolicyFeature(type=FeatureType.VISUAL, shape=(*hw, 1))
-            self.features[f"intrinsics.{CAMERA}"] = PolicyFeature(type=FeatureType.STATE, shape=(3, 3))
+        for cam in self.cameras:
+            self.features_map.update(rgbd_features_map(cam, extrinsics=several))
+            if self.obs_type == "pixels_depth_agent_pos":
+                hw = (self.observation_height, self.observation_width)
+                self.features[f"pixels/{cam}"] = PolicyFeature(type=FeatureType.VISUAL, shape=(*hw, 3))
+                self.features[f"depth.{cam}"] = PolicyFeature(type=FeatureType.VISUAL, shape=(*hw, 1))
+                self.features[f"intrinsics.{cam}"] = PolicyFeature(type=FeatureType.STATE, shape=(3, 3))
+                if several:
+                    self.features[f"extrinsics.{cam}"] = PolicyFeature(type=FeatureType.STATE, shape=(4, 4))
 
     @property
     def tasks(self) -> list[str]:
@@ -184,6 +206,7 @@ class GstvlaFetchEnvConfig(EnvConfig):
             "episode_length": self.episode_length,
             "render_mode": self.render_mode,
             "state_velocity": self.state_velocity,
+            "cameras": list(self.cameras),
         }
 
     def sim_settings(self) -> dict[str, Any]:
@@ -192,9 +215,18 @@ class GstvlaFetchEnvConfig(EnvConfig):
                 "--env.obs_type=agent_pos renders nothing and is for gstvla-record's experts; "
                 "lerobot-eval needs --env.obs_type=pixels_depth_agent_pos"
             )
-        features = rgbd_sim_features(
-            CAMERA, self.observation_height, self.observation_width, self.state_dim, 4
-        )
+        features = {}
+        for cam in self.cameras:
+            features.update(
+                rgbd_sim_features(
+                    cam,
+                    self.observation_height,
+                    self.observation_width,
+                    self.state_dim,
+                    4,
+                    extrinsics=len(self.cameras) > 1,
+                )
+            )
         return envhub_settings(self, "fetch", {"tasks": self.tasks, **self.gym_kwargs}, features)
 
     def get_env_processors(self):

@@ -33,8 +33,9 @@ MJ_CAMERAS = {"front": CAMERA, "wrist": WRIST_CAMERA}  # the env's camera names 
 # world's -z (towards the table), y the world's y (the fingers open along it), z the world's +x (away from
 # the robot). The camera sits 8 cm behind the fingers (robot side), level with their tops and just below
 # the gripper's housing, and looks down and forward at 45 degrees: the closed finger tips a little below the
-# image centre (open, at its sides), the cube between them, and the table from under the gripper to 15-25
-# cm ahead of it (about 14 cm across at the centre row when grasping, 32 cm at the start height).
+# image centre (open, at its sides), the cube between them, and the table under the gripper: grasping a
+# cube, from 6 cm behind the grip to 24 cm ahead of it, 14 cm across the centre row (32 cm from the start
+# height, 20 cm above the table).
 WRIST_CAMERA_XML = '<camera name="{name}" mode="fixed" pos="{pos}" xyaxes="{xyaxes}" fovy="{fovy}"/>'
 WRIST_CAMERA_POS = (-0.04, 0.0, -0.08)  # metres, gripper frame (the grip site is at (0.02, 0, 0))
 WRIST_CAMERA_PITCH = 45.0  # degrees from straight down (the gripper's x) towards forward (its z)
