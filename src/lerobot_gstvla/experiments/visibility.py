@@ -8,6 +8,11 @@ those where it is in the image but hidden (behind the arm), and those whose name
 image is all a policy has to find the goal (docs/experiments.md, "What limits control: the first step"), so
 the share of hidden goals bounds what any policy of this camera can reach from the first frame.
 
+With several cameras (``--env.cameras='[front,wrist]'``) each task has a row per camera and one for
+"any camera": the goal marker (or the cube) counts as shown when at least one camera shows it, as out of
+frame when it is outside every camera's image, and as hidden in frame when some camera has it in its image
+and none shows it. One camera gives the one table it always has.
+
 ``--eval_info=outputs/demo/eval/gst_vla/eval_info.json`` takes the episodes of a ``lerobot-eval`` run
 instead (its per-episode seeds) and splits its successes by whether the goal marker showed. The table is
 printed and written to ``--out`` as JSON.
@@ -78,13 +83,33 @@ def count(
     return row
 
 
+ANY_CAMERA = "any camera"
+
+
+def any_camera(views: dict[str, dict[str, int]]) -> dict[str, int]:
+    """One episode's ``visible_pixels`` over several cameras, as one camera that sees what any of them sees:
+    the most target and object pixels of any camera, and in frame if the goal is in any camera's image."""
+    return {k: max(v[k] for v in views.values()) for k in ("target", "object", "target_in_frame")}
+
+
 def markdown(table: dict[str, dict]) -> str:
+    """The table of one camera (``{task: row}``), or of several (``{task: {camera: row}}``, with a camera
+    column)."""
+
     def share(n, total):
         return "-" if n is None else f"{n}/{total} ({100 * n / total:.0f} %)"
 
-    evaluated = any("success_target_shown" in r for r in table.values())
+    per_camera = any("episodes" not in r for r in table.values())
+    rows = []  # (the row's leading cells, the row)
+    for task, r in table.items():
+        if per_camera:
+            rows += [([task, camera], row) for camera, row in r.items()]
+        else:
+            rows.append(([task], r))
+    evaluated = any("success_target_shown" in r for _, r in rows)
     head = [
         "task",
+        *(["camera"] if per_camera else []),
         "episodes",
         "goal marker shown",
         "goal out of frame",
@@ -94,9 +119,9 @@ def markdown(table: dict[str, dict]) -> str:
     if evaluated:
         head += ["success, goal shown", "success, goal hidden"]
     lines = ["| " + " | ".join(head) + " |", "|---" * len(head) + "|"]
-    for task, r in table.items():
+    for names, r in rows:
         n = r["episodes"]
-        cells = [task, str(n)] + [
+        cells = [*names, str(n)] + [
             share(r[k], n)
             for k in ("target_shown", "target_out_of_frame", "target_hidden_in_frame", "object_shown")
         ]
@@ -117,20 +142,32 @@ def visibility(cfg: VisibilityConfig) -> dict:
     for task, episodes in runs.items():
         env = GstvlaFetchEnv(task, **cfg.env.gym_kwargs)
         try:
-            seen = []
+            seen = []  # per episode: {camera: visible_pixels}
             for seed, _ in episodes:
                 env.reset(seed=seed)
-                seen.append(env.visible_pixels())
+                seen.append({cam: env.visible_pixels(cam) for cam in env.cameras})
                 bar.update(1)
             successes = None if cfg.eval_info is None else [s for _, s in episodes]
-            table[task] = count(seen, successes, cfg.min_pixels, env.scene.n_objects > 0)
+            has_object = env.scene.n_objects > 0
+            rows = {
+                cam: count([v[cam] for v in seen], successes, cfg.min_pixels, has_object)
+                for cam in env.cameras
+            }
+            if len(env.cameras) == 1:
+                table[task] = rows[env.cameras[0]]
+            else:
+                rows[ANY_CAMERA] = count([any_camera(v) for v in seen], successes, cfg.min_pixels, has_object)
+                table[task] = rows
         finally:
             env.close()
     bar.close()
     print(markdown(table))
     if cfg.out:
         Path(cfg.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(cfg.out).write_text(json.dumps({"eval_info": cfg.eval_info, "visibility": table}, indent=2))
+        out = {"eval_info": cfg.eval_info, "visibility": table}
+        if len(cfg.env.cameras) > 1:  # one camera: the file it always was
+            out["cameras"] = list(cfg.env.cameras)
+        Path(cfg.out).write_text(json.dumps(out, indent=2))
         logging.info("wrote %s", cfg.out)
     return table
 
