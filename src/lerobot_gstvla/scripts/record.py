@@ -7,6 +7,12 @@ Every frame holds the policy inputs (RGB; depth as LeRobot's recorder writes a R
 ``observation.images.<cam>_depth`` in uint16 millimetres with 0 = invalid; intrinsics; state), the expert's action, the instruction as the task, and the simulator ground truth that offline
 DA-CoT annotation needs under ``sim.*`` keys (see docs/simulation.md for keys and conventions).
 
+``--env.cameras='[front,wrist]'`` records every camera the same way (``observation.images.<cam>``,
+``observation.images.<cam>_depth``, ``observation.intrinsics.<cam>``, ``sim.camera_extrinsics.<cam>``,
+``sim.segmentation.<cam>``) and, with several cameras, each camera's per-frame pose as an observation,
+``observation.extrinsics.<cam>`` (the wrist camera moves with the gripper). One camera records exactly the
+keys it always has.
+
 ``--env.task`` may list several tasks (``--env.task=reach,push,pick_place,pick_color``): the kept
 episodes then cycle through them, so one multi-task dataset holds every instruction; object arrays
 are padded to the task with the most objects, with ``sim.object_valid`` marking the real ones.
@@ -65,9 +71,9 @@ from tqdm import tqdm
 
 import lerobot_policy_gstvla  # noqa: F401  (registers --env.type=gstvla_fetch)
 from lerobot_gstvla.depth import depth_as_recorded
-from lerobot_gstvla.envs.configs import GstvlaFetchEnvConfig
+from lerobot_gstvla.envs.configs import CAMERA, GstvlaFetchEnvConfig
 from lerobot_gstvla.envs.experts import make_expert
-from lerobot_gstvla.envs.fetch import CAMERA, GstvlaFetchEnv
+from lerobot_gstvla.envs.fetch import GstvlaFetchEnv
 from lerobot_gstvla.envs.tasks import FPS
 from lerobot_gstvla.keys import (
     ACTION,
@@ -91,7 +97,6 @@ PROGRESS_FILE = "meta/gstvla_record.json"
 MIN_EPISODE_FRAMES = 2  # a 1-frame episode's statistics have other shapes than LeRobot aggregates
 MAX_GRIPPER_WIDTH = 0.1  # two Fetch fingers of 0.05 m travel each
 ACTION_NAMES = ["dx_world", "dy_world", "dz_world", "gripper"]
-KEYS = CameraKeys(CAMERA)
 
 
 @dataclass
@@ -111,7 +116,7 @@ class RecordConfig:
     episodes: int = 50  # episodes to have in the dataset when the run ends
     seed: int = 0  # seed of the first episode; attempt k uses seed + k
     keep_failed: bool = False  # also keep episodes where the expert failed
-    segmentation: bool = True  # write sim.segmentation.front (one extra render pass per frame)
+    segmentation: bool = True  # write sim.segmentation.<cam> (one extra render pass per frame and camera)
     max_attempts: int | None = None  # give up after this many tries in total; None = 2 * episodes + 10
     hold_steps: int = 0  # frames recorded after the success step with the expert holding (module docstring)
     action_noise: float = 0.0  # std of the noise added to the executed displacement, action units (DART)
@@ -169,10 +174,12 @@ class RecordConfig:
 
 
 def dataset_features(envs: list[GstvlaFetchEnv], segmentation: bool, video: bool) -> dict:
-    """LeRobot feature spec of a recording of ``envs`` (one per task, same camera)."""
+    """LeRobot feature spec of a recording of ``envs`` (one per task, same cameras)."""
     h, w, n = envs[0].height, envs[0].width, max(e.scene.n_objects for e in envs)
+    cameras = envs[0].cameras
+    pose = {"dtype": "float32", "shape": (4, 4), "names": None}
     feats = {
-        **camera_features(CAMERA, h, w, video),
+        **{k: v for cam in cameras for k, v in camera_features(cam, h, w, video).items()},
         OBS_STATE: {
             "dtype": "float32",
             "shape": (len(envs[0].state_names),),
@@ -180,7 +187,7 @@ def dataset_features(envs: list[GstvlaFetchEnv], segmentation: bool, video: bool
         },
         ACTION: {"dtype": "float32", "shape": (4,), "names": ACTION_NAMES},
         SIM_EE_POSE: {"dtype": "float32", "shape": (7,), "names": ["x", "y", "z", "qw", "qx", "qy", "qz"]},
-        KEYS.extrinsics: {"dtype": "float32", "shape": (4, 4), "names": None},
+        **{CameraKeys(cam).extrinsics: dict(pose) for cam in cameras},
         SIM_TARGET_OBJECT: {"dtype": "int64", "shape": (1,), "names": None},
         SIM_GOAL: {"dtype": "float32", "shape": (3,), "names": ["x", "y", "z"]},
         SIM_GRIPPER_OPEN: {"dtype": "float32", "shape": (1,), "names": None},
@@ -194,12 +201,15 @@ def dataset_features(envs: list[GstvlaFetchEnv], segmentation: bool, video: bool
     if segmentation:
         # the names of ids 1..n per instruction, read by gstvla-annotate (--locator=segmentation)
         labels = {text: names for e in envs for text, names in e.segmentation_labels().items()}
-        feats[KEYS.segmentation] = {
-            "dtype": "uint8",
-            "shape": (h, w),
-            "names": None,
-            "info": {"labels": labels},
-        }
+        for cam in cameras:
+            feats[CameraKeys(cam).segmentation] = {
+                "dtype": "uint8",
+                "shape": (h, w),
+                "names": None,
+                "info": {"labels": labels},
+            }
+    if len(cameras) > 1:  # the policy's view of each camera's pose (the wrist camera's moves)
+        feats.update({CameraKeys(cam).pose: dict(pose) for cam in cameras})
     return feats
 
 
@@ -215,14 +225,17 @@ def frame_dict(
     """One dataset frame: the observation before ``action``, the action, and the ground truth (object
     arrays padded to ``n_objects`` rows)."""
     s = env.sim_state()
-    frame = {
-        KEYS.image: obs["pixels"][CAMERA],
-        KEYS.depth: depth_as_recorded(obs[f"depth.{CAMERA}"].transpose(1, 2, 0)),  # (H, W, 1) uint16 mm
-        KEYS.intrinsics: obs[f"intrinsics.{CAMERA}"],
+    frame = {}
+    for cam in env.cameras:
+        keys = CameraKeys(cam)
+        frame[keys.image] = obs["pixels"][cam]
+        frame[keys.depth] = depth_as_recorded(obs[f"depth.{cam}"].transpose(1, 2, 0))  # (H, W, 1) uint16 mm
+        frame[keys.intrinsics] = obs[f"intrinsics.{cam}"]
+    frame |= {
         OBS_STATE: obs["agent_pos"],
         ACTION: action.astype(np.float32),
         SIM_EE_POSE: np.concatenate([s["ee_pos"], s["ee_quat"]]).astype(np.float32),
-        KEYS.extrinsics: s["world_from_camera"].astype(np.float32),
+        **{CameraKeys(cam).extrinsics: env.world_from_camera(cam).astype(np.float32) for cam in env.cameras},
         SIM_TARGET_OBJECT: np.array([s["target_object"]], dtype=np.int64),
         SIM_GOAL: s["goal"].astype(np.float32),
         SIM_GRIPPER_OPEN: np.array([s["gripper_width"] / MAX_GRIPPER_WIDTH], dtype=np.float32),
@@ -238,7 +251,11 @@ def frame_dict(
         frame[SIM_OBJECT_POSES], frame[SIM_OBJECT_HALF_EXTENTS] = poses, half
         frame[SIM_OBJECT_VALID] = np.arange(n_objects) < k
     if segmentation:
-        frame[KEYS.segmentation] = env.render_segmentation().astype(np.uint8)
+        for cam in env.cameras:
+            frame[CameraKeys(cam).segmentation] = env.render_segmentation(cam).astype(np.uint8)
+    if len(env.cameras) > 1:
+        for cam in env.cameras:
+            frame[CameraKeys(cam).pose] = obs[f"extrinsics.{cam}"]
     return frame
 
 
@@ -249,6 +266,8 @@ def _settings(cfg: RecordConfig) -> dict:
     env.pop("features_map", None)
     if env.get("state_velocity", False):  # the default: datasets recorded before the flag existed resume
         env.pop("state_velocity")
+    if env.get("cameras") == [CAMERA]:  # the default, likewise
+        env.pop("cameras")
     return {
         "env_type": cfg.env.type,
         "env": env,
