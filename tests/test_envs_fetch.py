@@ -11,7 +11,7 @@ import pytest
 import torch
 from paths import REPO
 
-pytest.importorskip("mujoco")
+mujoco = pytest.importorskip("mujoco")
 pytest.importorskip("gymnasium_robotics")
 
 from gstvla_contract_policy import save_contract_checkpoint  # noqa: E402  (tests/ is on sys.path)
@@ -167,6 +167,221 @@ def test_segmentation_labels_each_visible_cube(color_env):
     ids, counts = np.unique(seg, return_counts=True)
     assert set(ids) == {0, 1, 2, 3}
     assert (counts[1:] > 50).all()  # a 5 cm cube at ~1 m covers a few hundred pixels at 224 px
+
+
+@pytest.fixture(scope="module")
+def two_cameras():
+    env = GstvlaFetchEnv(
+        "pick_place", observation_height=64, observation_width=64, cameras=("front", "wrist")
+    )
+    yield env
+    env.close()
+
+
+def test_the_front_camera_and_the_physics_are_the_same_with_a_wrist_camera(two_cameras):
+    """A camera has no mass: the front's renders, the state and the simulation match a front-only env's."""
+    alone = GstvlaFetchEnv("pick_place", observation_height=64, observation_width=64)
+    try:
+        (a, _), (b, _) = alone.reset(seed=4), two_cameras.reset(seed=4)
+        expert = make_expert("pick_place")
+        for _ in range(6):
+            for key in ("agent_pos", "depth.front", "intrinsics.front"):
+                np.testing.assert_array_equal(a[key], b[key])
+            np.testing.assert_array_equal(a["pixels"]["front"], b["pixels"]["front"])
+            np.testing.assert_array_equal(alone.scene.data.qpos, two_cameras.scene.data.qpos)
+            np.testing.assert_array_equal(
+                alone.render_segmentation(), two_cameras.render_segmentation("front")
+            )
+            action = expert.act(alone.sim_state())
+            a, b = alone.step(action)[0], two_cameras.step(action)[0]
+        # one camera: the observation of old, no poses; two: every camera, each with its pose
+        assert sorted(a) == ["agent_pos", "depth.front", "intrinsics.front", "pixels"]
+        assert sorted(alone.observation_space) == sorted(a) and list(a["pixels"]) == ["front"]
+        assert sorted(b) == [
+            "agent_pos",
+            "depth.front",
+            "depth.wrist",
+            "extrinsics.front",
+            "extrinsics.wrist",
+            "intrinsics.front",
+            "intrinsics.wrist",
+            "pixels",
+        ]
+        assert two_cameras.observation_space.contains(b) and list(b["pixels"]) == ["front", "wrist"]
+        # render() gives the first camera's RGB
+        np.testing.assert_array_equal(two_cameras.render(), b["pixels"]["front"])
+    finally:
+        alone.close()
+
+
+def test_the_wrist_camera_rides_on_the_gripper(two_cameras):
+    """The wrist camera's pose follows the gripper by a constant offset in the gripper's frame: 6 cm above
+    the grip site and 8 cm behind it (towards the robot), looking 45 degrees down and forward."""
+    obs, _ = two_cameras.reset(seed=0)
+    front0, wrist0 = obs["extrinsics.front"], obs["extrinsics.wrist"].astype(np.float64)
+    s0 = two_cameras.sim_state()
+    # At rest Fetch holds the gripper pointing straight down (link x = world -z, y = world y, z = world x):
+    # the camera is 8 cm behind (-x) and 6 cm above the grip site, its optical axis (cos 45, 0, -sin 45)
+    # and the image's right along -y.
+    np.testing.assert_allclose(wrist0[:3, 3] - s0["ee_pos"], [-0.08, 0.0, 0.06], atol=1e-3)
+    np.testing.assert_allclose(wrist0[:3, 2], [np.sqrt(0.5), 0.0, -np.sqrt(0.5)], atol=2e-3)
+    np.testing.assert_allclose(wrist0[:3, 0], [0.0, -1.0, 0.0], atol=2e-3)
+    for _ in range(4):  # +x, -y and down at full speed, opening the fingers
+        obs, *_ = two_cameras.step(np.array([1.0, -1.0, -0.5, 1.0]))
+    s = two_cameras.sim_state()
+    T = obs["extrinsics.wrist"].astype(np.float64)
+    np.testing.assert_allclose(T, two_cameras.world_from_camera("wrist"), atol=1e-6)  # the pose, as float32
+    np.testing.assert_array_equal(obs["extrinsics.front"], front0)  # the front camera is fixed
+    moved = T[:3, 3] - wrist0[:3, 3]
+    assert moved[0] > 0.05 and moved[1] < -0.05 and moved[2] < -0.02, moved  # with the gripper
+    # Moving, the gripper tilts by a few degrees; in its own frame the offset stays: the camera at
+    # (-0.04, 0, -0.08) in the link, the grip site at (0.02, 0, 0).
+    R = quat_to_mat(s["ee_quat"])
+    np.testing.assert_allclose(T[:3, 3], s["ee_pos"] + R @ [-0.06, 0.0, -0.08], atol=1e-6)
+    R_link_cam = R.T @ T[:3, :3]  # the camera's axes in the link: right -y, optical axis (cos 45, 0, sin 45)
+    np.testing.assert_allclose(R_link_cam[:, 0], [0.0, -1.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(R_link_cam[:, 2], [np.sqrt(0.5), 0.0, np.sqrt(0.5)], atol=1e-6)
+    assert np.linalg.norm(T[:3, 3] - s["ee_pos"] - [-0.08, 0.0, 0.06]) > 2e-3  # it did tilt
+    # The point between the finger tips, (0.0385, 0, 0) in the link, is 0.0785 below and 0.08 ahead of the
+    # camera along the link's x and z: 0.1121 m along the optical axis and 0.0011 m above it, which at 64 px
+    # and fovy 60 deg (f = 32 / tan 30 deg = 55.43) is u = 32, v = 32 - 55.43 * 0.0011 / 0.1121 = 31.48.
+    tip = s["ee_pos"] + R @ [0.0385 - 0.02, 0.0, 0.0]
+    u, v = project(camera_from_world(tip, T), obs["intrinsics.wrist"])
+    assert abs(u - 32) < 0.05 and abs(v - 31.48) < 0.05, (u, v)
+
+
+def _table_geom(env) -> int:
+    m = env.scene.model
+    return int(np.flatnonzero(m.geom_bodyid == m.body("table0").id)[0])
+
+
+def _bilinear(depth: np.ndarray, u: float, v: float) -> float:
+    """Depth at the continuous pixel coordinate (u, v), from the four pixel centres around it."""
+    x, y = u - 0.5, v - 0.5
+    j, i = int(np.floor(x)), int(np.floor(y))
+    a, b = x - j, y - i
+    d = depth[i : i + 2, j : j + 2].astype(np.float64)
+    return float((1 - b) * ((1 - a) * d[0, 0] + a * d[0, 1]) + b * ((1 - a) * d[1, 0] + a * d[1, 1]))
+
+
+def test_a_table_point_seen_by_both_cameras_has_the_depth_of_both(two_cameras):
+    """Front depth pixels on the table back-projected to the world (front K and pose) and projected into
+    the wrist camera (its K and pose) land where the wrist's depth is their distance along its axis."""
+    env = two_cameras
+    obs, _ = env.reset(seed=0)
+    for _ in range(2):  # move first: the wrist camera's pose is read after a step
+        obs, *_ = env.step(np.array([0.0, 0.0, -0.6, 1.0]))
+    table = _table_geom(env)
+    ids = {cam: env._render_ids(cam) for cam in env.cameras}
+    geom = int(mujoco.mjtObj.mjOBJ_GEOM)
+
+    def on_table(cam, rows, cols):
+        seg = ids[cam][rows, cols]
+        return bool(((seg[..., 1] == geom) & (seg[..., 0] == table)).all())
+
+    Kf, Tf = obs["intrinsics.front"].astype(np.float64), obs["extrinsics.front"].astype(np.float64)
+    Kw, Tw = obs["intrinsics.wrist"].astype(np.float64), obs["extrinsics.wrist"].astype(np.float64)
+    ee = env.sim_state()["ee_pos"]
+    checked = 0
+    for ahead in (0.08, 0.12, 0.16):  # table points ahead of the gripper (+x), left and right of it
+        for side in (-0.04, 0.0, 0.04):
+            point = np.array([ee[0] + ahead, ee[1] + side, TABLE_TOP_Z])
+            u, v = project(camera_from_world(point, Tf), Kf)
+            row, col = int(v), int(u)
+            assert on_table("front", row, col), (ahead, side)
+            z = obs["depth.front"][0, row, col]
+            p_world = Tf[:3, :3] @ (z * np.linalg.solve(Kf, [col + 0.5, row + 0.5, 1.0])) + Tf[:3, 3]
+            assert abs(p_world[2] - TABLE_TOP_Z) < 2e-3, p_world  # the front depth is the table's
+            p_wrist = camera_from_world(p_world, Tw)
+            uw, vw = project(p_wrist, Kw)
+            j, i = int(np.floor(uw - 0.5)), int(np.floor(vw - 0.5))
+            assert 0 <= j < 63 and 0 <= i < 63, (uw, vw)
+            assert on_table("wrist", slice(i, i + 2), slice(j, j + 2)), (ahead, side)  # not a finger
+            # within 1 mm (measured: under 0.04 mm at 22-28 cm)
+            assert abs(_bilinear(obs["depth.wrist"][0], uw, vw) - p_wrist[2]) < 1e-3, (ahead, side)
+            checked += 1
+    assert checked == 9
+
+
+def test_env_config_features_for_front_and_wrist():
+    cfg = GstvlaFetchEnvConfig(
+        task="pick_place", cameras=["front", "wrist"], observation_height=64, observation_width=64
+    )
+    f = {k: (v.type.name, v.shape) for k, v in cfg.features.items()}
+    assert f == {
+        "action": ("ACTION", (4,)),
+        "agent_pos": ("STATE", (8,)),
+        "pixels/front": ("VISUAL", (64, 64, 3)),
+        "depth.front": ("VISUAL", (64, 64, 1)),
+        "intrinsics.front": ("STATE", (3, 3)),
+        "extrinsics.front": ("STATE", (4, 4)),
+        "pixels/wrist": ("VISUAL", (64, 64, 3)),
+        "depth.wrist": ("VISUAL", (64, 64, 1)),
+        "intrinsics.wrist": ("STATE", (3, 3)),
+        "extrinsics.wrist": ("STATE", (4, 4)),
+    }
+    assert cfg.features_map == {
+        "action": "action",
+        "agent_pos": "observation.state",
+        "pixels/front": "observation.images.front",
+        "depth.front": "observation.depth.front",
+        "intrinsics.front": "observation.intrinsics.front",
+        "extrinsics.front": "observation.extrinsics.front",
+        "pixels/wrist": "observation.images.wrist",
+        "depth.wrist": "observation.depth.wrist",
+        "intrinsics.wrist": "observation.intrinsics.wrist",
+        "extrinsics.wrist": "observation.extrinsics.wrist",
+    }
+    sim = cfg.sim_settings()
+    assert sim["features"] == {
+        "observation.images.front": [64, 64, 3],
+        "observation.depth.front": [1, 64, 64],
+        "observation.intrinsics.front": [3, 3],
+        "observation.extrinsics.front": [4, 4],
+        "observation.images.wrist": [64, 64, 3],
+        "observation.depth.wrist": [1, 64, 64],
+        "observation.intrinsics.wrist": [3, 3],
+        "observation.extrinsics.wrist": [4, 4],
+        "observation.state": [8],
+        "action": [4],
+    }
+    assert sim["kwargs"]["make_env_kwargs"]["cameras"] == ["front", "wrist"]
+    # one camera: the features of old, no poses
+    one = GstvlaFetchEnvConfig(task="pick_place", observation_height=64, observation_width=64)
+    assert one.cameras == ["front"]
+    assert sorted(one.features) == ["action", "agent_pos", "depth.front", "intrinsics.front", "pixels/front"]
+    assert sorted(one.features_map) == [
+        "action",
+        "agent_pos",
+        "depth.front",
+        "intrinsics.front",
+        "pixels/front",
+    ]
+    assert sorted(one.sim_settings()["features"]) == [
+        "action",
+        "observation.depth.front",
+        "observation.images.front",
+        "observation.intrinsics.front",
+        "observation.state",
+    ]
+
+
+@pytest.mark.parametrize(
+    ("cameras", "message"),
+    [
+        (
+            ["front", "top", "side"],
+            r"unknown camera\(s\) \['top', 'side'\]; the Fetch scene has \['front', 'wrist'\]",
+        ),
+        (["wrist", "front"], "the first camera is the reference frame of the state"),
+        (["front", "front"], "each once"),
+    ],
+)
+def test_unknown_or_misordered_cameras_are_refused(cameras, message):
+    with pytest.raises(ValueError, match=f"--env.cameras=.*{message}"):
+        GstvlaFetchEnvConfig(cameras=cameras)
+    with pytest.raises(ValueError, match=message):
+        GstvlaFetchEnv("reach", obs_type="agent_pos", cameras=cameras)
 
 
 @pytest.mark.parametrize("task", sorted(TASKS))
