@@ -9,6 +9,7 @@ import time
 
 import numpy as np
 import pytest
+import torch
 
 pytest.importorskip("mujoco")
 
@@ -76,6 +77,99 @@ def test_ground_truth_keys_are_not_policy_inputs(recorded):
         "sim.segmentation.front",
     }
     assert ds.meta.camera_keys == ["observation.images.front", "observation.images.front_depth"]
+
+
+CAMS = ("front", "wrist")
+
+
+@pytest.fixture(scope="module")
+def recorded_two_cameras(tmp_path_factory):
+    """Two short pick_place episodes (6 frames each, kept though unfinished) with the front and wrist cameras."""
+    root = tmp_path_factory.mktemp("ds") / "fetch_two_cameras"
+    cfg = RecordConfig(
+        env=GstvlaFetchEnvConfig(
+            task="pick_place",
+            observation_height=64,
+            observation_width=64,
+            episode_length=6,
+            cameras=list(CAMS),
+        ),
+        dataset=RecordDatasetConfig(repo_id="local/fetch_two_cameras", root=str(root)),
+        episodes=2,
+        seed=3,
+        keep_failed=True,
+    )
+    record(cfg)
+    return cfg, LeRobotDataset("local/fetch_two_cameras", root=root, depth_output_unit="m")
+
+
+def test_a_two_camera_recording_has_every_cameras_keys(recorded_two_cameras):
+    cfg, ds = recorded_two_cameras
+    assert ds.meta.total_episodes == 2 and ds.meta.total_frames == 12
+    feats = ds.meta.features
+    pose = {"dtype": "float32", "shape": (4, 4)}
+    for cam in CAMS:
+        assert {k: feats[f"observation.images.{cam}"][k] for k in ("dtype", "shape")} == {
+            "dtype": "video",
+            "shape": (64, 64, 3),
+        }
+        depth = feats[f"observation.images.{cam}_depth"]
+        # LeRobot's depth layout, as for the front camera: uint16 millimetres in its 12-bit depth video
+        assert depth["dtype"] == "video" and depth["shape"] == (64, 64, 1)
+        info = depth["info"]
+        assert info["is_depth_map"] and info["depth_unit"] == "mm" and info["video.pix_fmt"] == "gray12le"
+        for key in (f"observation.extrinsics.{cam}", f"sim.camera_extrinsics.{cam}"):
+            assert {k: feats[key][k] for k in ("dtype", "shape")} == pose, key
+        assert feats[f"observation.intrinsics.{cam}"]["shape"] == (3, 3)
+        assert feats[f"sim.segmentation.{cam}"]["shape"] == (64, 64)
+        assert (
+            feats[f"sim.segmentation.{cam}"]["info"]["labels"]
+            == feats["sim.segmentation.front"]["info"]["labels"]
+        )
+    assert ds.meta.camera_keys == [
+        "observation.images.front",
+        "observation.images.front_depth",
+        "observation.images.wrist",
+        "observation.images.wrist_depth",
+    ]
+    frames = [ds[i] for i in range(6)]  # episode 0
+    first = frames[0]
+    for cam in CAMS:
+        assert first[f"observation.images.{cam}"].shape == (3, 64, 64)
+        assert first[f"observation.images.{cam}_depth"].shape == (1, 64, 64)
+        for f in frames:  # the policy's pose of each camera is the simulator's
+            np.testing.assert_array_equal(
+                f[f"observation.extrinsics.{cam}"], f[f"sim.camera_extrinsics.{cam}"]
+            )
+    front = [f["observation.extrinsics.front"] for f in frames]
+    wrist = [f["observation.extrinsics.wrist"].numpy() for f in frames]
+    assert all(torch.equal(T, front[0]) for T in front)  # fixed
+    assert np.linalg.norm(wrist[-1][:3, 3] - wrist[0][:3, 3]) > 0.02  # on the gripper, which moved
+    env = GstvlaFetchEnv("pick_place", observation_height=64, observation_width=64, cameras=CAMS)
+    try:
+        obs, _ = env.reset(seed=3)
+        for cam in CAMS:
+            stored, live = metric_depth(first[f"observation.images.{cam}_depth"].numpy()), obs[f"depth.{cam}"]
+            assert np.array_equal(stored == 0, live == 0) and (live > 0).mean() > 0.5, cam
+            assert np.abs(stored - live).max() < 0.5e-3 + 0.5 * (live.max() + 3.5) * 3.3e-4, cam
+            np.testing.assert_array_equal(
+                first[f"observation.intrinsics.{cam}"].numpy(), env.camera_intrinsics[cam]
+            )
+            np.testing.assert_array_equal(
+                first[f"observation.extrinsics.{cam}"].numpy(), obs[f"extrinsics.{cam}"]
+            )
+            np.testing.assert_array_equal(
+                first[f"sim.segmentation.{cam}"].numpy(), env.render_segmentation(cam)
+            )
+    finally:
+        env.close()
+    # the wrist camera's K: 64 px and fovy 60 deg, f = 32 / tan(30 deg)
+    assert abs(first["observation.intrinsics.wrist"][0, 0].item() - 32 / np.tan(np.deg2rad(30))) < 1e-4
+    # the settings a resumed run must match name the cameras; one camera leaves them out (as before)
+    from lerobot_gstvla.scripts.record import _settings
+
+    assert _settings(cfg)["env"]["cameras"] == ["front", "wrist"]
+    assert "cameras" not in _settings(RecordConfig())["env"]
 
 
 def test_segmentation_ids_are_named_per_instruction(recorded):
