@@ -32,7 +32,7 @@ MJ_CAMERAS = {"front": CAMERA, "wrist": WRIST_CAMERA}  # the env's camera names 
 # The wrist camera in the gripper link's frame. Fetch holds the gripper pointing down: its x axis is the
 # world's -z (towards the table), y the world's y (the fingers open along it), z the world's +x (away from
 # the robot). The camera sits 8 cm behind the fingers (robot side), level with their tops and just below
-# the gripper's housing, and looks down and forward at 45 degrees: the closed finger tips a little below the
+# the gripper's housing, and looks down and forward at 45 degrees: the closed finger tips just above the
 # image centre (open, at its sides), the cube between them, and the table under the gripper: grasping a
 # cube, from 6 cm behind the grip to 24 cm ahead of it, 14 cm across the centre row (32 cm from the start
 # height, 20 cm above the table).
