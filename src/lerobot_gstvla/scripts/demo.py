@@ -74,6 +74,10 @@ class DemoConfig:
     # the env's state with the gripper's velocities (8-D); false: positions only (4-D). Measured
     # (docs/experiments.md, "What limits control: the first step"): 17.5 percent without, within the 8-D runs
     state_velocity: bool = True
+    # the env's cameras (--env.cameras): recorded, evaluated, and every one read by GST-VLA and ACT
+    # (docs/method.md §9; '[front,wrist]' adds the gripper camera). With several, a GST-VLA of fewer
+    # cameras trains on the same recording with --policy_overrides='["--policy.cameras=[front]"]'
+    cameras: list[str] = field(default_factory=lambda: ["front"])
     image_size: int = 128  # recorded resolution (the tiny preset's model resolution); RGB stored as PNG
     # frames, not video: random access to video frames costs more than a training step here
     # optimizer steps of stages 1, 2, 3: 0.43-0.49 s each at batch 16 on a 2-core CPU (about 19 min in all);
@@ -94,6 +98,9 @@ class DemoConfig:
     # within the spread, at 5x the inferences, so the demo keeps the tiny preset's 5
     n_action_steps: int = 5
     eval_episodes: int = 20  # per task, on the same seeds for every policy (95 percent Wilson interval)
+    # first evaluation seed (each task's episodes take the seeds from here on); 100000+ chose every lever
+    # of docs/experiments.md, so a claim is checked on a range no earlier run was evaluated on
+    eval_seed: int = EVAL_SEED
     eval_batch_size: int = 5
     episode_length: int | None = None  # None: each task's own time limit (evaluation and DAgger rollouts)
     cot_frames: int = 40  # held-out frames for DA-CoT accuracy and latency
@@ -197,12 +204,14 @@ class Demo:
     def env_flags(self) -> list[str]:
         """The simulator every command of the demo records, evaluates or replays: the tasks, at the image size."""
         c = self.cfg
+        cameras = [] if c.cameras == ["front"] else [f"--env.cameras=[{','.join(c.cameras)}]"]
         return [
             "--env.type=gstvla_fetch",
             f"--env.task={c.tasks}",
             f"--env.observation_height={c.image_size}",
             f"--env.observation_width={c.image_size}",
             f"--env.state_velocity={str(c.state_velocity).lower()}",
+            *cameras,
         ]
 
     def train_flags(self, steps: int, run_dir: Path) -> list[str]:
@@ -417,12 +426,11 @@ class Demo:
             from lerobot.datasets.dataset_tools import remove_feature
             from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-            from lerobot_gstvla.envs.configs import CAMERA
-
             with self.phase("drop_depth_train_rgb", capture=True):
                 ds = LeRobotDataset("local/train", root=self.out / "data" / "train")
-                keys = CameraKeys(CAMERA)
-                drop = [keys.depth, keys.intrinsics, OBS_DACOT, OBS_DACOT_VALID]
+                drop = [OBS_DACOT, OBS_DACOT_VALID]
+                for keys in map(CameraKeys, self.cfg.cameras):  # every camera's RGB stays
+                    drop += [keys.depth, keys.intrinsics, keys.pose]
                 remove_feature(
                     ds, [k for k in drop if k in ds.meta.features], output_dir=rgb, repo_id="local/train_rgb"
                 )
@@ -471,7 +479,7 @@ class Demo:
                 f"--eval.n_episodes={c.eval_episodes}",
                 f"--eval.batch_size={min(c.eval_batch_size, c.eval_episodes)}",
                 "--eval.use_async_envs=false",
-                f"--seed={EVAL_SEED}",
+                f"--seed={c.eval_seed}",
                 f"--output_dir={out}",
             ],
             done=out / "eval_info.json",
@@ -504,7 +512,7 @@ class Demo:
                 "lerobot_gstvla.experiments.confidence",
                 f"--eval_dir={eval_dir}",
                 *self.env_flags(),
-                f"--seed={EVAL_SEED}",
+                f"--seed={c.eval_seed}",
                 f"--batch_size={min(c.eval_batch_size, c.eval_episodes)}",
             ],
             done=eval_dir / "confidence.json",
