@@ -17,6 +17,7 @@ Hub push (which uploads only json / safetensors files) carries it.
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -244,6 +245,11 @@ class GSTVLACameraProcessorStep(ObservationProcessorStep):
     # The pose is read (a policy that fuses its cameras), and its constant value (None: per frame).
     require_pose: bool = False
     extrinsics: list[list[float]] | None = None
+    # A camera after the first (a wrist camera): its depth may be mostly out of range (looking past the
+    # table, or closer than the sensor's minimum) and its median changes tenfold within an episode, so an
+    # image with few valid pixels is no error (its patches are invalid) and no image's median is held
+    # against the training data's. The first camera is checked in full.
+    sparse_depth: bool = False
     # Metres per raw depth unit of a sensor that does not count millimetres (None: LeRobot's 1 mm).
     depth_scale: float | None = None
     # Median depth (metres) and unit of the first good batch this step processed, kept in the
@@ -359,24 +365,28 @@ class GSTVLACameraProcessorStep(ObservationProcessorStep):
         DEPTH_SCALE_TOLERANCE: a min-max normalised table scene at about 1 m is indistinguishable from
         metric depth."""
         valid = valid_depth_mask(depth)
-        require_valid(
-            valid,
-            key,
-            "(finite and > 0)",
-            "it carries no geometry. Check that the depth stream is recorded and read (all zero, NaN or inf "
-            "is no depth)",
-        )
         # LeRobot's decoded invalid return is 0.01 in metres and 10 in millimetres: neither votes on the unit
         codes = (depth <= LEROBOT_INVALID_DEPTH_M) | ((depth - INVALID_RETURN_MM).abs() < 0.5)
         vote = valid & ~codes
-        require_valid(
-            vote,
-            key,
-            f"once LeRobot's decoded invalid returns (0.01 m, {INVALID_RETURN_MM:g} mm) are removed",
-            "the sensor saw nothing in range. Check the depth camera",
-        )
+        if not self.sparse_depth:
+            require_valid(
+                valid,
+                key,
+                "(finite and > 0)",
+                "it carries no geometry. Check that the depth stream is recorded and read (all zero, NaN or "
+                "inf is no depth)",
+            )
+            require_valid(
+                vote,
+                key,
+                f"once LeRobot's decoded invalid returns (0.01 m, {INVALID_RETURN_MM:g} mm) are removed",
+                "the sensor saw nothing in range. Check the depth camera",
+            )
         raw = torch.where(vote, depth, float("nan")).flatten(1).nanmedian(dim=1).values
-        units = [self.read_unit(m, key, i) for i, m in enumerate(raw.tolist())]
+        # an image of a sparse camera with nothing in range is all invalid: no unit to read, none needed
+        units = [
+            "m" if math.isnan(m) else self.read_unit(m, key, i) for i, m in enumerate(raw.tolist())
+        ]
         to_m = torch.tensor(
             [1.0 if u == "m" else 1 / MM_PER_M for u in units], dtype=depth.dtype, device=depth.device
         ).view(-1, 1, 1, 1)
@@ -386,7 +396,7 @@ class GSTVLACameraProcessorStep(ObservationProcessorStep):
         valid = depth > LEROBOT_INVALID_DEPTH_M
         depth = torch.where(valid, depth, torch.zeros_like(depth))
         medians = torch.where(valid, depth, float("nan")).flatten(1).nanmedian(dim=1).values
-        ref = self.reference_median_m
+        ref = None if self.sparse_depth else self.reference_median_m
         for i, median in enumerate(medians.tolist()):
             if ref and not ref / DEPTH_SCALE_TOLERANCE <= median <= ref * DEPTH_SCALE_TOLERANCE:
                 raise ValueError(
@@ -396,7 +406,7 @@ class GSTVLACameraProcessorStep(ObservationProcessorStep):
                     f"--policy.depth_scale='{{\"{self.camera}\": 0.0001}}', or attach it to the dataset with "
                     "gstvla-intrinsics --depth_scale=0.0001"
                 )
-        if self.reference_median_m is None:
+        if self.reference_median_m is None and not self.sparse_depth:
             self.reference_median_m = float(medians.median())
             self.trained_depth_unit = units[0]
         return depth
@@ -413,6 +423,7 @@ class GSTVLACameraProcessorStep(ObservationProcessorStep):
             "trained_depth_unit": self.trained_depth_unit,
             "require_pose": self.require_pose,
             "extrinsics": self.extrinsics,
+            "sparse_depth": self.sparse_depth,
         }
 
     def transform_features(self, features):
@@ -565,6 +576,7 @@ def camera_step(
         require_depth=config.encoder.depth_source == "observation",
         require_pose=config.fuses_cameras,
         extrinsics=config.extrinsics.get(cam),
+        sparse_depth=cam != config.camera_name,
     )
 
 
