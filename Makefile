@@ -11,7 +11,7 @@ export HF_HUB_OFFLINE ?= 1
 export MUJOCO_GL ?= egl
 export TOKENIZERS_PARALLELISM ?= false
 
-.PHONY: setup lint format test bench bench-gpu demo demo-long baseline clean-venv
+.PHONY: setup lint format test bench bench-gpu demo demo-long demo-gpu baseline clean-venv
 
 $(STAMP): pyproject.toml requirements/libero-nodeps.txt
 	@# ffmpeg lets torchcodec (LeRobot's video decoder) load; without it every process prints a traceback.
@@ -53,6 +53,13 @@ baseline: $(STAMP)
 # steps gave 17.5 %; its wall time with the others' in docs/speed.md §6)
 demo-long: $(STAMP)
 	$(VENV)/bin/gstvla-demo --output_dir=outputs/demo_long192 --episodes=192 --steps='[1200,2400,1200]'
+
+# the demo on one CUDA device (unmeasured: no GPU has run it yet): the same recording (made on the CPU;
+# outputs/demo_gpu/data can be copied from a CPU machine and is reused), 4x the batch and 3.3x the steps,
+# 50 evaluation episodes per task on seeds no CPU run chose a lever on
+demo-gpu: $(STAMP)
+	$(VENV)/bin/gstvla-demo --output_dir=outputs/demo_gpu --batch_size=64 --steps='[2000,4000,2000]' \
+		--num_workers=4 --eval_episodes=50 --eval_batch_size=10 --eval_seed=700000
 
 bench: $(STAMP)
 	$(PY) -m lerobot_gstvla.bench --out outputs/bench.json

@@ -129,3 +129,15 @@ def test_train_log_parsing_reads_loss_terms_and_the_time_split(tmp_path):
     line = "INFO step:{} smpl:2 loss:1.0 data_s:0.01 updt_s:0.1 step_s:0.11 flow_loss:1.0 cot_loss:0.5 depth_loss:0.01"
     log.write_text("\n".join(line.format(s) for s in ("400", "800", "1K", "2K")) + "\n")  # every 400 steps
     assert parse_train_log(log)["step"] == [400, 800, 1200, 1600]
+
+
+def test_the_demo_names_its_cameras_and_evaluation_seeds(tmp_path):
+    """--cameras reaches every env command (one camera: the commands of old); --eval_seed the evaluation."""
+    from lerobot_gstvla.scripts.demo import EVAL_SEED, Demo, DemoConfig
+
+    one = Demo(DemoConfig(output_dir=str(tmp_path / "one")))
+    assert (
+        not [f for f in one.env_flags() if f.startswith("--env.cameras")] and one.cfg.eval_seed == EVAL_SEED
+    )
+    two = Demo(DemoConfig(output_dir=str(tmp_path / "two"), cameras=["front", "wrist"], eval_seed=700000))
+    assert two.env_flags()[-1] == "--env.cameras=[front,wrist]" and two.cfg.eval_seed == 700000

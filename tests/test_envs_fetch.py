@@ -366,12 +366,45 @@ def test_env_config_features_for_front_and_wrist():
     ]
 
 
+def test_the_side_camera_is_fixed_beside_the_table_and_the_goal_can_be_drawn_as_the_success_ball():
+    """The side camera: at world (1.3, -0.15, 1.0), its optical axis (OpenCV z) along (0, 0.9, -0.5)
+    normalised, image right along world +x, the same pose after the arm moves. A goal marker of 5 cm
+    radius shows (2.5)^2 = 6.25 x the pixels of the 2 cm one where nothing hides it (here within 15 %,
+    the discs are a few dozen pixels), and success keeps its 5 cm threshold."""
+    env = GstvlaFetchEnv("reach", observation_height=128, observation_width=128, cameras=("front", "side"))
+    big = GstvlaFetchEnv(
+        "reach",
+        observation_height=128,
+        observation_width=128,
+        cameras=("front", "side"),
+        goal_marker_radius=0.05,
+    )
+    try:
+        obs, _ = env.reset(seed=1)
+        T = obs["extrinsics.side"].astype(np.float64)
+        np.testing.assert_allclose(T[:3, 3], [1.3, -0.15, 1.0], atol=1e-6)
+        np.testing.assert_allclose(T[:3, 2], np.array([0, 0.9, -0.5]) / np.hypot(0.9, 0.5), atol=1e-5)
+        np.testing.assert_allclose(T[:3, 0], [1, 0, 0], atol=1e-6)
+        obs, *_ = env.step(np.array([0.5, 0.5, 0.5, 1.0]))
+        np.testing.assert_allclose(obs["extrinsics.side"], T, atol=1e-6)
+        big.reset(seed=1)
+        env.reset(seed=1)
+        small_px, big_px = env.visible_pixels("side")["target"], big.visible_pixels("side")["target"]
+        assert small_px > 20 and 0.85 * 6.25 < big_px / small_px < 1.15 * 6.25, (small_px, big_px)
+        assert big.scene.distance_threshold == env.scene.distance_threshold == 0.05
+    finally:
+        env.close()
+        big.close()
+    with pytest.raises(ValueError, match="goal_marker_radius=0.08"):
+        GstvlaFetchEnv("reach", obs_type="agent_pos", goal_marker_radius=0.08)
+
+
 @pytest.mark.parametrize(
     ("cameras", "message"),
     [
         (
-            ["front", "top", "side"],
-            r"unknown camera\(s\) \['top', 'side'\]; the Fetch scene has \['front', 'wrist'\]",
+            ["front", "top", "left"],
+            r"unknown camera\(s\) \['top', 'left'\]; the Fetch scene has \['front', 'wrist', 'side'\]",
         ),
         (["wrist", "front"], "the first camera is the reference frame of the state"),
         (["front", "front"], "each once"),

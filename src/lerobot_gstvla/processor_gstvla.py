@@ -384,9 +384,7 @@ class GSTVLACameraProcessorStep(ObservationProcessorStep):
             )
         raw = torch.where(vote, depth, float("nan")).flatten(1).nanmedian(dim=1).values
         # an image of a sparse camera with nothing in range is all invalid: no unit to read, none needed
-        units = [
-            "m" if math.isnan(m) else self.read_unit(m, key, i) for i, m in enumerate(raw.tolist())
-        ]
+        units = ["m" if math.isnan(m) else self.read_unit(m, key, i) for i, m in enumerate(raw.tolist())]
         to_m = torch.tensor(
             [1.0 if u == "m" else 1 / MM_PER_M for u in units], dtype=depth.dtype, device=depth.device
         ).view(-1, 1, 1, 1)

@@ -28,7 +28,7 @@ from lerobot.configs.types import PipelineFeatureType
 from lerobot.envs.configs import EnvConfig
 from lerobot.processor import ObservationProcessorStep, PolicyProcessorPipeline, ProcessorStepRegistry
 
-from lerobot_gstvla.envs.tasks import FPS, TASKS, check_cameras
+from lerobot_gstvla.envs.tasks import FPS, GOAL_MARKER_RADIUS, TASKS, check_cameras
 from lerobot_gstvla.keys import ACTION, OBS_DEPTH_TENSOR, OBS_STATE, CameraKeys
 
 ENVHUB_FILE = Path(__file__).with_name("env.py")  # the EnvHub entry LeRobot loads (make_env)
@@ -141,9 +141,13 @@ class GstvlaFetchEnvConfig(EnvConfig):
     render_mode: str = "rgb_array"  # render() returns the front RGB
     # the end-effector and finger velocities in the state (8-D); false: positions only (4-D)
     state_velocity: bool = True
-    # cameras rendered, of lerobot_gstvla.envs.tasks.CAMERAS: '[front,wrist]' adds the gripper's camera (and
-    # every camera's pose, observation.extrinsics.<cam>); the first is the state's frame and must be front
+    # cameras rendered, of lerobot_gstvla.envs.tasks.CAMERAS: '[front,wrist]' adds the gripper's camera,
+    # side a fixed one beside the table (with several, every camera's pose, observation.extrinsics.<cam>);
+    # the first is the state's frame and must be a fixed camera
     cameras: list[str] = field(default_factory=lambda: [CAMERA])
+    # radius (m) of the drawn goal marker: 0.02 is Fetch's point; 0.05 draws the ball that counts as
+    # success, which shows past the arm more often (docs/experiments.md, "Targets the cameras can see")
+    goal_marker_radius: float = GOAL_MARKER_RADIUS
     features: dict[str, PolicyFeature] = field(
         default_factory=lambda: {
             ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(4,)),
@@ -207,6 +211,7 @@ class GstvlaFetchEnvConfig(EnvConfig):
             "render_mode": self.render_mode,
             "state_velocity": self.state_velocity,
             "cameras": list(self.cameras),
+            "goal_marker_radius": self.goal_marker_radius,
         }
 
     def sim_settings(self) -> dict[str, Any]:

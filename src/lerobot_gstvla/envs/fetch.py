@@ -31,7 +31,14 @@ import numpy as np
 
 from lerobot_gstvla.envs.fetch_scene import MJ_CAMERAS, FetchScene
 from lerobot_gstvla.envs.poses import camera_from_world, world_from_mujoco_camera
-from lerobot_gstvla.envs.tasks import CUBE_HALF, FPS, check_cameras, task_spec
+from lerobot_gstvla.envs.tasks import (
+    CUBE_HALF,
+    FPS,
+    GOAL_MARKER_RADIUS,
+    SUCCESS_RADIUS,
+    check_cameras,
+    task_spec,
+)
 from lerobot_gstvla.model.geometry import intrinsics_from_fovy
 
 CAMERA = "front"  # the default (and first) camera
@@ -68,6 +75,7 @@ class GstvlaFetchEnv(gym.Env):
         render_mode: str = "rgb_array",
         state_velocity: bool = True,
         cameras: tuple[str, ...] | list[str] = (CAMERA,),
+        goal_marker_radius: float = GOAL_MARKER_RADIUS,
     ):
         if obs_type not in ("pixels_depth_agent_pos", "agent_pos"):
             raise ValueError(f"obs_type={obs_type!r}; use 'pixels_depth_agent_pos' or 'agent_pos'")
@@ -80,9 +88,20 @@ class GstvlaFetchEnv(gym.Env):
         self.cameras = check_cameras(cameras)
         self.height, self.width = observation_height, observation_width
         self._max_episode_steps = episode_length or self.spec_task.episode_length
+        if not 0 < goal_marker_radius <= SUCCESS_RADIUS:
+            raise ValueError(
+                f"goal_marker_radius={goal_marker_radius}: draw the goal with a radius in (0, {SUCCESS_RADIUS}] m "
+                f"({SUCCESS_RADIUS} is the ball that counts as success)"
+            )
         self.scene = FetchScene(
-            self.spec_task.scene, width=self.width, height=self.height, wrist_camera="wrist" in self.cameras
+            self.spec_task.scene,
+            width=self.width,
+            height=self.height,
+            wrist_camera="wrist" in self.cameras,
+            side_camera="side" in self.cameras,
         )
+        if goal_marker_radius != GOAL_MARKER_RADIUS:  # drawn only: is_success keeps its threshold
+            self.scene.model.site_size[self.scene.target_site] = goal_marker_radius
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
         spaces = {
             "agent_pos": gym.spaces.Box(-np.inf, np.inf, shape=(len(self.state_names),), dtype=np.float32)

@@ -8,8 +8,11 @@ the table, a target marker, and which cube the instruction names. Rendering is n
 Cameras (MuJoCo names in :data:`MJ_CAMERAS`): ``front`` is Fetch's fixed ``external_camera_0``; ``wrist``
 is a camera this module adds to the gripper body (``robot0:gripper_link``) of a patched copy of
 gymnasium-robotics' ``robot.xml`` (:func:`robot_xml_path`), only in scenes built with ``wrist_camera=True``:
-a scene without it is the one it has always been, file for file. A camera has no mass and no geometry, so
-physics is the same with or without it.
+a scene without it is the one it has always been, file for file. ``side`` is a fixed camera this module
+adds to the world (only in scenes built with ``side_camera=True``), beside the table opposite the robot's
+reach: the arm, which hides the goal from ``front`` in about a fifth of the resets, seldom stands between
+it and the goal (docs/experiments.md, "Targets the cameras can see"). A camera has no mass and no
+geometry, so physics is the same with or without it.
 """
 
 import hashlib
@@ -28,7 +31,15 @@ from lerobot_gstvla.envs.tasks import CUBE_HALF, TABLE_TOP_Z, SceneSpec
 ASSETS = Path(gymnasium_robotics.__file__).parent / "envs" / "assets"
 CAMERA = "external_camera_0"  # the fixed external camera of Fetch's robot.xml, called "front" here
 WRIST_CAMERA = "gstvla:wrist_camera"  # the camera added to the gripper, called "wrist" here
-MJ_CAMERAS = {"front": CAMERA, "wrist": WRIST_CAMERA}  # the env's camera names -> MuJoCo camera names
+SIDE_CAMERA = "gstvla:side_camera"  # the fixed camera added beside the table, called "side" here
+# the env's camera names -> MuJoCo camera names
+MJ_CAMERAS = {"front": CAMERA, "wrist": WRIST_CAMERA, "side": SIDE_CAMERA}
+# The side camera, world frame: 1 m high, 0.9 m to the side of the table's centre line (y = 0.75), looking
+# at (1.3, 0.75, 0.5) above the table's centre: image right is world +x, and it looks along (0, 0.9, -0.5).
+SIDE_CAMERA_XML = (
+    '\n    <camera name="gstvla:side_camera" mode="fixed" pos="1.3 -0.15 1.0" '
+    'xyaxes="1 0 0 0 0.485643 0.874157" fovy="45"/>'
+)
 # The wrist camera in the gripper link's frame. Fetch holds the gripper pointing down: its x axis is the
 # world's -z (towards the table), y the world's y (the fingers open along it), z the world's +x (away from
 # the robot). The camera sits 8 cm behind the fingers (robot side), level with their tops and just below
@@ -49,7 +60,7 @@ SCENE_XML = """<?xml version="1.0" encoding="utf-8"?>
   <compiler angle="radian" coordinate="local" meshdir="{assets}/stls/fetch" texturedir="{assets}/textures"/>
   <option timestep="0.002"><flag warmstart="enable"/></option>
   <include file="{assets}/fetch/shared.xml"/>
-  <worldbody>
+  <worldbody>{side_camera}
     <geom name="floor0" pos="0.8 0.75 0" size="0.85 0.7 1" type="plane" condim="3" material="floor_mat"/>
     <body name="floor0" pos="0.8 0.75 0">
       <site name="target0" pos="0 0 0.5" size="0.02 0.02 0.02" rgba="0.6 0.1 0.8 1" type="sphere"/>
@@ -119,21 +130,28 @@ def robot_xml_path(wrist_camera: bool) -> str:
     return _cached("robot", patched)
 
 
-def scene_xml_path(colors: tuple[str, ...], wrist_camera: bool = False) -> str:
-    """Write the scene MJCF for these cubes (and the wrist camera) to a cache file (content-addressed) and
-    return its path."""
+def scene_xml_path(colors: tuple[str, ...], wrist_camera: bool = False, side_camera: bool = False) -> str:
+    """Write the scene MJCF for these cubes (and the wrist and side cameras) to a cache file
+    (content-addressed) and return its path."""
     objects = "\n".join(
         OBJECT_XML.format(i=i, x=1.1 + 0.1 * i, z=TABLE_TOP_Z + CUBE_HALF, h=CUBE_HALF, rgba=COLORS[c])
         for i, c in enumerate(colors)
     )
-    xml = SCENE_XML.format(assets=ASSETS.as_posix(), robot=robot_xml_path(wrist_camera), objects=objects)
+    xml = SCENE_XML.format(
+        assets=ASSETS.as_posix(),
+        robot=robot_xml_path(wrist_camera),
+        objects=objects,
+        side_camera=SIDE_CAMERA_XML if side_camera else "",
+    )
     return _cached("scene", xml)
 
 
 class FetchScene(MujocoFetchEnv):
     """gymnasium-robotics Fetch physics on a scene with ``len(spec.colors)`` cubes and a target cube index."""
 
-    def __init__(self, spec: SceneSpec, width: int, height: int, wrist_camera: bool = False):
+    def __init__(
+        self, spec: SceneSpec, width: int, height: int, wrist_camera: bool = False, side_camera: bool = False
+    ):
         self.spec_scene = spec
         self.n_objects = len(spec.colors)
         self.target_object = -1 if self.n_objects == 0 else 0
@@ -141,7 +159,7 @@ class FetchScene(MujocoFetchEnv):
         for i in range(self.n_objects):
             initial_qpos[f"object{i}:joint"] = [1.1 + 0.1 * i, 0.5, TABLE_TOP_Z + CUBE_HALF, 1, 0, 0, 0]
         super().__init__(
-            model_path=scene_xml_path(spec.colors, wrist_camera),
+            model_path=scene_xml_path(spec.colors, wrist_camera, side_camera),
             has_object=self.n_objects > 0,
             block_gripper=spec.block_gripper,
             n_substeps=20,

@@ -6,11 +6,16 @@ Pure Python (no MuJoCo import), so the LeRobot EnvConfig can validate ``--env.ta
 from dataclasses import dataclass
 
 FPS = 25  # Fetch: 20 substeps of 2 ms per step
-# The cameras of the Fetch scene (lerobot_gstvla.envs.fetch_scene.MJ_CAMERAS): the fixed external camera, and
-# one on the gripper that moves with it. The first camera of an env is the reference frame of its state
-# (and of a multi-camera policy), so it must be a fixed one.
-CAMERAS = ("front", "wrist")
-FIXED_CAMERAS = ("front",)
+# The cameras of the Fetch scene (lerobot_gstvla.envs.fetch_scene.MJ_CAMERAS): the fixed external camera, one
+# on the gripper that moves with it, and a fixed one beside the table. The first camera of an env is the
+# reference frame of its state (and of a multi-camera policy), so it must be a fixed one.
+CAMERAS = ("front", "wrist", "side")
+FIXED_CAMERAS = ("front", "side")
+# The radius of the drawn goal marker (metres): Fetch's 2 cm point, up to the 5 cm ball that counts as
+# success (FetchScene's distance_threshold), which shows past the arm more often. Drawn only: success is
+# the same.
+GOAL_MARKER_RADIUS = 0.02
+SUCCESS_RADIUS = 0.05
 TABLE_TOP_Z = 0.4  # the table body sits at z = 0.2 with a 0.2 half-height box (fetch_scene.SCENE_XML)
 CUBE_HALF = 0.025  # cubes are 5 cm
 

@@ -74,7 +74,7 @@ from lerobot_gstvla.depth import depth_as_recorded
 from lerobot_gstvla.envs.configs import CAMERA, GstvlaFetchEnvConfig
 from lerobot_gstvla.envs.experts import make_expert
 from lerobot_gstvla.envs.fetch import GstvlaFetchEnv
-from lerobot_gstvla.envs.tasks import FPS
+from lerobot_gstvla.envs.tasks import FPS, GOAL_MARKER_RADIUS
 from lerobot_gstvla.keys import (
     ACTION,
     OBS_STATE,
@@ -268,6 +268,8 @@ def _settings(cfg: RecordConfig) -> dict:
         env.pop("state_velocity")
     if env.get("cameras") == [CAMERA]:  # the default, likewise
         env.pop("cameras")
+    if env.get("goal_marker_radius") == GOAL_MARKER_RADIUS:  # the default, likewise
+        env.pop("goal_marker_radius")
     return {
         "env_type": cfg.env.type,
         "env": env,
