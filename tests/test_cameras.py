@@ -194,16 +194,18 @@ def test_cameras_without_poses_stay_in_their_frames(two_cameras, tmp_path, caplo
 def test_a_camera_after_the_first_may_see_nothing_in_range():
     """A wrist camera looking past the table (1 % of its pixels in range, then none): accepted, its
     out-of-range pixels invalid (0) and the in-range ones in metres, and no median held against the
-    training data's; the same image from the first camera is an error."""
+    training data's; a surface 3 cm away is read in metres; the same images from the first camera are an
+    error."""
     from lerobot_gstvla.processor_gstvla import GSTVLACameraProcessorStep
 
     K = [[40.0, 0, 16], [0, 40.0, 16], [0, 0, 1]]
-    depth = torch.zeros(2, 1, 32, 32)
+    depth = torch.zeros(3, 1, 32, 32)
     depth[0, 0, :1, :10] = 150.0  # mm: 10 of 1024 pixels
+    depth[2] = 0.03  # metres: a surface 3 cm from the lens, a median no first camera would be read with
     obs = {
-        "observation.images.wrist": torch.rand(2, 3, 32, 32),
+        "observation.images.wrist": torch.rand(3, 3, 32, 32),
         "observation.images.wrist_depth": depth,
-        "observation.intrinsics.wrist": torch.tensor(K).expand(2, 3, 3),
+        "observation.intrinsics.wrist": torch.tensor(K).expand(3, 3, 3),
     }
     wrist = GSTVLACameraProcessorStep(
         camera="wrist", image_size=32, sparse_depth=True, reference_median_m=0.9
@@ -211,6 +213,7 @@ def test_a_camera_after_the_first_may_see_nothing_in_range():
     out = wrist.observation(dict(obs))["observation.images.wrist_depth"]
     assert torch.equal(out[0, 0, :1, :10], torch.full((1, 10), 0.15)) and out[0].count_nonzero() == 10
     assert out[1].count_nonzero() == 0 and wrist.reference_median_m == 0.9
+    assert torch.equal(out[2], torch.full((1, 32, 32), 0.03))
     front = GSTVLACameraProcessorStep(camera="wrist", image_size=32)
     with pytest.raises(ValueError, match="image 1 has 0.00% valid depth pixels"):
         front.observation(dict(obs))

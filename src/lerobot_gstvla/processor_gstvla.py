@@ -59,6 +59,9 @@ from .model.text import build_tokenizer, encode_dacot, encode_instructions
 # (40-20000) does not overlap it, so "auto" tells the two units apart from the values; a median in
 # neither is depth in the wrong unit or scale, an error rather than a silent 1000x.
 PLAUSIBLE_MEDIAN_DEPTH_M = (0.04, 20.0)
+# A camera after the first (a wrist camera) can look at a surface a few centimetres away: its median may be
+# as low as this in metres (in millimetres the bound stays 40 mm, so the two ranges still do not overlap).
+SPARSE_MIN_MEDIAN_DEPTH_M = 0.005
 # LeRobot treats integer depth as millimetres (lerobot.configs.video.infer_depth_unit).
 LEROBOT_RAW_DEPTH_M = 1e-3
 # Depth that carries geometry: at least this share of an image's pixels valid (finite, > 0) ...
@@ -333,7 +336,10 @@ class GSTVLACameraProcessorStep(ObservationProcessorStep):
     def read_unit(self, median: float, key: str, i: int) -> str:
         """The unit ("m" or "mm") in which an image of this raw median depth is a plausible scene."""
         lo, hi = PLAUSIBLE_MEDIAN_DEPTH_M
-        plausible = [u for u, f in (("m", 1.0), ("mm", 1 / MM_PER_M)) if lo <= median * f <= hi]
+        lo_m = SPARSE_MIN_MEDIAN_DEPTH_M if self.sparse_depth else lo
+        plausible = [
+            u for u, f, low in (("m", 1.0, lo_m), ("mm", 1 / MM_PER_M, lo)) if low <= median * f <= hi
+        ]
         declared = self.depth_unit
         if declared != "auto" and declared not in plausible:
             other = f"they are {plausible[0]}: " if plausible else ""
