@@ -107,7 +107,7 @@ def test_a_depth_map_is_never_an_rgb_camera_and_needs_its_rgb():
             "observation.images.top_depth": (1, H, W),
         }
     )
-    with pytest.raises(ValueError, match=r"no depth of camera 'wrist'.*--policy.cameras=\[top\]"):
+    with pytest.raises(ValueError, match=r"""no depth of camera 'wrist'.*--policy.cameras='\["top"\]'"""):
         cfg.validate_features()  # two RGB cameras, and the depth map is not counted as a third
     assert cfg.rgb_camera_keys() == ["observation.images.top", "observation.images.wrist"]
 

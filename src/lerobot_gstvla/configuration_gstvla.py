@@ -102,13 +102,13 @@ class GSTVLAConfig(PreTrainedConfig, ModelSections):
     # --- LeRobot plumbing ---
     # Chunk length comes from expert.chunk_size (L_act = 10); actions executed per inference:
     n_action_steps: int = 1
-    # The RGB cameras the model reads (--policy.cameras='[front,wrist]'; docs/method.md §9): each one's
+    # The RGB cameras the model reads (--policy.cameras='["front","wrist"]'; docs/method.md §9): each one's
     # depth is LeRobot's observation.images.<cam>_depth, its K observation.intrinsics.<cam> (per frame),
     # the dataset's camera.intrinsics (gstvla-intrinsics) or --policy.intrinsics. The first is the
     # reference camera: the DA-CoT's and the state's frame, into which the other cameras' Gaussians are
     # moved where every camera's pose is known (observation.extrinsics.<cam> per frame, or
-    # --policy.extrinsics). None: every RGB camera of the input features, in dataset order.
-    cameras: list[str] | None = None
+    # --policy.extrinsics). Empty: every RGB camera of the input features, in dataset order.
+    cameras: list[str] = field(default_factory=list)
     # The one-camera form of ``cameras`` (checkpoints saved before it): camera=front is cameras=[front].
     camera: str | None = None
     # Constant pinhole K per camera, [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] in pixels of the image as
@@ -164,9 +164,9 @@ class GSTVLAConfig(PreTrainedConfig, ModelSections):
                 )
         for cam, T in self.extrinsics.items():
             check_pose(T, f"--policy.extrinsics[{cam!r}]")
-        if self.cameras is not None:
-            if not self.cameras or len(set(self.cameras)) != len(self.cameras):
-                raise ValueError(f"--policy.cameras={self.cameras}: give one or more distinct camera names")
+        if self.cameras:
+            if len(set(self.cameras)) != len(self.cameras):
+                raise ValueError(f"--policy.cameras={self.cameras}: name each camera once")
             if self.camera is not None and [self.camera] != list(self.cameras):
                 raise ValueError(
                     f"--policy.camera={self.camera!r} and --policy.cameras={self.cameras} disagree: give cameras only"
@@ -268,7 +268,7 @@ class GSTVLAConfig(PreTrainedConfig, ModelSections):
     def camera_names(self) -> list[str]:
         """The cameras the model reads: ``cameras``, ``camera``, or every RGB camera of the input
         features in their order."""
-        if self.cameras is not None:
+        if self.cameras:
             return list(self.cameras)
         if self.camera is not None:
             return [self.camera]
@@ -356,7 +356,7 @@ class GSTVLAConfig(PreTrainedConfig, ModelSections):
         if self.encoder.depth_source == "observation" and keys.depth not in self.input_features:
             with_depth = [c for c in self.camera_names if CameraKeys(c).depth in self.input_features]
             leave_out = (
-                f"read only the cameras with depth (--policy.cameras=[{','.join(with_depth)}]), "
+                f"read only the cameras with depth (--policy.cameras='{json.dumps(with_depth)}'), "
                 if with_depth
                 else ""
             )

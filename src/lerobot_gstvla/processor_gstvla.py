@@ -156,7 +156,7 @@ class GSTVLAObservationCheckStep(ObservationProcessorStep):
                 f"camera {missing[0]!r} ({CameraKeys(missing[0]).image}) is missing from the observation: "
                 f"this policy reads the cameras {self.cameras} and acts only on all of them; connect it, "
                 f"map its key with --rename_map, or train a policy with --policy.cameras="
-                f"[{','.join(c for c in self.cameras if c not in missing)}] (keys: {sorted(obs)})"
+                f"'{json.dumps([c for c in self.cameras if c not in missing])}' (keys: {sorted(obs)})"
             )
         for cam in self.cameras:
             key = CameraKeys(cam).image

@@ -76,7 +76,7 @@ class DemoConfig:
     state_velocity: bool = True
     # the env's cameras (--env.cameras): recorded, evaluated, and every one read by GST-VLA and ACT
     # (docs/method.md §9; '[front,wrist]' adds the gripper camera). With several, a GST-VLA of fewer
-    # cameras trains on the same recording with --policy_overrides='["--policy.cameras=[front]"]'
+    # cameras trains on the same recording with --policy_overrides='["--policy.cameras=[\\"front\\"]"]' (JSON)
     cameras: list[str] = field(default_factory=lambda: ["front"])
     image_size: int = 128  # recorded resolution (the tiny preset's model resolution); RGB stored as PNG
     # frames, not video: random access to video frames costs more than a training step here
