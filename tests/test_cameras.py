@@ -160,7 +160,7 @@ def test_a_missing_camera_is_an_error_naming_it(two_cameras):
     frame = dict(ds[0])
     del frame["observation.images.wrist"]
     with pytest.raises(
-        KeyError, match=r"camera 'wrist' \(observation.images.wrist\) is missing.*\['front', 'wrist'\]"
+        KeyError, match=r'camera wrist \(observation.images.wrist\) is missing.*cameras \["front", "wrist"\]'
     ):
         pre(frame)
     frame = dict(ds[0])

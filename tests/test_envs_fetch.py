@@ -387,8 +387,8 @@ def test_the_side_camera_is_fixed_beside_the_table_and_the_goal_can_be_drawn_as_
         np.testing.assert_allclose(T[:3, 0], [1, 0, 0], atol=1e-6)
         obs, *_ = env.step(np.array([0.5, 0.5, 0.5, 1.0]))
         np.testing.assert_allclose(obs["extrinsics.side"], T, atol=1e-6)
-        big.reset(seed=1)
-        env.reset(seed=1)
+        big.reset(seed=2)  # a reset where the arm hides neither marker from the side camera
+        env.reset(seed=2)
         small_px, big_px = env.visible_pixels("side")["target"], big.visible_pixels("side")["target"]
         assert small_px > 20 and 0.85 * 6.25 < big_px / small_px < 1.15 * 6.25, (small_px, big_px)
         assert big.scene.distance_threshold == env.scene.distance_threshold == 0.05

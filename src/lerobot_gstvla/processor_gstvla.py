@@ -152,11 +152,11 @@ class GSTVLAObservationCheckStep(ObservationProcessorStep):
     def observation(self, obs: dict[str, Any]) -> dict[str, Any]:
         missing = [c for c in self.cameras if CameraKeys(c).image not in obs]
         if missing:
-            raise KeyError(
-                f"camera {missing[0]!r} ({CameraKeys(missing[0]).image}) is missing from the observation: "
-                f"this policy reads the cameras {self.cameras} and acts only on all of them; connect it, "
-                f"map its key with --rename_map, or train a policy with --policy.cameras="
-                f"'{json.dumps([c for c in self.cameras if c not in missing])}' (keys: {sorted(obs)})"
+            raise KeyError(  # no single quotes: KeyError shows its message through repr
+                f"camera {missing[0]} ({CameraKeys(missing[0]).image}) is missing from the observation: "
+                f"this policy reads the cameras {json.dumps(self.cameras)} and acts only on all of them; "
+                f"connect it, map its key with --rename_map, or train a policy with --policy.cameras="
+                f"{json.dumps([c for c in self.cameras if c not in missing])} (keys: {json.dumps(sorted(obs))})"
             )
         for cam in self.cameras:
             key = CameraKeys(cam).image
