@@ -59,6 +59,9 @@ class GSTVLAPolicy(PreTrainedPolicy):
         if config.feature_cache_mb > 0:
             self.model.feature_cache = FrozenFeatureCache(config.feature_cache_mb * 2**20)
         self.apply_stage()
+        # the cameras read and whether they are fused: fixed by the input features, read every inference
+        self._cameras = [CameraKeys(c) for c in config.camera_names]
+        self._fuses_cameras = config.fuses_cameras
         self.last_cot: list[str] = []
         # The last inference's depth map and K, kept for last_cot_confidence (computed only when read).
         self._last_view: tuple[Tensor, Tensor] | None = None
@@ -216,7 +219,7 @@ class GSTVLAPolicy(PreTrainedPolicy):
     def _views(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor, Tensor | None, Tensor | None]:
         """Images, K and depth of the policy's cameras ((B, ...) for one camera, (B, V, ...) stacked for
         several), and the cameras' reference_from_camera poses (B, V, 4, 4) when the policy fuses them."""
-        cams = [CameraKeys(c) for c in self.config.camera_names]
+        cams = self._cameras
         images = [
             self._require(batch, k.image, f"camera {k.camera!r}, an RGB camera the policy reads")
             for k in cams
@@ -231,7 +234,7 @@ class GSTVLAPolicy(PreTrainedPolicy):
                 f"{missing[0]} missing from the batch (run the gstvla preprocessor); keys: {sorted(batch)}"
             )
         poses = None
-        if self.config.fuses_cameras:
+        if self._fuses_cameras:
             world = torch.stack(
                 [
                     self._require(batch, k.pose, "the camera's pose, run the gstvla preprocessor")

@@ -75,6 +75,19 @@ LEGACY_TEXT_FIELDS = ("max_instruction_tokens", "max_cot_tokens", "thoughts", "c
 DACOT_MAX_ABS = 10.0
 
 
+def rigid_transforms(T: torch.Tensor) -> torch.Tensor:
+    """(B,) which of the poses T (B, 4, 4) pass check_pose: finite, last row 0 0 0 1, R orthonormal with
+    det +1 (to 1e-3), in one batched test."""
+    R = T[:, :3, :3].double()
+    last = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=R.dtype, device=T.device)
+    eye = torch.eye(3, dtype=R.dtype, device=T.device)
+    finite = torch.isfinite(T).flatten(1).all(1)
+    R = torch.where(finite[:, None, None], R, eye)  # non-finite rows fail on finiteness alone
+    orthonormal = (R @ R.transpose(1, 2) - eye).abs().flatten(1).amax(1) <= 1e-3
+    bottom = (T[:, 3].double() - last).abs().amax(1) <= 1e-6
+    return finite & bottom & orthonormal & (torch.linalg.det(R) >= 0)
+
+
 def _rows(mask: torch.Tensor) -> list[int]:
     return [int(i) for i in torch.nonzero(mask).flatten().tolist()]
 
@@ -329,7 +342,9 @@ class GSTVLACameraProcessorStep(ObservationProcessorStep):
         if T.numel() != B * 16:
             raise ValueError(f"{key}: shape {tuple(T.shape)}; expected (B, 4, 4) for a batch of {B}")
         T = T.to(torch.float32).reshape(B, 4, 4)
-        for i in range(B):  # a few 4 x 4 checks per frame
+        bad = ~rigid_transforms(T)
+        if bad.any():  # check_pose names what is wrong with the first bad frame
+            i = int(bad.nonzero()[0, 0])
             check_pose(T[i].tolist(), f"{key}[{i}]")
         return T
 
