@@ -8,6 +8,8 @@ import os
 import subprocess
 from pathlib import Path
 
+import numpy as np
+import pytest
 from paths import BIN
 
 
@@ -141,3 +143,61 @@ def test_the_demo_names_its_cameras_and_evaluation_seeds(tmp_path):
     )
     two = Demo(DemoConfig(output_dir=str(tmp_path / "two"), cameras=["front", "wrist"], eval_seed=700000))
     assert two.env_flags()[-1] == "--env.cameras=[front,wrist]" and two.cfg.eval_seed == 700000
+    assert two.camera_flags() == [] and "--seed=1000" in two.train_flags(10, tmp_path)
+
+
+def test_the_demo_trains_fewer_cameras_a_marked_goal_and_another_seed(tmp_path):
+    """--policy_cameras: GST-VLA's --policy.cameras (JSON, as lerobot-train parses it next to --config_path)
+    and ACT's copy of the recording keeps only those cameras' RGB; --goal_marker_radius reaches the env;
+    --train_seed every lerobot-train; a camera that is not recorded is an error naming both flags."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_gstvla.keys import CameraKeys
+    from lerobot_gstvla.scripts.demo import Demo, DemoConfig
+
+    cfg = DemoConfig(
+        output_dir=str(tmp_path / "d"),
+        cameras=["front", "wrist"],
+        policy_cameras=["front"],
+        goal_marker_radius=0.05,
+        train_seed=2,
+    )
+    demo = Demo(cfg)
+    assert demo.camera_flags() == ['--policy.cameras=["front"]']
+    assert demo.env_flags()[-2:] == ["--env.cameras=[front,wrist]", "--env.goal_marker_radius=0.05"]
+    assert demo.train_flags(10, tmp_path)[-2] == "--seed=2"
+    with pytest.raises(ValueError, match=r"--policy_cameras=\['side'\] names \['side'\].*--cameras"):
+        DemoConfig(cameras=["front", "wrist"], policy_cameras=["side"])
+
+    # ACT's training copy of a two-camera recording, for a policy of the front camera only
+    front, wrist = CameraKeys("front"), CameraKeys("wrist")
+    image = {"dtype": "image", "shape": (8, 8, 3), "names": ["height", "width", "channels"]}
+    features = {
+        front.image: image,
+        wrist.image: image,
+        front.depth: {"dtype": "float32", "shape": (8, 8, 1), "names": ["height", "width", "channels"]},
+        "observation.state": {"dtype": "float32", "shape": (4,), "names": None},
+        "action": {"dtype": "float32", "shape": (4,), "names": None},
+    }
+    ds = LeRobotDataset.create("local/train", fps=10, root=demo.out / "data" / "train", features=features)
+    for _ in range(2):
+        ds.add_frame(
+            {
+                front.image: np.zeros((8, 8, 3), np.uint8),
+                wrist.image: np.zeros((8, 8, 3), np.uint8),
+                front.depth: np.ones((8, 8, 1), np.float32),
+                "observation.state": np.zeros(4, np.float32),
+                "action": np.zeros(4, np.float32),
+                "task": "reach",
+            }
+        )
+    ds.save_episode()
+    ds.finalize()
+    demo.run = lambda name, cmd, done=None: demo.__dict__.setdefault("cmd", cmd)  # the command, not run
+    demo.train_act()
+    copy = LeRobotDataset("local/train_rgb_front", root=demo.out / "data" / "train_rgb_front")
+    assert {k for k in copy.meta.features if k.startswith("observation.")} == {
+        front.image,
+        "observation.state",
+    }
+    assert f"--dataset.root={demo.out / 'data' / 'train_rgb_front'}" in demo.cmd and "--seed=2" in demo.cmd

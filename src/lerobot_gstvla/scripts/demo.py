@@ -12,7 +12,8 @@
 
 ``--baseline=true`` also trains LeRobot's ACT (RGB + state; ACT cannot read depth) and two paper
 ablations (no DA-CoT; dense depth tokens instead of Gaussians) with the same number of optimizer steps,
-and evaluates them on the same seeds. Every command is the real CLI a user runs; each one's output
+and evaluates them on the same seeds; ``--act=true`` adds ACT alone. Both read the same cameras
+(``--policy_cameras``, default every camera of ``--cameras``); ``--train_seed`` trains again. Every command is the real CLI a user runs; each one's output
 goes to ``<output_dir>/logs/<step>.log`` (the demo's own log: ``logs/demo.log``), and the terminal shows
 one progress bar per step (stderr) and the results table (stdout).
 
@@ -74,10 +75,15 @@ class DemoConfig:
     # the env's state with the gripper's velocities (8-D); false: positions only (4-D). Measured
     # (docs/experiments.md, "What limits control: the first step"): 17.5 percent without, within the 8-D runs
     state_velocity: bool = True
-    # the env's cameras (--env.cameras): recorded, evaluated, and every one read by GST-VLA and ACT
-    # (docs/method.md §9; '[front,wrist]' adds the gripper camera). With several, a GST-VLA of fewer
-    # cameras trains on the same recording with --policy_overrides='["--policy.cameras=[\\"front\\"]"]' (JSON)
+    # the env's cameras (--env.cameras): recorded and evaluated (docs/method.md §9; '[front,wrist]' adds
+    # the gripper camera)
     cameras: list[str] = field(default_factory=lambda: ["front"])
+    # the cameras GST-VLA and ACT read (empty: every one of --cameras): a subset trains on the same
+    # recording and evaluates on the same env, e.g. --cameras='[front,wrist]' --policy_cameras='[front]'
+    policy_cameras: list[str] = field(default_factory=list)
+    # the env's goal marker radius (--env.goal_marker_radius): the reach goal drawn larger, up to the 5 cm
+    # region that counts as success; drawn only, success unchanged. None: the env's default (2 cm)
+    goal_marker_radius: float | None = None
     image_size: int = 128  # recorded resolution (the tiny preset's model resolution); RGB stored as PNG
     # frames, not video: random access to video frames costs more than a training step here
     # optimizer steps of stages 1, 2, 3: 0.43-0.49 s each at batch 16 on a 2-core CPU (about 19 min in all);
@@ -106,6 +112,10 @@ class DemoConfig:
     cot_frames: int = 40  # held-out frames for DA-CoT accuracy and latency
     loss_frames: int = 160  # frames of the training and of the held-out set for the final loss terms
     baseline: bool = False  # also ACT and the no-DA-CoT / dense-depth ablations
+    act: bool = False  # also LeRobot's ACT (RGB + state) on the same cameras (--baseline includes it)
+    # lerobot-train's --seed of every training (LeRobot's default 1000): a second training of the same
+    # recipe on the same recording (weights' initialisation, batch order, flow-matching noise)
+    train_seed: int = 1000
     # extra lerobot-train flags of GST-VLA's stage 1 (later stages inherit them through --policy.path),
     # e.g. '["--policy.encoder.feature_stride=8"]'
     policy_overrides: list[str] = field(default_factory=list)
@@ -126,6 +136,14 @@ class DemoConfig:
     expert_fraction: float = 0.5
     recovery_steps: int = 0
     resume: bool = True  # reuse finished steps found in output_dir
+
+    def __post_init__(self) -> None:
+        unknown = [cam for cam in self.policy_cameras if cam not in self.cameras]
+        if unknown:
+            raise ValueError(
+                f"--policy_cameras={self.policy_cameras} names {unknown}, which --cameras={self.cameras} does "
+                f"not record: add them to --cameras or drop them from --policy_cameras"
+            )
 
 
 class Demo:
@@ -205,6 +223,8 @@ class Demo:
         """The simulator every command of the demo records, evaluates or replays: the tasks, at the image size."""
         c = self.cfg
         cameras = [] if c.cameras == ["front"] else [f"--env.cameras=[{','.join(c.cameras)}]"]
+        if c.goal_marker_radius is not None:
+            cameras.append(f"--env.goal_marker_radius={c.goal_marker_radius}")
         return [
             "--env.type=gstvla_fetch",
             f"--env.task={c.tasks}",
@@ -213,6 +233,18 @@ class Demo:
             f"--env.state_velocity={str(c.state_velocity).lower()}",
             *cameras,
         ]
+
+    @property
+    def policy_cameras(self) -> list[str]:
+        """The cameras the policies read: --policy_cameras, or every camera of the env."""
+        return self.cfg.policy_cameras or self.cfg.cameras
+
+    def camera_flags(self) -> list[str]:
+        """GST-VLA's --policy.cameras (JSON: so lerobot-train parses a list beside --config_path) when it
+        reads fewer cameras than the env has; none otherwise (the policy's default: every camera)."""
+        if self.policy_cameras == self.cfg.cameras:
+            return []
+        return [f"--policy.cameras={json.dumps(self.policy_cameras)}"]
 
     def train_flags(self, steps: int, run_dir: Path) -> list[str]:
         """The lerobot-train flags every training of the demo shares: one checkpoint at the end, ten
@@ -223,6 +255,7 @@ class Demo:
             f"--save_freq={steps}",
             f"--log_freq={max(steps // 10, 1)}",
             f"--num_workers={self.cfg.num_workers}",
+            f"--seed={self.cfg.train_seed}",
             f"--output_dir={run_dir}",
         ]
 
@@ -340,6 +373,7 @@ class Demo:
                 policy = [
                     f"--config_path={REPO_CONFIGS / 'tiny_stage1.json'}",
                     f"--policy.n_action_steps={self.cfg.n_action_steps}",
+                    *self.camera_flags(),
                     *extra,
                     f"--policy.stage={stage}",
                     *fast,
@@ -421,18 +455,26 @@ class Demo:
     def train_act(self) -> Path:
         """LeRobot's ACT on the same frames, RGB + state only: ACT reads every image feature as RGB (so no
         depth) and would normalise any other observation.* array as if it were state."""
-        rgb = self.out / "data" / "train_rgb"
+        cameras = self.policy_cameras
+        name = "train_rgb" if cameras == self.cfg.cameras else f"train_rgb_{'_'.join(cameras)}"
+        rgb = self.out / "data" / name
         if not (rgb / "meta" / "info.json").exists():
             from lerobot.datasets.dataset_tools import remove_feature
             from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-            with self.phase("drop_depth_train_rgb", capture=True):
+            with self.phase(f"drop_depth_{name}", capture=True):
                 ds = LeRobotDataset("local/train", root=self.out / "data" / "train")
                 drop = [OBS_DACOT, OBS_DACOT_VALID]
-                for keys in map(CameraKeys, self.cfg.cameras):  # every camera's RGB stays
-                    drop += [keys.depth, keys.intrinsics, keys.pose]
+                for cam in self.cfg.cameras:  # the RGB of the policy's cameras stays
+                    keys = CameraKeys(cam)
+                    drop += [
+                        keys.depth,
+                        keys.intrinsics,
+                        keys.pose,
+                        *([] if cam in cameras else [keys.image]),
+                    ]
                 remove_feature(
-                    ds, [k for k in drop if k in ds.meta.features], output_dir=rgb, repo_id="local/train_rgb"
+                    ds, [k for k in drop if k in ds.meta.features], output_dir=rgb, repo_id=f"local/{name}"
                 )
         run_dir = self.out / "train" / "act"
         steps = sum(self.cfg.steps)
@@ -452,7 +494,7 @@ class Demo:
                 f"--policy.n_action_steps={self.cfg.n_action_steps}",
                 "--policy.optimizer_lr=1e-4",
                 "--policy.optimizer_lr_backbone=1e-4",
-                *self.data("train_rgb"),
+                *self.data(name),
                 "--trackio.enable=false",
                 *self.train_flags(steps, run_dir),
             ],
@@ -552,6 +594,7 @@ class Demo:
             ckpts["dense depth tokens"] = self.train_gstvla(
                 "dense_depth", [*extra, "--policy.gst.token_type=dense_depth"]
             )
+        if c.baseline or c.act:
             ckpts["ACT (RGB + state)"] = self.train_act()
         evals = {name: self.evaluate(_slug(name), path, name == main) for name, path in ckpts.items()}
         confidence = self.confidence(self.out / "eval" / _slug(main))
