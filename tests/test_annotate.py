@@ -524,3 +524,87 @@ def test_bad_inputs_are_refused_before_anything_is_created(recorded, tmp_path):
     with pytest.raises(ValueError, match="--dataset.repo_id=local/other but .* was recorded as local/pp"):
         script.annotate(wrong)
     assert not out.exists() and not (tmp_path / ".out.partial").exists()
+
+
+def test_in_frame_moves_the_centroid_as_a_point_and_every_other_field_as_a_vector():
+    """By hand: a quarter turn about z, (x, y, z) -> (-y, x, z), and a shift (1, 2, 3)."""
+    from lerobot_gstvla.dacot.annotator import rotation_vector
+    from lerobot_gstvla.dacot.schema import DACOT_DIM, in_frame
+
+    Q = np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = Q, [1.0, 2, 3]
+    v = np.arange(DACOT_DIM, dtype=np.float64)[None] / 10  # 0.0, 0.1, ... 3.2
+    out = in_frame(v, T)[0]
+    np.testing.assert_allclose(out[SLICES["centroid"]], [-0.1 + 1, 0.0 + 2, 0.2 + 3])
+    np.testing.assert_allclose(out[SLICES["contact_offset"]], [-0.4, 0.3, 0.5])
+    np.testing.assert_allclose(out[SLICES["object_to_table"]], [-1.3, 1.2, 1.4])
+    np.testing.assert_allclose(out[SLICES["retract"]], [-2.8, 2.7, 2.9, -3.1, 3.0, 3.2])
+    # a waypoint's rotation vector turns with the frame: rotvec(Q R_w R_t^T Q^T) = Q rotvec(R_w R_t^T)
+    rng = np.random.default_rng(0)
+    R_t, R_w = (np.linalg.qr(rng.normal(size=(3, 3)))[0] for _ in range(2))
+    R_t, R_w = (R * np.linalg.det(R) for R in (R_t, R_w))  # proper rotations
+    delta = np.zeros((1, DACOT_DIM))
+    delta[0, SLICES["grasp"].start + 3 : SLICES["grasp"].stop] = rotation_vector(R_w @ R_t.T)
+    np.testing.assert_allclose(
+        in_frame(delta, T)[0, SLICES["grasp"]][3:], rotation_vector(Q @ R_w @ R_t.T @ Q.T), atol=1e-12
+    )
+
+
+@pytest.fixture(scope="module")
+def two_cameras(tmp_path_factory):
+    """pick_place seen by the front and the side camera, annotated from front's masks and from side's
+    (written in front's frame)."""
+    root = tmp_path_factory.mktemp("ds2") / "pick_place"
+    env = GstvlaFetchEnvConfig(
+        task="pick_place", observation_height=SIZE, observation_width=SIZE, cameras=["front", "side"]
+    )
+    record(
+        RecordConfig(
+            env=env, dataset=RecordDatasetConfig(repo_id="local/pp", root=str(root), video=False), episodes=2
+        )
+    )
+    out = {}
+    for cam in ("front", "side"):
+        out[cam] = tmp_path_factory.mktemp("out2") / cam
+        script.annotate(_cfg(root, out[cam], camera=cam, reference_camera="front"))
+    return root, out
+
+
+def test_another_cameras_masks_annotate_in_the_reference_cameras_frame(two_cameras):
+    _, out = two_cameras
+    front, side = (LeRobotDataset("local/pp", root=out[c]) for c in ("front", "side"))
+    assert side.meta.features["observation.dacot"]["info"] == {"frame": "front"}
+    f, s = (ds.hf_dataset.with_format("numpy") for ds in (front, side))
+    vf, vs = np.stack(f["observation.dacot"]), np.stack(s["observation.dacot"])
+    ok_f, ok_s = np.stack(f["observation.dacot_valid"]), np.stack(s["observation.dacot_valid"])
+    # c4 comes from the gripper's poses only: moved from side's frame it is front's own, to float32
+    for w in WAYPOINTS:
+        both = ok_f[:, SLICES[w]].all(1) & ok_s[:, SLICES[w]].all(1)
+        assert both.sum() >= 20
+        np.testing.assert_allclose(vs[both][:, SLICES[w]], vf[both][:, SLICES[w]], atol=1e-5)
+    # c1 from side's masks and depth, in front's frame, against the simulator's cube centre there
+    errors = []
+    for i in np.flatnonzero(ok_s[:, 0]):
+        true = camera_from_world(
+            np.asarray(s["sim.object_poses"][i], np.float64)[0, :3],
+            np.asarray(s["sim.camera_extrinsics.front"][i], np.float64),
+        )
+        errors.append(np.linalg.norm(vs[i, SLICES["centroid"]] - true))
+    assert len(errors) >= 15 and np.median(errors) < 0.01
+
+
+def test_a_policy_refuses_a_dacot_in_another_cameras_frame(two_cameras):
+    from lerobot.utils.feature_utils import dataset_to_policy_features
+
+    from lerobot_gstvla.configuration_gstvla import GSTVLAConfig
+
+    _, out = two_cameras
+    features = dict(LeRobotDataset("local/pp", root=out["side"]).meta.features)
+    features["observation.dacot"] = {**features["observation.dacot"], "info": {"frame": "side"}}
+    cfg = GSTVLAConfig(stage=2, cameras=["front", "side"])
+    cfg.input_features = {
+        k: v for k, v in dataset_to_policy_features(features).items() if k.startswith("observation.")
+    }
+    with pytest.raises(ValueError, match=r"side camera's frame.*\(front, .*--reference_camera=front"):
+        cfg.set_dataset_feature_metadata(features)

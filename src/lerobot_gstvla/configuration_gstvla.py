@@ -386,6 +386,14 @@ class GSTVLAConfig(PreTrainedConfig, ModelSections):
                 f"--policy.stage={self.stage} trains the DA-CoT but the dataset has no {OBS_DACOT}: annotate it "
                 f"with gstvla-annotate, or set --policy.reasoning.use_cot=false for the no-DA-CoT ablation"
             )
+        frame = ((features.get(OBS_DACOT) or {}).get("info") or {}).get("frame")  # gstvla-annotate's
+        if self.trains_cot and frame is not None and frame != self.camera_name:
+            raise ValueError(
+                f"the dataset's {OBS_DACOT} is in the {frame} camera's frame, but the policy's DA-CoT is in "
+                f"its first camera's ({self.camera_name}, of {self.camera_names}): annotate again with "
+                f"gstvla-annotate --reference_camera={self.camera_name}, or put {frame} first in "
+                f"--policy.cameras"
+            )
         former = {
             k: CameraKeys(CameraKeys.camera_of(k)).depth
             for k in features

@@ -74,11 +74,30 @@ class TrajectoryKeysConfig:
     place_key: str | None = SIM_GOAL  # world place target (3,) used with --locator=segmentation
 
 
+def pose_key(meta, camera: str) -> str:
+    """The dataset's per-frame pose (world_from_camera) of ``camera``: ``observation.extrinsics.<cam>`` (the
+    policy's pose input), else the simulator's ``sim.camera_extrinsics.<cam>``; neither is an error."""
+    keys = CameraKeys(camera)
+    for key in (keys.pose, keys.extrinsics):
+        if key in meta.features:
+            return key
+    raise KeyError(
+        f"moving the DA-CoT between cameras needs each camera's pose per frame: neither {keys.pose} nor "
+        f"{keys.extrinsics} is in the dataset (features: {sorted(meta.features)}); annotate in the "
+        f"camera's own frame (drop --reference_camera) or record the poses"
+    )
+
+
 @dataclass
 class EpisodeSourceConfig:
     """Where an episode's inputs are and how the missing ones are made."""
 
     camera: str = "front"  # the camera whose depth, K and masks are used
+    # the camera whose frame the DA-CoT is written in: the policy's reference (its first camera). None:
+    # --camera. Another camera: the annotation made from --camera is moved into its frame with both
+    # cameras' poses of each frame (world_from_camera: observation.extrinsics.<cam>, or the simulator's
+    # sim.camera_extrinsics.<cam>), so any camera's masks can annotate a policy of another first camera
+    reference_camera: str | None = None
     locator: str = "segmentation"  # "segmentation" (simulator masks) or "detector" (open-vocabulary)
     segmentation: SegmentationConfig = field(default_factory=SegmentationConfig)
     detector: DetectorConfig = field(default_factory=DetectorConfig)
@@ -221,6 +240,18 @@ class EpisodeBuilder:
                 place[t] = box_centre_point(found[1][0], points, ok)
             self.tick(f"detecting {t + 1}/{len(frames)}")
         return masks, place
+
+    def reference_from_camera(self, frames: list[dict]) -> np.ndarray | None:
+        """(T, 4, 4) from --camera's frame to --reference_camera's, inv(W_ref) W_cam per frame; None when
+        the annotation stays in --camera's frame."""
+        ref = self.cfg.reference_camera
+        if ref is None or ref == self.cfg.camera:
+            return None
+        W_ref, W_cam = (
+            np.stack([f[pose_key(self.meta, c)].numpy() for f in frames]).astype(np.float64)
+            for c in (ref, self.cfg.camera)
+        )
+        return np.linalg.inv(W_ref) @ W_cam
 
     def _world_from_camera(self, frames) -> np.ndarray | None:
         if self.ext_key not in frames[0]:

@@ -114,6 +114,22 @@ class DaCoT:
         return cls(**values)
 
 
+def in_frame(vectors: np.ndarray, target_from_source: np.ndarray) -> np.ndarray:
+    """DA-CoT vectors (T, D) of one camera's frame in another's: ``target_from_source`` (T, 4, 4) or (4, 4)
+    per frame. The centroid is a point (R c + t); every other field is a vector or, for a waypoint's
+    rotation ``rotvec(R_w R_t^T)``, the axis of a rotation in the camera frame, which turns with the frame
+    (rotvec(Q R_w R_t^T Q^T) = Q rotvec(R_w R_t^T)): R x for each of their 3-vectors. Validity does not
+    change."""
+    vectors = np.asarray(vectors, np.float64)
+    T = np.broadcast_to(np.asarray(target_from_source, np.float64), (len(vectors), 4, 4))
+    R, t = T[:, :3, :3], T[:, :3, 3]
+    blocks = vectors.reshape(len(vectors), -1, 3)  # every field is a whole number of 3-vectors
+    out = np.einsum("tij,tkj->tki", R, blocks)
+    c = SLICES["centroid"].start // 3
+    out[:, c] += t
+    return out.reshape(vectors.shape)
+
+
 def _fmt(x: float, decimals: int) -> str:
     text = f"{x:.{decimals}f}"
     return text[1:] if text.startswith("-") and float(text) == 0.0 else text  # no "-0.00"

@@ -3,6 +3,7 @@
     gstvla-annotate --dataset.repo_id=local/fetch --dataset.root=DIR --output_root=DIR2 \\
         [--locator=segmentation|detector] [--detector.name=google/owlv2-base-patch16-ensemble] \\
         [--depth.name=depth-anything/Depth-Anything-V2-Metric-Indoor-Large-hf] [--camera=front] \\
+        [--reference_camera=front] \\
         [--intrinsics.fovy=43.3 | --intrinsics.matrix='[[fx,0,cx],[0,fy,cy],[0,0,1]]'] [--in_place=true]
 
 Every frame of the output holds the input's features plus ``observation.dacot`` (33,) float32 and
@@ -29,8 +30,8 @@ from lerobot.configs import parser
 from tqdm import tqdm
 
 from lerobot_gstvla.dacot.annotator import AnnotatorConfig, annotate_episode
-from lerobot_gstvla.dacot.episodes import EpisodeBuilder, EpisodeSourceConfig
-from lerobot_gstvla.dacot.schema import DACOT_DIM, FIELDS, THOUGHTS
+from lerobot_gstvla.dacot.episodes import EpisodeBuilder, EpisodeSourceConfig, pose_key
+from lerobot_gstvla.dacot.schema import DACOT_DIM, FIELDS, THOUGHTS, in_frame
 from lerobot_gstvla.keys import (
     INFO_INTRINSICS,
     OBS_DACOT,
@@ -72,6 +73,14 @@ def output_features(meta, cfg: AnnotateConfig) -> tuple[dict, bool, bool]:
     depth_key, k_key, image_key = keys.depth, keys.intrinsics, keys.image
     if image_key not in meta.features:
         raise KeyError(f"--camera={cam}: {image_key} is not in the dataset; cameras: {meta.camera_keys}")
+    ref = cfg.reference_camera or cam
+    if ref != cam:
+        if CameraKeys(ref).image not in meta.features:
+            raise KeyError(
+                f"--reference_camera={ref}: {CameraKeys(ref).image} is not in the dataset; cameras: "
+                f"{meta.camera_keys}"
+            )
+        pose_key(meta, ref), pose_key(meta, cam)  # both poses, before anything is written
     feats = {}
     for name, ft in meta.features.items():
         if name in DEFAULT_FEATURES or name in (OBS_DACOT, OBS_DACOT_VALID):
@@ -113,7 +122,8 @@ def output_features(meta, cfg: AnnotateConfig) -> tuple[dict, bool, bool]:
         raise ValueError(f"the dataset already has K ({where}); drop --intrinsics.*")
     if add_k:
         feats[k_key] = {"dtype": "float32", "shape": (3, 3), "names": None}
-    feats[OBS_DACOT] = {"dtype": "float32", "shape": (DACOT_DIM,), "names": None}
+    # the camera whose frame the DA-CoT is in (the policy's reference camera)
+    feats[OBS_DACOT] = {"dtype": "float32", "shape": (DACOT_DIM,), "names": None, "info": {"frame": ref}}
     feats[OBS_DACOT_VALID] = {"dtype": "bool", "shape": (DACOT_DIM,), "names": None}
     return feats, add_depth, add_k
 
@@ -255,6 +265,9 @@ def annotate(cfg: AnnotateConfig) -> Path:
                 episode = builder.episode(frames)
                 t3 = time.perf_counter()
                 result = annotate_episode(episode, cfg.annotator)
+                moved = builder.reference_from_camera(frames)
+                if moved is not None:  # into the reference camera's frame
+                    result.vector = in_frame(result.vector, moved).astype(np.float32)
                 t4 = time.perf_counter()
                 for f, vec, ok in zip(frames, result.vector, result.valid, strict=True):
                     f[OBS_DACOT], f[OBS_DACOT_VALID] = torch.from_numpy(vec), torch.from_numpy(ok)
