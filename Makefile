@@ -37,10 +37,10 @@ format: $(STAMP)
 	$(VENV)/bin/ruff format .
 
 # the suite in TEST_WORKERS processes (pytest-xdist), each test file whole in one of them (module fixtures
-# are built once); TEST_WORKERS=1 runs it in this process
+# are built once), then the 25 slowest tests; TEST_WORKERS=1 runs it in this process
 TEST_WORKERS ?= 2
 test: $(STAMP)
-	$(PY) -m pytest -q $(if $(filter 1,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist=loadfile)
+	$(PY) -m pytest -q --durations=25 $(if $(filter 1,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist=loadfile)
 
 demo: $(STAMP)
 	$(VENV)/bin/gstvla-demo --output_dir=outputs/demo
