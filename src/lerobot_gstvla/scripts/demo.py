@@ -13,9 +13,10 @@
 ``--baseline=true`` also trains LeRobot's ACT (RGB + state; ACT cannot read depth) and two paper
 ablations (no DA-CoT; dense depth tokens instead of Gaussians) with the same number of optimizer steps,
 and evaluates them on the same seeds; ``--act=true`` adds ACT alone. Both read the same cameras
-(``--policy_cameras``, default every camera of ``--cameras``); ``--train_seed`` trains again. Every command is the real CLI a user runs; each one's output
-goes to ``<output_dir>/logs/<step>.log`` (the demo's own log: ``logs/demo.log``), and the terminal shows
-one progress bar per step (stderr) and the results table (stdout).
+(``--policy_cameras``, default every camera of ``--cameras``); ``--train_seed`` trains again. Every
+command is the real CLI a user runs; each one's output goes to ``<output_dir>/logs/<step>.log`` (the
+demo's own log: ``logs/demo.log``), and the terminal shows one progress bar per step (stderr) and the
+results table (stdout).
 
     gstvla-demo [--output_dir=outputs/demo] [--episodes=96] [--steps='[600,1200,600]'] [--baseline=true]
 """
