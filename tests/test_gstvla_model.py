@@ -203,7 +203,10 @@ def test_compiled_losses_equal_the_eager_ones():
     dispatch of the fast path): the same loss terms and gradients as eager on the same draws."""
     cfg = tiny_model_config(state_dim=S, action_dim=A)
     cfg.render = replace(cfg.render, fused=True)
-    cfg.expert = replace(cfg.expert, moe_dispatch="dense")
+    # one block of the language model and of the expert: the graph of every op the tiny preset compiles,
+    # at half the tracing and code generation of two blocks each
+    cfg.expert = replace(cfg.expert, moe_dispatch="dense", num_layers=1)
+    cfg.reasoning = replace(cfg.reasoning, lm_config={**cfg.reasoning.lm_config, "num_hidden_layers": 1})
     torch.manual_seed(0)
     m = GSTVLAModel(cfg).train()
     x = batch(m)
