@@ -223,16 +223,16 @@ class Demo:
     def env_flags(self) -> list[str]:
         """The simulator every command of the demo records, evaluates or replays: the tasks, at the image size."""
         c = self.cfg
-        cameras = [] if c.cameras == ["front"] else [f"--env.cameras=[{','.join(c.cameras)}]"]
+        scene = [] if c.cameras == ["front"] else [f"--env.cameras=[{','.join(c.cameras)}]"]
         if c.goal_marker_radius is not None:
-            cameras.append(f"--env.goal_marker_radius={c.goal_marker_radius}")
+            scene.append(f"--env.goal_marker_radius={c.goal_marker_radius}")
         return [
             "--env.type=gstvla_fetch",
             f"--env.task={c.tasks}",
             f"--env.observation_height={c.image_size}",
             f"--env.observation_width={c.image_size}",
             f"--env.state_velocity={str(c.state_velocity).lower()}",
-            *cameras,
+            *scene,
         ]
 
     @property
