@@ -1,4 +1,5 @@
-"""LeRobot EnvConfigs: ``--env.type=gstvla_fetch --env.task=<task>`` and ``--env.type=gstvla_libero``.
+"""LeRobot EnvConfigs: ``--env.type=gstvla_fetch --env.task=<task>``, ``--env.type=gstvla_libero`` and
+``--env.type=gstvla_metaworld`` (LeRobot's Meta-World with corner2's depth and K).
 
 The Fetch env's raw keys reach the policy as ``observation.images.front`` (RGB),
 ``observation.images.front_depth`` (metres, LeRobot's depth-camera key, renamed from the env's
@@ -28,6 +29,13 @@ from lerobot.configs.types import PipelineFeatureType
 from lerobot.envs.configs import EnvConfig
 from lerobot.processor import ObservationProcessorStep, PolicyProcessorPipeline, ProcessorStepRegistry
 
+from lerobot_gstvla.envs.metaworld_tasks import (
+    CAMERA as MW_CAMERA,
+    FPS as MW_FPS,
+    RENDER_PROFILES,
+    resolve as resolve_metaworld,
+    tasks_of as metaworld_tasks_of,
+)
 from lerobot_gstvla.envs.tasks import FPS, GOAL_MARKER_RADIUS, TASKS, check_cameras
 from lerobot_gstvla.keys import ACTION, OBS_DEPTH_TENSOR, OBS_STATE, CameraKeys
 
@@ -310,6 +318,74 @@ class GstvlaLiberoEnvConfig(EnvConfig):
         return rgbd_env_processors()
 
 
+METAWORLD_STATE_DIM = 4  # hand xyz and gripper opening, LeRobot's Meta-World state
+
+
+@EnvConfig.register_subclass("gstvla_metaworld")
+@dataclass
+class GstvlaMetaworldEnvConfig(EnvConfig):
+    """LeRobot's Meta-World (``--env.type=metaworld``) with corner2's metric depth and K:
+    :mod:`lerobot_gstvla.envs.metaworld`. Its keys: ``observation.images.corner2``,
+    ``observation.images.corner2_depth``, ``observation.intrinsics.corner2``, ``observation.state`` (4-D)."""
+
+    # Meta-World tasks or groups, comma-separated: LeRobot's difficulty groups (easy, medium, hard,
+    # very_hard), mt10, or task names (push-v3, or LeRobot's metaworld-push-v3)
+    task: str = "metaworld-push-v3"
+    fps: int = MW_FPS  # 80 Hz, as LeRobot's env
+    episode_length: int | None = None  # steps before truncation; None = Meta-World's 500
+    # rendered size; LeRobot's env renders 480 x 480 whatever it is asked
+    observation_height: int = 480
+    observation_width: int = 480
+    # "lerobot": Meta-World's render quality, frames equal to LeRobot's env; "fast": 2.3x faster frames
+    # (shadow map 1024, no multisampling), for recordings and evaluations that are made with it alike
+    render_profile: str = "lerobot"
+    render_mode: str = "rgb_array"
+    features: dict[str, PolicyFeature] = field(
+        default_factory=lambda: {
+            ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(4,)),
+            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(METAWORLD_STATE_DIM,)),
+        }
+    )
+    features_map: dict[str, str] = field(default_factory=lambda: rgbd_features_map(MW_CAMERA))
+
+    def __post_init__(self):
+        resolve_metaworld(self.task)  # an unknown task or group is an error naming the choices
+        if self.render_profile not in RENDER_PROFILES:
+            raise ValueError(f"--env.render_profile={self.render_profile!r}; use one of {RENDER_PROFILES}")
+        hw = (self.observation_height, self.observation_width)
+        self.features[f"pixels/{MW_CAMERA}"] = PolicyFeature(type=FeatureType.VISUAL, shape=(*hw, 3))
+        self.features[f"depth.{MW_CAMERA}"] = PolicyFeature(type=FeatureType.VISUAL, shape=(*hw, 1))
+        self.features[f"intrinsics.{MW_CAMERA}"] = PolicyFeature(type=FeatureType.STATE, shape=(3, 3))
+
+    @property
+    def groups(self) -> dict[str, list[str]]:
+        """{name as given: [task, ...]}: the groups lerobot-eval reports."""
+        return resolve_metaworld(self.task)
+
+    @property
+    def tasks(self) -> list[str]:
+        return metaworld_tasks_of(self.task)
+
+    @property
+    def gym_kwargs(self) -> dict:
+        return {
+            "observation_height": self.observation_height,
+            "observation_width": self.observation_width,
+            "render_profile": self.render_profile,
+            "episode_length": self.episode_length,
+            "render_mode": self.render_mode,
+        }
+
+    def sim_settings(self) -> dict[str, Any]:
+        features = rgbd_sim_features(
+            MW_CAMERA, self.observation_height, self.observation_width, METAWORLD_STATE_DIM, 4
+        )
+        return envhub_settings(self, "metaworld", {"groups": self.groups, **self.gym_kwargs}, features)
+
+    def get_env_processors(self):
+        return rgbd_env_processors()
+
+
 def make_envs(env: str, n_envs: int, **kwargs) -> dict[str, dict[int, gym.vector.VectorEnv]]:
     """``{task: {task_id: SyncVectorEnv}}`` of n_envs envs each, for LeRobot's EnvHub integration.
 
@@ -350,7 +426,15 @@ def make_envs(env: str, n_envs: int, **kwargs) -> dict[str, dict[int, gym.vector
                 for tid in _select_task_ids(len(suite.tasks), task_ids)
             }
         return out
-    raise ValueError(f"env={env!r}: this package's envs are 'fetch' and 'libero'")
+    if env == "metaworld":  # LeRobot's layout: {group: {index in the group: env}}
+        from lerobot_gstvla.envs.metaworld import GstvlaMetaworldEnv
+
+        groups = kwargs.pop("groups")
+        return {
+            group: {i: _sync([partial(GstvlaMetaworldEnv, t, **kwargs)] * n_envs) for i, t in enumerate(tasks)}
+            for group, tasks in groups.items()
+        }
+    raise ValueError(f"env={env!r}: this package's envs are 'fetch', 'libero' and 'metaworld'")
 
 
 def _sync(fns: list) -> gym.vector.SyncVectorEnv:

@@ -1,7 +1,10 @@
-"""``gstvla-record``: record scripted-expert demonstrations of a Fetch RGB-D task as a LeRobotDataset v3.
+"""``gstvla-record``: record scripted-expert demonstrations of a Fetch RGB-D task, or of Meta-World with
+its own scripted policies, as a LeRobotDataset v3.
 
     gstvla-record --env.type=gstvla_fetch --env.task=pick_place --episodes=50 \\
         --dataset.repo_id=local/fetch_pick_place --dataset.root=DIR
+    gstvla-record --env.type=gstvla_metaworld --env.task=mt10 --episodes=100 \\
+        --dataset.repo_id=local/mt10 --dataset.root=DIR    # layout: scripts/record_metaworld.py
 
 Every frame holds the policy inputs (RGB; depth as LeRobot's recorder writes a RealSense,
 ``observation.images.<cam>_depth`` in uint16 millimetres with 0 = invalid; intrinsics; state), the expert's action, the instruction as the task, and the simulator ground truth that offline
@@ -71,7 +74,7 @@ from tqdm import tqdm
 
 import lerobot_policy_gstvla  # noqa: F401  (registers --env.type=gstvla_fetch)
 from lerobot_gstvla.depth import depth_as_recorded
-from lerobot_gstvla.envs.configs import CAMERA, GstvlaFetchEnvConfig
+from lerobot_gstvla.envs.configs import CAMERA, GstvlaFetchEnvConfig, GstvlaMetaworldEnvConfig
 from lerobot_gstvla.envs.experts import make_expert
 from lerobot_gstvla.envs.fetch import GstvlaFetchEnv
 from lerobot_gstvla.envs.tasks import FPS, GOAL_MARKER_RADIUS
@@ -299,7 +302,9 @@ def task_cycle(tasks: list[str], weights: dict[str, int]) -> list[int]:
     return [i for i, t in enumerate(tasks) for _ in range(weights.get(t, 1))]
 
 
-def _open_dataset(cfg: RecordConfig, envs: list[GstvlaFetchEnv], root: Path | None) -> EpisodeWriter:
+def _open_dataset(
+    cfg: RecordConfig, features: dict, root: Path | None, fps: int = FPS, robot_type: str = "fetch"
+) -> EpisodeWriter:
     """Create the dataset, or resume it (the settings must match); the writer's entries are the kept seeds."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.utils.constants import HF_LEROBOT_HOME
@@ -307,10 +312,10 @@ def _open_dataset(cfg: RecordConfig, envs: list[GstvlaFetchEnv], root: Path | No
     def create(root: Path):
         return LeRobotDataset.create(
             cfg.dataset.repo_id,
-            FPS,
-            dataset_features(envs, cfg.segmentation, cfg.dataset.video),
+            fps,
+            features,
             root=root,
-            robot_type="fetch",
+            robot_type=robot_type,
             use_videos=cfg.dataset.video,
             image_writer_threads=cfg.dataset.image_writer_threads,
         )
@@ -393,19 +398,61 @@ def run_episode(
 @parser.wrap()
 def record(cfg: RecordConfig) -> Path:
     """Record until the dataset holds ``cfg.episodes`` episodes; returns the dataset root."""
-    if not isinstance(cfg.env, GstvlaFetchEnvConfig):
+    if isinstance(cfg.env, GstvlaMetaworldEnvConfig):
+        from lerobot_gstvla.envs.metaworld import GstvlaMetaworldEnv
+        from lerobot_gstvla.scripts import record_metaworld
+
+        unsupported = {
+            "--policy.path": cfg.policy is not None,
+            "--hold_steps": cfg.hold_steps > 0,
+            "--action_noise": cfg.action_noise > 0,
+        }
+        if any(unsupported.values()):
+            raise ValueError(
+                f"--env.type=gstvla_metaworld records Meta-World's scripted policies as they act: drop "
+                f"{[k for k, v in unsupported.items() if v]}"
+            )
+        tasks = list(cfg.env.tasks)
+        envs = [GstvlaMetaworldEnv(t, **cfg.env.gym_kwargs) for t in tasks]
+
+        def episode(i: int, seed: int, stop: StopRequest):
+            return record_metaworld.run_episode(envs[i], seed, stop)
+
+        features = record_metaworld.dataset_features(envs[0], cfg.dataset.video)
+        fps, robot_type = cfg.env.fps, record_metaworld.ROBOT_TYPE
+    elif isinstance(cfg.env, GstvlaFetchEnvConfig):
+        if cfg.env.obs_type != "pixels_depth_agent_pos":
+            raise ValueError("--env.obs_type must be pixels_depth_agent_pos to record images and depth")
+        tasks = list(cfg.env.tasks)
+        envs = [GstvlaFetchEnv(t, **cfg.env.gym_kwargs) for t in tasks]
+        n_objects = max(e.scene.n_objects for e in envs)
+        driver = PolicyDriver(cfg.policy, cfg.env) if cfg.policy is not None else None
+
+        def episode(i: int, seed: int, stop: StopRequest):
+            return run_episode(
+                envs[i],
+                tasks[i],
+                seed,
+                cfg.segmentation,
+                stop,
+                n_objects,
+                cfg.hold_steps,
+                cfg.action_noise,
+                driver,
+                cfg.expert_fraction,
+                cfg.recovery_steps,
+            )
+
+        features = dataset_features(envs, cfg.segmentation, cfg.dataset.video)
+        fps, robot_type = FPS, "fetch"
+    else:
         raise ValueError(
-            f"--env.type={cfg.env.type}: gstvla-record has scripted experts only for --env.type=gstvla_fetch"
+            f"--env.type={cfg.env.type}: gstvla-record has scripted experts for --env.type=gstvla_fetch and "
+            "--env.type=gstvla_metaworld"
         )
-    if cfg.env.obs_type != "pixels_depth_agent_pos":
-        raise ValueError("--env.obs_type must be pixels_depth_agent_pos to record images and depth")
-    tasks = list(cfg.env.tasks)
     cycle = task_cycle(tasks, cfg.task_weights)
-    envs = [GstvlaFetchEnv(t, **cfg.env.gym_kwargs) for t in tasks]
-    n_objects = max(e.scene.n_objects for e in envs)
-    driver = PolicyDriver(cfg.policy, cfg.env) if cfg.policy is not None else None
     try:
-        writer = _open_dataset(cfg, envs, cfg.dataset.root)
+        writer = _open_dataset(cfg, features, cfg.dataset.root, fps, robot_type)
         root = Path(writer.ds.root)
         max_attempts = cfg.max_attempts or 2 * cfg.episodes + 10
         kept, tried = writer.episodes, writer.progress["tried_seeds"]
@@ -421,19 +468,7 @@ def record(cfg: RecordConfig) -> Path:
                 while len(writer.entries) < cfg.episodes and len(tried) < max_attempts and not stop.requested:
                     seed = cfg.seed + len(tried)
                     i = cycle[len(writer.entries) % len(cycle)]  # kept episodes cycle through the tasks
-                    frames, success = run_episode(
-                        envs[i],
-                        tasks[i],
-                        seed,
-                        cfg.segmentation,
-                        stop,
-                        n_objects,
-                        cfg.hold_steps,
-                        cfg.action_noise,
-                        driver,
-                        cfg.expert_fraction,
-                        cfg.recovery_steps,
-                    )
+                    frames, success = episode(i, seed, stop)
                     if frames is None:
                         break  # stopped mid-episode: nothing of it was written
                     # shorter episodes are not kept: [] when the policy ended the episode before the
@@ -460,7 +495,10 @@ def record(cfg: RecordConfig) -> Path:
                 root,
             )
             raise SystemExit(130)
-        elif len(kept) < cfg.episodes:
+        failed = len(tried) - len(kept)
+        if failed and not cfg.keep_failed:
+            logging.info("%d of %d episodes the expert did not finish were not kept", failed, len(tried))
+        if len(kept) < cfg.episodes:
             raise RuntimeError(
                 f"only {len(kept)} successful episodes in {len(tried)} attempts (--max_attempts); "
                 f"the dataset in {root} is valid and can be resumed"
