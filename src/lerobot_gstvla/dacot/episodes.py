@@ -25,8 +25,17 @@ from lerobot_gstvla.dacot.locators import (
     box_centre_point,
     parse_instruction,
 )
+from lerobot_gstvla.dacot.state import StateEpisode
 from lerobot_gstvla.depth import metric_depth
-from lerobot_gstvla.keys import INFO_INTRINSICS, SIM_EE_POSE, SIM_GOAL, SIM_GRIPPER_OPEN, CameraKeys
+from lerobot_gstvla.keys import (
+    INFO_INTRINSICS,
+    SIM_EE_POSE,
+    SIM_GOAL,
+    SIM_GRIPPER_OPEN,
+    SIM_OBJECT_POSES,
+    SIM_TARGET_OBJECT,
+    CameraKeys,
+)
 
 
 @dataclass
@@ -98,7 +107,9 @@ class EpisodeSourceConfig:
     # cameras' poses of each frame (world_from_camera: observation.extrinsics.<cam>, or the simulator's
     # sim.camera_extrinsics.<cam>), so any camera's masks can annotate a policy of another first camera
     reference_camera: str | None = None
-    locator: str = "segmentation"  # "segmentation" (simulator masks) or "detector" (open-vocabulary)
+    # "segmentation" (simulator masks), "detector" (open-vocabulary) or "state" (the simulator's object,
+    # goal and end-effector positions, no image: the Meta-World recordings; dacot/state.py)
+    locator: str = "segmentation"
     segmentation: SegmentationConfig = field(default_factory=SegmentationConfig)
     detector: DetectorConfig = field(default_factory=DetectorConfig)
     depth: DepthConfig = field(default_factory=DepthConfig)
@@ -177,7 +188,42 @@ class EpisodeBuilder:
         if cfg.locator == "detector":
             d = cfg.detector
             return DetectorLocator(d.name, d.threshold, d.ring_fraction, d.min_height_m, d.device)
-        raise ValueError(f"--locator={cfg.locator!r}: expected 'segmentation' or 'detector'")
+        if cfg.locator == "state":
+            missing = [
+                k
+                for k in (cfg.demo.ee_key, SIM_OBJECT_POSES, SIM_GOAL, SIM_TARGET_OBJECT, self.ext_key)
+                if k not in feats
+            ]
+            if missing:
+                raise KeyError(
+                    f"--locator=state reads the simulator's state, and the dataset lacks {missing}: record "
+                    "it with gstvla-record, or use --locator=segmentation / detector"
+                )
+            return None
+        raise ValueError(f"--locator={cfg.locator!r}: expected 'segmentation', 'detector' or 'state'")
+
+    def state_episode(self, frames: list[dict]) -> StateEpisode:
+        """The simulator's ground truth of one episode (``--locator=state``), world frame."""
+        from lerobot_gstvla.envs.poses import quat_to_mat
+
+        def stack(key: str) -> np.ndarray:
+            return np.stack([f[key].numpy() for f in frames]).astype(np.float64)
+
+        ee = stack(self.cfg.demo.ee_key)
+        gripper_key = self.cfg.demo.gripper_key
+        return StateEpisode(
+            ee_pos=ee[:, :3],
+            ee_rot=np.stack([quat_to_mat(q) for q in ee[:, 3:7]]),
+            gripper=(
+                stack(gripper_key).reshape(len(ee), -1)[:, self.cfg.demo.gripper_index]
+                if gripper_key
+                else np.ones(len(ee))
+            ),
+            object_pos=stack(SIM_OBJECT_POSES).reshape(len(ee), -1)[:, :3],
+            goal=stack(SIM_GOAL),
+            world_from_camera=stack(self.ext_key),
+            target_is_place=bool(frames[0][SIM_TARGET_OBJECT].item() < 0),
+        )
 
     def add_depth_and_k(self, frames: list[dict]) -> None:
         if self.expert is not None:

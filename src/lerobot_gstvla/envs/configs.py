@@ -431,7 +431,9 @@ def make_envs(env: str, n_envs: int, **kwargs) -> dict[str, dict[int, gym.vector
 
         groups = kwargs.pop("groups")
         return {
-            group: {i: _sync([partial(GstvlaMetaworldEnv, t, **kwargs)] * n_envs) for i, t in enumerate(tasks)}
+            group: {
+                i: _sync([partial(GstvlaMetaworldEnv, t, **kwargs)] * n_envs) for i, t in enumerate(tasks)
+            }
             for group, tasks in groups.items()
         }
     raise ValueError(f"env={env!r}: this package's envs are 'fetch', 'libero' and 'metaworld'")

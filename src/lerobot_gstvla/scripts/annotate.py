@@ -1,7 +1,7 @@
 """``gstvla-annotate``: write DA-CoT targets (and, where missing, metric depth and K) into a LeRobotDataset.
 
     gstvla-annotate --dataset.repo_id=local/fetch --dataset.root=DIR --output_root=DIR2 \\
-        [--locator=segmentation|detector] [--detector.name=google/owlv2-base-patch16-ensemble] \\
+        [--locator=segmentation|detector|state] [--detector.name=google/owlv2-base-patch16-ensemble] \\
         [--depth.name=depth-anything/Depth-Anything-V2-Metric-Indoor-Large-hf] [--camera=front] \\
         [--reference_camera=front] \\
         [--intrinsics.fovy=43.3 | --intrinsics.matrix='[[fx,0,cx],[0,fy,cy],[0,0,1]]'] [--in_place=true]
@@ -32,6 +32,7 @@ from tqdm import tqdm
 from lerobot_gstvla.dacot.annotator import AnnotatorConfig, annotate_episode
 from lerobot_gstvla.dacot.episodes import EpisodeBuilder, EpisodeSourceConfig, pose_key
 from lerobot_gstvla.dacot.schema import DACOT_DIM, FIELDS, THOUGHTS, in_frame
+from lerobot_gstvla.dacot.state import StateAnnotatorConfig, annotate_state_episode
 from lerobot_gstvla.keys import (
     INFO_INTRINSICS,
     OBS_DACOT,
@@ -60,6 +61,7 @@ class AnnotateConfig(EpisodeSourceConfig):
     output_repo_id: str | None = None  # id written into the output; None = the input's
     in_place: bool = False  # replace the input root, keeping it as <root>.bak
     annotator: AnnotatorConfig = field(default_factory=AnnotatorConfig)
+    state: StateAnnotatorConfig = field(default_factory=StateAnnotatorConfig)  # --locator=state's thresholds
     commit_every: int = COMMIT_EVERY  # episodes per durable commit: a kill loses at most the ones in memory
 
 
@@ -262,9 +264,14 @@ def annotate(cfg: AnnotateConfig) -> Path:
                 t1 = time.perf_counter()
                 builder.add_depth_and_k(frames)
                 t2 = time.perf_counter()
-                episode = builder.episode(frames)
-                t3 = time.perf_counter()
-                result = annotate_episode(episode, cfg.annotator)
+                if cfg.locator == "state":
+                    episode = builder.state_episode(frames)
+                    t3 = time.perf_counter()
+                    result = annotate_state_episode(episode, cfg.state)
+                else:
+                    episode = builder.episode(frames)
+                    t3 = time.perf_counter()
+                    result = annotate_episode(episode, cfg.annotator)
                 moved = builder.reference_from_camera(frames)
                 if moved is not None:  # into the reference camera's frame
                     result.vector = in_frame(result.vector, moved).astype(np.float32)
