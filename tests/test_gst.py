@@ -129,13 +129,29 @@ def test_average_pooling_is_the_mean_of_contiguous_token_groups():
     assert torch.allclose(out.pooled[:, 3], out.raw_tokens[:, 12:].mean(1), atol=1e-6)
 
 
-@pytest.mark.parametrize("token_type,extra", [("point", 36), ("surface_normal", 39), ("dense_depth", 16)])
+@pytest.mark.parametrize(
+    "token_type,extra", [("point", 36), ("surface_normal", 39), ("dense_depth", 16), ("rgb", 36)]
+)
 def test_alternative_token_types(token_type, extra):
     gst = make(replace(SMALL, token_type=token_type))
     assert gst.token_proj.in_features == C + extra
     out = gst(*inputs())
     assert out.field is None and out.pooled.shape == (2, 8, 32)
     assert torch.isfinite(out.pooled).all()
+
+
+def test_rgb_tokens_read_no_depth():
+    gst = make(replace(SMALL, token_type="rgb"))
+    feats, depth, K = inputs()
+    out = gst(feats, depth, K)
+    depth[:, :, :16] = 0.0  # half the image without depth, the rest moved 3 m away
+    depth[:, :, 16:] += 3.0
+    again = gst(feats, depth, K)
+    assert out.raw_mask.all() and again.raw_mask.all()
+    assert torch.equal(out.raw_tokens, again.raw_tokens) and torch.equal(out.pooled, again.pooled)
+    # each token is W_tok [F_k; learned 2D position_k]
+    expected = gst.token_proj(torch.cat([feats, gst.pos_embed.expand(2, -1, -1)], -1))
+    assert torch.allclose(out.raw_tokens, expected, atol=1e-6)
 
 
 def test_dense_depth_tokens_see_the_patch_depth():

@@ -90,7 +90,8 @@ class GSTConfig:
     learn_offset: bool = True  # False: mu = 0, centroids pinned to the depth anchors
     isotropic: bool = False  # True: sigma_x = sigma_y = sigma_z
     # Representation ablation: "gaussian" (the method), "dense_depth" (depth scalars binned into
-    # N_g regions), "surface_normal" (per-patch normals), "point" (positions only).
+    # N_g regions), "surface_normal" (per-patch normals), "point" (positions only); beyond the paper,
+    # "rgb" (no depth read: image features and a learned 2D position, no L_depth).
     token_type: str = "gaussian"
     # Soft bound of the residual offset mu (metres): mu = m tanh(raw / m), the identity for small
     # offsets. Decision (the paper gives no bound): unbounded offsets let training park transparent

@@ -11,7 +11,9 @@ From frozen patch features F_sem (B, N_p, C), metric depth D (B, 1, H, W) and in
 5. attention pooling with N_g learned queries: Z = softmax(Q K^T / sqrt(d)) V.
 
 Patches with no valid depth pixel are invalid: they are excluded from pooling and rendering and
-their tokens are zero. Every ablation of the paper's GST tables is a field of ``GSTConfig``.
+their tokens are zero. Every ablation of the paper's GST tables is a field of ``GSTConfig``; beyond them,
+``token_type="rgb"`` reads no depth at all (every patch's features and a learned 2D position, no
+L_depth): the same model without depth.
 
 Several cameras (beyond the paper, docs/method.md §9): each camera's patches are lifted with its own
 depth and K into Gaussians in its own frame (the field, which L_depth renders per camera); with the
@@ -32,7 +34,7 @@ import torch.nn.functional as F
 from .config import GSTConfig
 from .geometry import backproject, patch_anchors, patch_normals, transform_points
 
-TOKEN_TYPES = ("gaussian", "dense_depth", "surface_normal", "point")
+TOKEN_TYPES = ("gaussian", "dense_depth", "surface_normal", "point", "rgb")
 # Side of the square grid of depth bins per patch in the dense-depth token ablation.
 DENSE_DEPTH_BINS = 4
 
@@ -196,13 +198,14 @@ class GaussianSpatialTokenizer(nn.Module):
             self.param_head = mlp([feature_dim, *cfg.mlp_hidden, 7])  # f_theta -> [mu, sigma, alpha_hat]
         if self.has_gaussians and cfg.learn_opacity:  # absent in the alpha = 1 ablation (no unused weights)
             self.opacity_head = mlp([len(cfg.pyramid_scales) * feature_dim, cfg.opacity_hidden, 1])  # f_exp
-        if cfg.position_encoding == "learned2d":
+        if cfg.position_encoding == "learned2d" or cfg.token_type == "rgb":
             self.pos_embed = nn.Parameter(torch.randn(num_patches, pe_dim) * 0.02)
         extra = {
             "gaussian": pe_dim + 3 + 1,  # PPE(c), sigma, alpha
             "point": pe_dim,  # PPE(p) only
             "surface_normal": pe_dim + 3,  # PPE(p), normal
             "dense_depth": DENSE_DEPTH_BINS**2,  # log-depth bins of the patch, no 3D position
+            "rgb": pe_dim,  # a learned 2D position only: no depth at all
         }[cfg.token_type]
         self.token_proj = nn.Linear(feature_dim + extra, cfg.token_dim)  # W_tok
         if cfg.pooling == "attention":
@@ -276,8 +279,11 @@ class GaussianSpatialTokenizer(nn.Module):
             if T is not None:
                 normals = normals @ T[:, :3, :3].transpose(1, 2)
             extra = [self.position_code(positions), normals]
-        else:  # dense_depth
+        elif t == "dense_depth":
             extra = [self.depth_bins(depth, pix_valid)]
+        else:  # rgb: the image features of every patch and where it is in the image, the depth unread
+            valid = torch.ones_like(valid)
+            extra = [self.pos_embed.expand(BV, -1, -1)]
         # Geometry (anchors, means, Fourier codes) stays float32; tokens take the features' dtype (bf16 runs).
         extra = torch.cat([e.to(features.dtype) for e in extra], dim=-1)  # (BV, N_p, extra)
         # W_tok [F_k; extra_k]: (BV, N_p, d_g)
