@@ -39,6 +39,7 @@ import draccus
 from tqdm import tqdm
 
 from lerobot_gstvla.keys import OBS_DACOT, OBS_DACOT_VALID, SIM_SEGMENTATION, CameraKeys
+from lerobot_gstvla.scripts.demo_suites import Suite, difficulty_groups, suite
 
 REPO_CONFIGS = Path(__file__).resolve().parents[3] / "policies_config"
 # disjoint seed ranges: train / DAgger / held-out / eval
@@ -58,16 +59,20 @@ QUIET_ENV = {"HF_DATASETS_DISABLE_PROGRESS_BARS": "1", "HF_HUB_DISABLE_PROGRESS_
 @dataclass
 class DemoConfig:
     output_dir: str = "outputs/demo"
-    tasks: str = "reach,push,pick_place,pick_color"
-    # training demonstrations, cycling through the tasks. At the same 2400 steps, 48 / 96 / 192 episodes
-    # gave a held-out L_flow of 0.71-0.74 / 0.57 / 0.35 and parse 87-92 / 95 / 97 percent (docs/experiments.md,
-    # experiments.compare); recording and annotation scale with it (3.5 min for 48 on the idle 2-core CPU)
-    episodes: int = 96
+    # the benchmark (scripts/demo_suites.py): "fetch" (this package's Fetch RGB-D tasks) or "metaworld"
+    # (LeRobot's Meta-World with corner2's depth, MT10 by default); it sets the defaults marked "suite's"
+    suite: str = "fetch"
+    tasks: str | None = None  # None: the suite's (Fetch: reach,push,pick_place,pick_color; Meta-World: mt10)
+    # training demonstrations, cycling through the tasks; None: the suite's (Fetch 96, Meta-World 150). On
+    # Fetch, at the same 2400 steps, 48 / 96 / 192 episodes gave a held-out L_flow of 0.71-0.74 / 0.57 / 0.35
+    # and parse 87-92 / 95 / 97 percent (docs/experiments.md, experiments.compare); recording and annotation
+    # scale with it (3.5 min for 48 on the idle 2-core CPU)
+    episodes: int | None = None
     # episodes of a task per cycle (gstvla-record --task_weights; the others: 1). '{reach: 4}' with 84
     # episodes gives reach 22 percent of the frames instead of 7 percent: measured, reach stayed at 35 percent
     # (docs/experiments.md)
     task_weights: dict[str, int] = field(default_factory=dict)
-    heldout_episodes: int = 8  # demonstrations for the DA-CoT accuracy (never trained on)
+    heldout_episodes: int | None = None  # demonstrations for the DA-CoT accuracy (never trained on); suite's
     # training demonstrations only (gstvla-record's docs): frames after the success step with the expert
     # holding, and noise on the executed displacement with the expert's clean action recorded. Off: at
     # this budget 5 hold steps with 0.2 noise lowered success from 20 percent to 12.5 percent (docs/experiments.md, measured)
@@ -85,6 +90,9 @@ class DemoConfig:
     # the env's goal marker radius (--env.goal_marker_radius): the reach goal drawn larger, up to the 5 cm
     # region that counts as success; drawn only, success unchanged. None: the env's default (2 cm)
     goal_marker_radius: float | None = None
+    # Meta-World's render quality (--env.render_profile): "fast" (2.3x faster frames, recorded and
+    # evaluated alike) or "lerobot" (frames equal to LeRobot's env and lerobot/metaworld_mt50)
+    render_profile: str = "fast"
     image_size: int = 128  # recorded resolution (the tiny preset's model resolution); RGB stored as PNG
     # frames, not video: random access to video frames costs more than a training step here
     # optimizer steps of stages 1, 2, 3: 0.43-0.49 s each at batch 16 on a 2-core CPU (about 19 min in all);
@@ -104,7 +112,9 @@ class DemoConfig:
     # and the same 80 seeds it changed overall success by +5, +11, -3, -1 points (docs/experiments.md),
     # within the spread, at 5x the inferences, so the demo keeps the tiny preset's 5
     n_action_steps: int = 5
-    eval_episodes: int = 20  # per task, on the same seeds for every policy (95 percent Wilson interval)
+    # per task, on the same seeds for every policy (95 percent Wilson interval); None: the suite's (Fetch
+    # 20, Meta-World 10, LeRobot's protocol for it)
+    eval_episodes: int | None = None
     # first evaluation seed (each task's episodes take the seeds from here on); 100000+ chose every lever
     # of docs/experiments.md, so a claim is checked on a range no earlier run was evaluated on
     eval_seed: int = EVAL_SEED
@@ -112,8 +122,14 @@ class DemoConfig:
     episode_length: int | None = None  # None: each task's own time limit (evaluation and DAgger rollouts)
     cot_frames: int = 40  # held-out frames for DA-CoT accuracy and latency
     loss_frames: int = 160  # frames of the training and of the held-out set for the final loss terms
-    baseline: bool = False  # also ACT and the no-DA-CoT / dense-depth ablations
+    # also the baselines: Fetch, ACT and the no-DA-CoT / dense-depth ablations; Meta-World, ACT, Diffusion
+    # Policy and GST-VLA without depth (--no_depth)
+    baseline: bool = False
     act: bool = False  # also LeRobot's ACT (RGB + state) on the same cameras (--baseline includes it)
+    diffusion: bool = False  # also LeRobot's Diffusion Policy (RGB + state; Meta-World's --baseline has it)
+    # also GST-VLA reading no depth (--policy.gst.token_type=rgb: image features and a learned 2D position,
+    # no L_depth), the same recipe otherwise: does depth help? (Meta-World's --baseline has it)
+    no_depth: bool = False
     # lerobot-train's --seed of every training (LeRobot's default 1000): a second training of the same
     # recipe on the same recording (weights' initialisation, batch order, flow-matching noise)
     train_seed: int = 1000
@@ -139,6 +155,30 @@ class DemoConfig:
     resume: bool = True  # reuse finished steps found in output_dir
 
     def __post_init__(self) -> None:
+        s = suite(self.suite)
+        self.tasks = self.tasks or s.tasks
+        self.episodes = self.episodes if self.episodes is not None else s.episodes
+        self.heldout_episodes = (
+            self.heldout_episodes if self.heldout_episodes is not None else s.heldout_episodes
+        )
+        self.eval_episodes = self.eval_episodes if self.eval_episodes is not None else s.eval_episodes
+        if not s.fetch_scene:
+            fetch_only = {
+                "--cameras": self.cameras != ["front"],
+                "--policy_cameras": bool(self.policy_cameras),
+                "--goal_marker_radius": self.goal_marker_radius is not None,
+                "--state_velocity": not self.state_velocity,
+                "--hold_steps": self.hold_steps > 0,
+                "--action_noise": self.action_noise > 0,
+                "--dagger_episodes": self.dagger_episodes > 0,
+                "--scene_fraction": self.scene_fraction > 0,
+            }
+            given = [k for k, v in fetch_only.items() if v]
+            if given:
+                raise ValueError(
+                    f"--suite={self.suite}: {given} are flags of the Fetch suite only; drop them"
+                )
+            self.cameras = [s.camera]
         unknown = [cam for cam in self.policy_cameras if cam not in self.cameras]
         if unknown:
             raise ValueError(
@@ -220,9 +260,21 @@ class Demo:
             bar.refresh()
         self.timings[name] = time.perf_counter() - start
 
+    @property
+    def suite(self) -> Suite:
+        return suite(self.cfg.suite)
+
     def env_flags(self) -> list[str]:
         """The simulator every command of the demo records, evaluates or replays: the tasks, at the image size."""
         c = self.cfg
+        if not self.suite.fetch_scene:
+            return [
+                f"--env.type={self.suite.env_type}",
+                f"--env.task={c.tasks}",
+                f"--env.observation_height={c.image_size}",
+                f"--env.observation_width={c.image_size}",
+                f"--env.render_profile={c.render_profile}",
+            ]
         scene = [] if c.cameras == ["front"] else [f"--env.cameras=[{','.join(c.cameras)}]"]
         if c.goal_marker_radius is not None:
             scene.append(f"--env.goal_marker_radius={c.goal_marker_radius}")
@@ -267,11 +319,9 @@ class Demo:
 
     def record(self) -> None:
         c = self.cfg
-        coverage = [
-            f"--hold_steps={c.hold_steps}",
-            f"--action_noise={c.action_noise}",
-            f"--task_weights={json.dumps(c.task_weights)}",
-        ]
+        coverage = [f"--task_weights={json.dumps(c.task_weights)}"]
+        if self.suite.fetch_scene:
+            coverage += [f"--hold_steps={c.hold_steps}", f"--action_noise={c.action_noise}"]
         for name, episodes, seed, extra in (
             ("train_raw", c.episodes, DEMO_SEED, coverage),
             ("heldout_raw", c.heldout_episodes, HELDOUT_SEED, []),
@@ -301,6 +351,7 @@ class Demo:
                 *self.data(f"{name}_raw"),
                 f"--output_root={annotated}",
                 f"--output_repo_id=local/{name}",
+                *self.suite.annotate_flags,
             ],
             done=annotated / "meta" / "info.json",
         )
@@ -352,6 +403,9 @@ class Demo:
         """Training copy without the (H, W) segmentation masks: LeRobot decodes every column of the 10
         frames of an action chunk, and the masks make each sample about 3x slower to load."""
         if (dst / "meta" / "info.json").exists():
+            return
+        if not self.suite.segmentation:  # no masks recorded: the annotated dataset trains as it is
+            dst.symlink_to(src.name)
             return
         from lerobot.datasets.dataset_tools import remove_feature
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -453,9 +507,10 @@ class Demo:
         )
         return last_checkpoint(run_dir)
 
-    def train_act(self) -> Path:
-        """LeRobot's ACT on the same frames, RGB + state only: ACT reads every image feature as RGB (so no
-        depth) and would normalise any other observation.* array as if it were state."""
+    def rgb_dataset(self) -> str:
+        """The training frames as LeRobot's RGB policies read them, RGB + state only: ACT and Diffusion
+        Policy read every image feature as RGB (so no depth) and would normalise any other observation.*
+        array as if it were state. Returns the dataset's name."""
         cameras = self.policy_cameras
         name = "train_rgb" if cameras == self.cfg.cameras else f"train_rgb_{'_'.join(cameras)}"
         rgb = self.out / "data" / name
@@ -474,9 +529,16 @@ class Demo:
                         keys.pose,
                         *([] if cam in cameras else [keys.image]),
                     ]
+                drop += [k for k in ds.meta.features if k.startswith("sim.")]  # ground truth, not inputs
                 remove_feature(
                     ds, [k for k in drop if k in ds.meta.features], output_dir=rgb, repo_id=f"local/{name}"
                 )
+        return name
+
+    def train_act(self) -> Path:
+        """LeRobot's ACT on the same frames, RGB + state (:meth:`rgb_dataset`), as many optimizer steps as
+        GST-VLA's three stages."""
+        name = self.rgb_dataset()
         run_dir = self.out / "train" / "act"
         steps = sum(self.cfg.steps)
         # Fitted to these short episodes and this budget, as GST-VLA is: the same chunk (10) and executed
@@ -498,6 +560,39 @@ class Demo:
                 *self.data(name),
                 "--trackio.enable=false",
                 *self.train_flags(steps, run_dir),
+            ],
+            done=last_checkpoint(run_dir) / "model.safetensors",
+        )
+        return last_checkpoint(run_dir)
+
+    def train_diffusion(self) -> Path:
+        """LeRobot's Diffusion Policy on the same frames, RGB + state, as many optimizer steps as GST-VLA."""
+        name = self.rgb_dataset()
+        run_dir = self.out / "train" / "diffusion"
+        crop = max(self.cfg.image_size * 7 // 8, 8)
+        # Diffusion Policy's own recipe (Chi et al. 2023) scaled to this budget: 2 observed frames, a
+        # 16-step horizon of which 8 are executed, a random crop of 7/8 of the image, the U-Net's
+        # (256, 512, 1024) widths; a randomly initialised ResNet-18 (no ImageNet download offline); DDIM
+        # with 10 denoising steps at inference (DDPM's 100 would cost 10x the evaluation on a CPU)
+        self.run(
+            "train_diffusion",
+            [
+                str(self.bin / "lerobot-train"),
+                "--policy.type=diffusion",
+                "--policy.device=cpu",
+                "--policy.push_to_hub=false",
+                "--policy.pretrained_backbone_weights=null",
+                "--policy.n_obs_steps=2",
+                "--policy.horizon=16",
+                "--policy.n_action_steps=8",
+                "--policy.drop_n_last_frames=7",
+                f"--policy.crop_shape=[{crop},{crop}]",
+                "--policy.down_dims=[256,512,1024]",
+                "--policy.noise_scheduler_type=DDIM",
+                "--policy.num_inference_steps=10",
+                *self.data(name),
+                "--trackio.enable=false",
+                *self.train_flags(sum(self.cfg.steps), run_dir),
             ],
             done=last_checkpoint(run_dir) / "model.safetensors",
         )
@@ -587,18 +682,25 @@ class Demo:
         if c.dagger_episodes:
             main = "GST-VLA + DAgger" if self.round_kind == "dagger" else "GST-VLA + recovery"
             ckpts[main] = self.dagger(ckpts["GST-VLA"])
-        if c.baseline:
-            extra = c.policy_overrides
+        extra = c.policy_overrides
+        fetch_baseline = c.baseline and self.suite.fetch_scene
+        if fetch_baseline:
             ckpts["no DA-CoT (L_CoT = 0)"] = self.train_gstvla(
                 "no_cot", [*extra, "--policy.reasoning.use_cot=false"]
             )
             ckpts["dense depth tokens"] = self.train_gstvla(
                 "dense_depth", [*extra, "--policy.gst.token_type=dense_depth"]
             )
+        if c.no_depth or (c.baseline and not fetch_baseline):
+            ckpts["GST-VLA without depth (RGB tokens)"] = self.train_gstvla(
+                "no_depth", [*extra, "--policy.gst.token_type=rgb"]
+            )
         if c.baseline or c.act:
             ckpts["ACT (RGB + state)"] = self.train_act()
+        if c.diffusion or (c.baseline and not fetch_baseline):
+            ckpts["Diffusion Policy (RGB + state)"] = self.train_diffusion()
         evals = {name: self.evaluate(_slug(name), path, name == main) for name, path in ckpts.items()}
-        confidence = self.confidence(self.out / "eval" / _slug(main))
+        confidence = self.confidence(self.out / "eval" / _slug(main)) if self.suite.confidence else []
         from lerobot_gstvla.metrics import cot_accuracy_and_latency, loss_terms
 
         with self.phase("cot_accuracy_and_latency", capture=True):
@@ -618,7 +720,8 @@ class Demo:
             "output_dir": str(self.out),
             "policy": main,
             "checkpoints": {k: str(v) for k, v in ckpts.items()},
-            "eval": {k: _success_by_task(v) for k, v in evals.items()},
+            "eval": {k: _success_by_task(v, difficulty_groups(self.suite)) for k, v in evals.items()},
+            "published": [asdict(row) for row in self.suite.published],
             "dacot_and_latency": cot,
             "loss_terms": losses,
             "confidence": confidence,
@@ -672,7 +775,11 @@ def quiet(log: Path) -> None:
     logging.captureWarnings(True)
 
 
-def _success_by_task(info: dict) -> dict:
+def _success_by_task(info: dict, groups: dict[str, tuple[str, ...]] | None = None) -> dict:
+    """lerobot-eval's eval_info -> {task: {pc_success, n_episodes, ci95}} and "overall"; with ``groups``
+    (Meta-World's difficulty groups) also a row per group the tasks fall in, pooled over its episodes, and
+    "average", the mean of the groups' rates (as SmolVLA's Table 2 averages its groups)."""
+
     def keep(g):
         return {
             "pc_success": g["pc_success"],
@@ -682,6 +789,30 @@ def _success_by_task(info: dict) -> dict:
 
     out = {task: keep(g) for task, g in info.get("per_group", {}).items()}
     out["overall"] = keep(info["overall"])
+    from lerobot.utils.eval_stats import success_summary
+
+    pooled = {}
+    for group, members in (groups or {}).items():
+        successes = [
+            ok
+            for t in info.get("per_task", [])
+            if t["task_group"] in members
+            for ok in t["metrics"]["successes"]
+        ]
+        if successes:
+            summary = success_summary(successes)
+            pooled[group] = {
+                "pc_success": summary["pc_success"],
+                "n_episodes": summary["n_episodes"],
+                "ci95": summary["pc_success_ci95"],
+            }
+    if pooled:
+        out.update({f"group {g}": v for g, v in pooled.items()})
+        out["average"] = {
+            "pc_success": sum(v["pc_success"] for v in pooled.values()) / len(pooled),
+            "n_episodes": sum(v["n_episodes"] for v in pooled.values()),
+            "ci95": None,
+        }
     return out
 
 
@@ -752,7 +883,9 @@ def plot_curves(curves: dict, png: Path) -> Path:
 
 def format_results(r: dict) -> str:
     evals = r["eval"]
-    tasks = [t for t in next(iter(evals.values())) if t != "overall"] + ["overall"]
+    first = next(iter(evals.values()))
+    tasks = [t for t in first if t != "overall" and t != "average" and not t.startswith("group ")]
+    tasks.append("overall")
     lines = [
         f"Results of gstvla-demo (all artefacts under {r['output_dir']}); total {r['total_seconds'] / 60:.1f} min",
         "",
@@ -761,9 +894,29 @@ def format_results(r: dict) -> str:
     ]
     for name, e in evals.items():
         lines.append(f"| {name} | " + " | ".join(_cell(e.get(t)) for t in tasks) + " |")
+    lines += ["", "Success in % (episodes), with its 95% Wilson interval; every policy runs the same seeds."]
+    groups = [t for t in first if t.startswith("group ")]
+    if groups:  # Meta-World: the difficulty groups the tasks fall in, beside the published rows
+        cols = [*groups, "average"]
+        names = [g.removeprefix("group ") for g in groups]
+        lines += [
+            "",
+            "| policy | " + " | ".join(names) + " | average of the groups |",
+            "|---" * (len(cols) + 1) + "|",
+        ]
+        for name, e in evals.items():
+            lines.append(f"| {name} | " + " | ".join(_cell(e.get(t)) for t in cols) + " |")
+        for row in r.get("published", []):
+            values = [row["values"].get(g) for g in [*names, "average"]]
+            cells = " | ".join("-" if v is None else f"{v:.1f}%" for v in values)
+            lines.append(f"| {row['name']} (published, all the group's tasks) | {cells} |")
+        sources = sorted({row["source"] for row in r.get("published", [])})
+        lines += [
+            "",
+            "Measured: the tasks run here, pooled per LeRobot difficulty group; average = mean of those groups. "
+            "Published: " + "; ".join(sources) + ", over every task of each group.",
+        ]
     lines += [
-        "",
-        "Success in % (episodes), with its 95% Wilson interval; every policy runs the same seeds.",
         "",
         "| stage | steps | final loss | L_flow | L_CoT | L_depth | step s (median) | of which sample loading | update |",
         "|---|---|---|---|---|---|---|---|---|",
