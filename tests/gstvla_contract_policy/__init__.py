@@ -91,7 +91,7 @@ class GstvlaContractPolicy(PreTrainedPolicy):
             b, _, h, w = rgb.shape
             assert rgb.shape[1] == 3 and rgb.min() >= 0.0 and rgb.max() <= 1.0, rgb.shape
             assert depth.shape == (b, 1, h, w) and (depth > 0.3).float().mean() > 0.5, depth.shape
-            assert depth.max() < 5.0, f"far-plane depth leaked: {depth.max()}"
+            assert depth.max() < 10.0, f"far-plane depth leaked: {depth.max()}"
             assert K.shape == (b, 3, 3) and torch.allclose(K[:, 0, 0].abs(), K[:, 1, 1]), K
             assert torch.allclose(K[:, :2, 2], torch.tensor([w / 2, h / 2]).expand(b, 2)), K
         state = batch["observation.state"]

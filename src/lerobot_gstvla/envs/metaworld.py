@@ -10,15 +10,18 @@ the 500-step limit and success ending the episode are LeRobot's. What it adds, f
      "depth.corner2": (1, H, W) float32,          # z-depth in metres, 0 where nothing is within 10 m
      "intrinsics.corner2": (3, 3) float32}        # pinhole K of that image
 
-RGB and depth come from one render pass (Gymnasium's ``rgbd_tuple``) at the size asked for
-(``observation_height/width``; LeRobot's env always renders 480 x 480). :meth:`world_from_camera` is the
+Frames are rendered at the size asked for (``observation_height/width``; LeRobot's env always renders
+480 x 480). :meth:`world_from_camera` is the
 camera's pose (OpenCV axes, for the flipped image) and :meth:`sim_state` the simulator's ground truth that
 the recorder stores and the DA-CoT annotator reads (:mod:`lerobot_gstvla.dacot.state`).
 
 ``render_profile="lerobot"`` renders with Meta-World's own quality settings, so the RGB equals LeRobot's
 env's pixel for pixel at 480 x 480 (and a policy trained on ``lerobot/metaworld_mt50`` sees its images);
-``"fast"`` lowers the shadow map to 1024 and turns multisampling off (``offsamples`` 0): 2.3x faster per
-frame at 128 px here, with softer shadows and aliased edges (docs/simulation.md).
+its depth comes from a second pass without multisampling (a 4-sample depth buffer, resolved, was off by
+a median 7 mm and 4.9 cm at the 90th percentile against ray casts at 64 px; this pass by 1e-6 m).
+``"fast"`` lowers the shadow map to 1024 and turns multisampling off (``offsamples`` 0), and RGB and depth
+come from one pass (Gymnasium's ``rgbd_tuple``): 2.3x faster per frame at 128 px here, with softer
+shadows and aliased edges (docs/simulation.md).
 """
 
 from __future__ import annotations
@@ -89,9 +92,14 @@ class GstvlaMetaworldEnv(MetaworldEnv):
         vis = env.model.vis
         vis.global_.offwidth = max(vis.global_.offwidth, self.width)
         vis.global_.offheight = max(vis.global_.offheight, self.height)
+        self._depth_renderer = None
         if self.render_profile == "fast":  # read when the renderer's context is made: before any render
             vis.quality.shadowsize = 1024
             vis.quality.offsamples = 0
+        else:  # depth from a context without multisampling: a resolved 4-sample depth is off at edges
+            samples, vis.quality.offsamples = vis.quality.offsamples, 0
+            self._depth_renderer = mujoco.Renderer(env.model, self.height, self.width)
+            vis.quality.offsamples = samples
         env.width, env.height = self.width, self.height
         env.mujoco_renderer.width, env.mujoco_renderer.height = self.width, self.height
         self._cam_id = mujoco.mj_name2id(env.model, mujoco.mjtObj.mjOBJ_CAMERA, CAMERA)
@@ -103,8 +111,16 @@ class GstvlaMetaworldEnv(MetaworldEnv):
         """corner2's RGB (H, W, 3) uint8 and z-depth (1, H, W) float32 metres (0 = no return within
         MAX_DEPTH_M), both rotated by 180 degrees as LeRobot's frames are, from one render pass."""
         self._ensure_env()
-        rgb, z = self._env.mujoco_renderer.render("rgbd_tuple")
-        depth = self._near / (1.0 - z.astype(np.float64) * (1.0 - self._near / self._far))
+        if self._depth_renderer is None:  # one pass: RGB and the z-buffer
+            rgb, z = self._env.mujoco_renderer.render("rgbd_tuple")
+            depth = self._near / (1.0 - z.astype(np.float64) * (1.0 - self._near / self._far))
+        else:  # Meta-World's multisampled RGB, and the depth of a pass without multisampling
+            rgb = self._env.mujoco_renderer.render("rgb_array")
+            r = self._depth_renderer
+            r.update_scene(self._env.data, camera=self._cam_id)
+            r.enable_depth_rendering()
+            depth = r.render().astype(np.float64)  # metres, upright like gymnasium's image
+            r.disable_depth_rendering()
         depth[~np.isfinite(depth) | (depth > MAX_DEPTH_M)] = 0.0
         rgb = np.ascontiguousarray(np.flip(rgb, (0, 1)))
         depth = np.ascontiguousarray(np.flip(depth, (0, 1)), dtype=np.float32)
@@ -126,6 +142,12 @@ class GstvlaMetaworldEnv(MetaworldEnv):
             f"depth.{CAMERA}": depth,
             f"intrinsics.{CAMERA}": self.intrinsics.copy(),
         }
+
+    def close(self):
+        if getattr(self, "_depth_renderer", None) is not None:
+            self._depth_renderer.close()
+            self._depth_renderer = None
+        super().close()
 
     def reset(self, seed: int | None = None, **kwargs):
         obs, info = super().reset(seed=seed, **kwargs)
