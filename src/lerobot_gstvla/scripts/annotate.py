@@ -247,6 +247,7 @@ def annotate(cfg: AnnotateConfig) -> Path:
     done = len(writer.episodes)
     bar = tqdm(total=int(starts[-1]), initial=int(starts[done]), desc="gstvla-annotate", unit="frame")
     counts = dict.fromkeys(THOUGHTS, 0)
+    per_task: dict[str, dict[str, int]] = {}  # task -> frames and frames with each thought valid
     timing = {"read": 0.0, "depth": 0.0, "locate": 0.0, "annotate": 0.0, "write": 0.0}
     builder.tick = lambda stage: bar.set_postfix_str(f"episode {ep}: {stage}")
     n_frames, stopped = 0, False
@@ -279,8 +280,11 @@ def annotate(cfg: AnnotateConfig) -> Path:
                 for f, vec, ok in zip(frames, result.vector, result.valid, strict=True):
                     f[OBS_DACOT], f[OBS_DACOT_VALID] = torch.from_numpy(vec), torch.from_numpy(ok)
                 writer.write_episode([frame_from_item(f, feats) for f in frames], ep)
+                task = frames[0]["task"]
+                per_task.setdefault(task, dict.fromkeys(["frames", *THOUGHTS], 0))["frames"] += len(frames)
                 for th, cols in THOUGHT_COLUMNS.items():
                     counts[th] += int(result.valid[:, cols].all(1).sum())
+                    per_task[task][th] += int(result.valid[:, cols].all(1).sum())
                 for k, dt in zip(
                     timing, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, time.perf_counter() - t4), strict=True
                 ):
@@ -299,6 +303,11 @@ def annotate(cfg: AnnotateConfig) -> Path:
             f"thought valid: " + ", ".join(f"{k} {v}/{n_frames}" for k, v in counts.items()),
             flush=True,
         )
+        if len(per_task) > 1:
+            print("frames with each thought valid, per task:", flush=True)
+            for task, c in per_task.items():
+                cells = ", ".join(f"{th} {100 * c[th] / c['frames']:.0f}%" for th in THOUGHTS)
+                print(f"  {task} ({c['frames']} frames): {cells}", flush=True)
         for thought in ("c1", "c2", "c3", "c4"):
             if counts[thought] == 0:
                 logging.warning("no frame got a valid %s in this run", thought)
