@@ -6,6 +6,8 @@
   ``front_depth`` raw uint16 millimetres (0 = no return), both videos by default, no intrinsics.
 - :func:`libero_dataset`: the layout of LeRobot's LIBERO datasets (``lerobot/libero``): two RGB cameras
   ``image`` (agentview) and ``wrist_image``, an 8-D state, a 7-D action, no depth, no K.
+- :func:`metaworld_mt50_dataset`: the layout of ``lerobot/metaworld_mt50``: one camera ``observation.image``
+  (images in the parquet files), a 4-D state and action, the 39-D environment state, no depth, no K.
 - :func:`add_end_effector_poses`: what a user adds to a joint-only recording for DA-CoT annotation (the
   end-effector pose and the camera pose, with LeRobot's ``add_features``).
 
@@ -20,7 +22,7 @@ import numpy as np
 
 SO101_MOTORS = ("shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll", "gripper")
 TABLE_MM, BOX_MM = 800, 720  # depth of the table plane and of the box top
-SO101_FPS, LIBERO_FPS = 30, 10
+SO101_FPS, LIBERO_FPS, METAWORLD_FPS = 30, 10, 80
 
 
 def box_scene(height: int, width: int, t: int, episode: int) -> tuple[np.ndarray, np.ndarray, tuple]:
@@ -243,6 +245,53 @@ def two_camera_rgbd_dataset(
                 frame["observation.extrinsics.front"] = np.array(DOWN_LOOKING_CAMERA, np.float32)
                 frame["observation.extrinsics.wrist"] = wrist_pose(t)
             ds.add_frame(frame)
+        ds.save_episode()
+    ds.finalize()
+    return ds
+
+
+def metaworld_mt50_dataset(root: Path, episodes: int = 2, frames: int = 12, size: int = 48):
+    """The layout of LeRobot's ``lerobot/metaworld_mt50`` (its card): one camera ``observation.image``
+    (480 x 480 images in the parquet files, here ``size``), a 4-D state (hand xyz, gripper opening), a 4-D
+    action, Meta-World's 39-D observation as ``observation.environment_state``, ``next.reward``,
+    ``next.success``, 80 fps, no depth, no K."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    features = {
+        "observation.image": {
+            "dtype": "image",
+            "shape": (size, size, 3),
+            "names": ["height", "width", "channel"],
+        },
+        "observation.state": {"dtype": "float32", "shape": (4,), "names": None},
+        "observation.environment_state": {"dtype": "float32", "shape": (39,), "names": None},
+        "action": {"dtype": "float32", "shape": (4,), "names": None},
+        "next.reward": {"dtype": "float32", "shape": (1,), "names": None},
+        "next.success": {"dtype": "bool", "shape": (1,), "names": None},
+    }
+    ds = LeRobotDataset.create(
+        "lerobot/metaworld_mt50",
+        fps=METAWORLD_FPS,
+        features=features,
+        root=root,
+        robot_type="sawyer",
+        use_videos=False,
+    )
+    for e in range(episodes):
+        for t in range(frames):
+            rgb, _, _ = box_scene(size, size, t, e)
+            hand = np.array([0.0, 0.6 + 0.01 * t, 0.2, 1.0], np.float32)
+            ds.add_frame(
+                {
+                    "observation.image": rgb,
+                    "observation.state": hand,
+                    "observation.environment_state": np.concatenate([hand, np.zeros(35, np.float32)]),
+                    "action": np.array([0.0, 1.0, 0.0, -1.0], np.float32),
+                    "next.reward": np.array([0.1 * t], np.float32),
+                    "next.success": np.array([t == frames - 1]),
+                    "task": "Push the puck to a goal",
+                }
+            )
         ds.save_episode()
     ds.finalize()
     return ds

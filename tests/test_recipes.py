@@ -428,3 +428,80 @@ def test_libero_stage1_with_the_depth_expert_then_lerobot_eval(tmp_path, tiny_de
     info = json.loads((out / "eval_info.json").read_text())
     assert info["per_group"]["libero_object"]["n_episodes"] == 1
     assert info["overall"]["n_episodes"] == 1 and 0.0 <= info["overall"]["pc_success"] <= 100.0
+
+
+# --- recipe 3: LeRobot's Meta-World dataset as published (lerobot/metaworld_mt50) -----------------------
+
+
+def test_metaworld_hub_layout_trains_three_stages_then_lerobot_eval(tmp_path, tiny_depth_anything, run_cli):
+    """One camera observation.image, no depth, no K: the camera renamed with LeRobot's dataset tools, K
+    from corner2's 60-degree field of view (gstvla-intrinsics), depth from the expert, the three stages
+    without DA-CoT targets (the Hub data holds no goal: Meta-World's observation zeroes it), then
+    lerobot-eval on gstvla_metaworld."""
+    pytest.importorskip("metaworld")
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot_layouts import metaworld_mt50_dataset
+
+    from lerobot_gstvla.scripts.intrinsics import main as intrinsics_main
+    from lerobot_gstvla.writer import rename_feature
+
+    size = 48
+    hub = metaworld_mt50_dataset(tmp_path / "metaworld_mt50", size=size)
+    root = tmp_path / "mt50_corner2"
+    renamed = rename_feature(
+        hub, "observation.image", "observation.images.corner2", root, "local/mt50_corner2"
+    )
+    assert "observation.image" not in renamed.meta.features
+    np.testing.assert_array_equal(renamed[13]["observation.images.corner2"], hub[13]["observation.image"])
+    run_entry_point(intrinsics_main, [f"--dataset.root={root}", "--camera=corner2", "--fov=60"])
+    K = LeRobotDataset("local/mt50_corner2", root=root).meta.features["observation.images.corner2"]["info"]
+    f = (size / 2) / math.tan(math.radians(30))  # 41.57 px at 48, 415.69 at 480
+    np.testing.assert_allclose(K["camera.intrinsics"], [[f, 0, 24], [0, f, 24], [0, 0, 1]], atol=1e-4)
+
+    data = ["--dataset.repo_id=local/mt50_corner2", f"--dataset.root={root}"]
+    prev = None
+    for stage in (1, 2, 3):
+        policy = (
+            [
+                "--policy.encoder.depth_source=expert",
+                f"--policy.encoder.depth_name={tiny_depth_anything}",
+                "--policy.reasoning.use_cot=false",
+            ]
+            if prev is None
+            else [f"--policy.path={prev}", f"--policy.stage={stage}"]
+        )
+        log = run_cli(
+            [
+                BIN / "lerobot-train",
+                f"--config_path={REPO / f'policies_config/tiny_stage{stage}.json'}",
+                *data,
+                *policy,
+                *COMMON,
+                f"--output_dir={tmp_path / f's{stage}'}",
+            ]
+        )
+        losses = logged_losses(log)
+        assert [s["step"] for s in losses] == [1, 2] and all(math.isfinite(s["loss"]) for s in losses)
+        prev = tmp_path / f"s{stage}" / "checkpoints" / "last" / "pretrained_model"
+    config = json.loads((prev / "config.json").read_text())
+    assert config["stage"] == 3 and config["reasoning"]["use_cot"] is False
+    np.testing.assert_allclose(config["intrinsics"]["corner2"], K["camera.intrinsics"], atol=1e-4)
+    assert "observation.environment_state" not in config["input_features"]
+
+    out = tmp_path / "eval"
+    run_cli(
+        [
+            BIN / "lerobot-eval",
+            f"--policy.path={prev}",
+            "--env.type=gstvla_metaworld",
+            "--env.task=push-v3",
+            f"--env.observation_height={size}",
+            f"--env.observation_width={size}",
+            "--env.episode_length=3",
+            "--eval.n_episodes=1",
+            "--eval.batch_size=1",
+            f"--output_dir={out}",
+        ]
+    )
+    info = json.loads((out / "eval_info.json").read_text())
+    assert info["per_group"]["push-v3"]["n_episodes"] == 1

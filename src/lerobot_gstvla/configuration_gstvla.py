@@ -316,10 +316,15 @@ class GSTVLAConfig(PreTrainedConfig, ModelSections):
             self.input_features = {new if k == key else k: f for k, f in self.input_features.items()}
 
     def validate_features(self) -> None:
-        """Checks the inputs GST-VLA needs, and removes the training-only DA-CoT targets from the input
-        features (the text processor reads them from the batch when a dataset has them)."""
+        """Checks the inputs GST-VLA needs, and removes the training-only DA-CoT targets (the text processor
+        reads them from the batch when a dataset has them) and any environment state from the input
+        features."""
         for key in TRAINING_ONLY_KEYS:
             self.input_features.pop(key, None)
+        # a simulator's full state (observation.environment_state of LeRobot's sim datasets, e.g.
+        # lerobot/metaworld_mt50): ground truth a robot never gives, not an input of GST-VLA
+        for key in [k for k, f in self.input_features.items() if f.type is FeatureType.ENV]:
+            self.input_features.pop(key)
         self.adopt_tensor_depth_key()
         for key in self.depth_map_keys():
             rgb = key.removesuffix(DEPTH_SUFFIX)

@@ -228,3 +228,29 @@ class EpisodeWriter:
         if self.ds.has_pending_frames():
             self.ds.clear_episode_buffer()
         self.ds.finalize()
+
+
+def rename_feature(dataset, old: str, new: str, output_dir: Path, repo_id: str | None = None):
+    """A copy of ``dataset`` in ``output_dir`` whose feature ``old`` is called ``new``, with LeRobot's own
+    ``add_features`` then ``remove_feature`` (a copy of the column, then the original dropped; LeRobot has
+    no rename): e.g. ``observation.image`` of a single-camera Hub dataset (lerobot/metaworld_mt50) as the
+    camera ``observation.images.corner2`` GST-VLA reads. Image and array features; a video is refused."""
+    import shutil
+
+    from lerobot.datasets.dataset_tools import add_features, remove_feature
+
+    if old not in dataset.meta.features:
+        raise KeyError(f"{old} is not a feature of {dataset.root}; features: {sorted(dataset.meta.features)}")
+    if new in dataset.meta.features:
+        raise ValueError(f"{new} is already a feature of {dataset.root}")
+    spec = dict(dataset.meta.features[old])
+    if spec["dtype"] == "video":
+        raise ValueError(f"{old} is a video: LeRobot's add_features copies data columns, not video files")
+    output_dir = Path(output_dir)
+    staging = output_dir.with_name(f".{output_dir.name}.copy")
+    shutil.rmtree(staging, ignore_errors=True)
+    copy = add_features(dataset, {new: (lambda row, _ep, _t: row[old], spec)}, output_dir=staging)
+    try:
+        return remove_feature(copy, [old], output_dir=output_dir, repo_id=repo_id or dataset.repo_id)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
