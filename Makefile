@@ -11,7 +11,8 @@ export HF_HUB_OFFLINE ?= 1
 export MUJOCO_GL ?= egl
 export TOKENIZERS_PARALLELISM ?= false
 
-.PHONY: setup lint format test bench bench-gpu demo demo-long demo-gpu baseline clean-venv
+.PHONY: setup lint format test bench bench-gpu demo demo-long demo-gpu baseline demo-metaworld \
+	baseline-metaworld demo-metaworld-gpu clean-venv
 
 $(STAMP): pyproject.toml requirements/libero-nodeps.txt
 	@# ffmpeg lets torchcodec (LeRobot's video decoder) load; without it every process prints a traceback.
@@ -60,6 +61,24 @@ demo-long: $(STAMP)
 demo-gpu: $(STAMP)
 	$(VENV)/bin/gstvla-demo --output_dir=outputs/demo_gpu --batch_size=64 --steps='[2000,4000,2000]' \
 		--num_workers=4 --eval_episodes=50 --eval_batch_size=10 --eval_seed=700000
+
+# Meta-World (LeRobot's env with corner2's depth): MT10, 15 demonstrations per task from Meta-World's own
+# scripted policies, the tiny preset's three stages, 10 evaluation episodes per task (docs/experiments.md)
+demo-metaworld: $(STAMP)
+	$(VENV)/bin/gstvla-demo --suite=metaworld --output_dir=outputs/demo_metaworld
+
+# the same with LeRobot's ACT and Diffusion Policy (RGB + state) and GST-VLA without depth
+baseline-metaworld: $(STAMP)
+	$(VENV)/bin/gstvla-demo --suite=metaworld --output_dir=outputs/demo_metaworld --baseline=true
+
+# Meta-World on one CUDA device (unmeasured): the 50 tasks with 50 demonstrations each as in
+# lerobot/metaworld_mt50, rendered as LeRobot's env renders them, the paper preset (SigLIP and Qwen2.5
+# from the Hub: a machine that reaches it), the paper's batch and 4x the tiny steps
+demo-metaworld-gpu: $(STAMP)
+	$(VENV)/bin/gstvla-demo --suite=metaworld --output_dir=outputs/demo_metaworld_gpu \
+		--tasks=easy,medium,hard,very_hard --episodes=2500 --heldout_episodes=50 --render_profile=lerobot \
+		--image_size=224 --preset=paper --batch_size=32 --steps='[2400,4800,2400]' --num_workers=4 \
+		--eval_batch_size=10
 
 bench: $(STAMP)
 	$(PY) -m lerobot_gstvla.bench --out outputs/bench.json

@@ -99,6 +99,9 @@ class DemoConfig:
     # the DA-CoT needs stage 2's 1200 (c1 3.1 cm on held-out frames), L_flow still falls at the end
     steps: list[int] = field(default_factory=lambda: [600, 1200, 600])
     batch_size: int = 16
+    # GST-VLA's preset, policies_config/<preset>_stage{1,2,3}.json: "tiny" (offline, CPU) or "paper"
+    # (SigLIP and Qwen2.5 by name from the Hub: a GPU machine that reaches it, or a filled Hub cache)
+    preset: str = "tiny"
     # lerobot-train's data workers. 0 loads each batch in the training process (about 0.05 s of a 0.28 s
     # step): on two cores a worker competes with the update's two threads and its update took 0.25-0.28 s
     # instead of 0.22 s, about what it saved, and its spawned process costs about 20 s per stage
@@ -267,10 +270,12 @@ class Demo:
     def env_flags(self) -> list[str]:
         """The simulator every command of the demo records, evaluates or replays: the tasks, at the image size."""
         c = self.cfg
-        if not self.suite.fetch_scene:
+        if not self.suite.fetch_scene:  # every task named: lerobot-eval then reports each task as a group
+            from lerobot_gstvla.envs.metaworld_tasks import tasks_of
+
             return [
                 f"--env.type={self.suite.env_type}",
-                f"--env.task={c.tasks}",
+                f"--env.task={','.join(tasks_of(c.tasks))}",
                 f"--env.observation_height={c.image_size}",
                 f"--env.observation_width={c.image_size}",
                 f"--env.render_profile={c.render_profile}",
@@ -426,7 +431,7 @@ class Demo:
             run_dir = self.out / "train" / f"{tag}_s{stage}"
             if prev is None:  # the first stage trained: the whole tiny preset, from its stage-1 file
                 policy = [
-                    f"--config_path={REPO_CONFIGS / 'tiny_stage1.json'}",
+                    f"--config_path={REPO_CONFIGS / f'{self.cfg.preset}_stage1.json'}",
                     f"--policy.n_action_steps={self.cfg.n_action_steps}",
                     *self.camera_flags(),
                     *extra,
@@ -435,7 +440,7 @@ class Demo:
                 ]
             else:
                 policy = [
-                    f"--config_path={REPO_CONFIGS / f'tiny_stage{stage}.json'}",
+                    f"--config_path={REPO_CONFIGS / f'{self.cfg.preset}_stage{stage}.json'}",
                     f"--policy.path={prev}",
                     f"--policy.stage={stage}",
                     *fast,
@@ -497,7 +502,7 @@ class Demo:
             f"train_{tag}_{kind}",
             [
                 str(self.bin / "lerobot-train"),
-                f"--config_path={REPO_CONFIGS / 'tiny_stage3.json'}",
+                f"--config_path={REPO_CONFIGS / f'{self.cfg.preset}_stage3.json'}",
                 f"--policy.path={ckpt}",
                 "--policy.stage=3",
                 *self.data(f"train_{kind}"),
@@ -991,6 +996,8 @@ def main() -> None:
         )
     if cfg.steps[1] == 0 or cfg.steps[2] == 0:
         raise ValueError(f"--steps={cfg.steps}: only stage 1 can be skipped (0 steps)")
+    if cfg.preset not in ("tiny", "paper"):
+        raise ValueError(f"--preset={cfg.preset!r}; use tiny or paper (policies_config/<preset>_stage1.json)")
     if not 0.0 <= cfg.scene_fraction < 1.0:
         raise ValueError(f"--scene_fraction={cfg.scene_fraction} must be in [0, 1)")
     if cfg.recovery_steps < 0:
