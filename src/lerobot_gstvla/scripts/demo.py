@@ -267,15 +267,17 @@ class Demo:
     def suite(self) -> Suite:
         return suite(self.cfg.suite)
 
-    def env_flags(self) -> list[str]:
-        """The simulator every command of the demo records, evaluates or replays: the tasks, at the image size."""
+    def env_flags(self, each_task: bool = False) -> list[str]:
+        """The simulator every command of the demo records, evaluates or replays: the tasks, at the image
+        size. ``each_task``: Meta-World's groups (mt10, easy, ...) as their tasks, so that lerobot-eval
+        reports each task."""
         c = self.cfg
-        if not self.suite.fetch_scene:  # every task named: lerobot-eval then reports each task as a group
+        if not self.suite.fetch_scene:
             from lerobot_gstvla.envs.metaworld_tasks import tasks_of
 
             return [
                 f"--env.type={self.suite.env_type}",
-                f"--env.task={','.join(tasks_of(c.tasks))}",
+                f"--env.task={','.join(tasks_of(c.tasks)) if each_task else c.tasks}",
                 f"--env.observation_height={c.image_size}",
                 f"--env.observation_width={c.image_size}",
                 f"--env.render_profile={c.render_profile}",
@@ -617,7 +619,7 @@ class Demo:
             [
                 str(self.bin / "lerobot-eval"),
                 f"--policy.path={ckpt}",
-                *self.env_flags(),
+                *self.env_flags(each_task=True),
                 *length,
                 f"--eval.n_episodes={c.eval_episodes}",
                 f"--eval.batch_size={min(c.eval_batch_size, c.eval_episodes)}",
