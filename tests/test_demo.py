@@ -201,3 +201,67 @@ def test_the_demo_trains_fewer_cameras_a_marked_goal_and_another_seed(tmp_path):
         "observation.state",
     }
     assert f"--dataset.root={demo.out / 'data' / 'train_rgb_front'}" in demo.cmd and "--seed=2" in demo.cmd
+
+
+def test_the_metaworld_suite_runs_the_same_pipeline(tmp_path):
+    """--suite=metaworld: Meta-World's scripted policies recorded, annotated from the state, three stages,
+    lerobot-eval per task, the difficulty groups beside the published rows."""
+    pytest.importorskip("metaworld")
+    out = tmp_path / "mw"
+    cmd = [
+        str(BIN / "gstvla-demo"),
+        "--suite=metaworld",
+        f"--output_dir={out}",
+        "--tasks=reach-v3,drawer-close-v3",
+        "--episodes=2",
+        "--heldout_episodes=1",
+        "--steps=[1,1,1]",
+        "--batch_size=2",
+        "--eval_episodes=1",
+        "--episode_length=3",
+        "--cot_frames=2",
+        "--loss_frames=4",
+        "--image_size=48",
+    ]
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
+    results = json.loads((out / "results.json").read_text())
+    assert results["config"]["suite"] == "metaworld" and results["confidence"] == []
+    ev = results["eval"]["GST-VLA"]
+    assert set(ev) == {"reach-v3", "drawer-close-v3", "overall", "group easy", "average"}
+    assert (
+        ev["group easy"]["n_episodes"] == 2 and ev["average"]["pc_success"] == ev["group easy"]["pc_success"]
+    )
+    log = (out / "logs" / "annotate_train.log").read_text()
+    assert "--locator=state" in log and "--camera=corner2" in log
+    assert "| SmolVLA (0.45B) (published, all the group's tasks) | 82.5% | 57.3% |" in proc.stdout
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    train = LeRobotDataset("local/train", root=out / "data" / "train")
+    assert "observation.dacot" in train.meta.features and train.meta.robot_type == "sawyer"
+
+
+def test_success_by_task_pools_difficulty_groups_with_lerobots_interval():
+    """Two tasks of easy (3/4 and 1/4) and one of hard (0/2): easy pooled 4/8 with its Wilson interval, the
+    average the mean of the two groups' rates, as SmolVLA's Table 2 averages its groups."""
+    from lerobot_gstvla.scripts.demo import _success_by_task
+
+    def task(name, successes):
+        return {"task_group": name, "task_id": 0, "metrics": {"successes": successes}}
+
+    def group(k, n):
+        return {"pc_success": 100 * k / n, "n_episodes": n, "pc_success_ci95": [0, 100]}
+
+    info = {
+        "per_task": [task("a", [1, 1, 1, 0]), task("b", [1, 0, 0, 0]), task("c", [0, 0])],
+        "per_group": {"a": group(3, 4), "b": group(1, 4), "c": group(0, 2)},
+        "overall": group(4, 10),
+    }
+    out = _success_by_task(info, {"easy": ("a", "b"), "hard": ("c",), "medium": ("d",)})
+    assert out["group easy"]["pc_success"] == 50.0 and out["group easy"]["n_episodes"] == 8
+    # Wilson 95 % for 4 of 8: centre (0.5 + 1.92 / 8) / (1 + 3.84 / 8) = 0.5, half-width 0.285
+    lo, hi = out["group easy"]["ci95"]
+    assert abs(lo - 21.5) < 0.1 and abs(hi - 78.5) < 0.1
+    assert out["group hard"]["pc_success"] == 0.0 and "group medium" not in out
+    assert out["average"]["pc_success"] == 25.0 and out["overall"]["pc_success"] == 40.0
