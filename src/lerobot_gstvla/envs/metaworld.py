@@ -34,11 +34,9 @@ from lerobot_gstvla.envs.metaworld_tasks import (
     CAMERA,
     CORNER2_FOVY,
     EPISODE_LENGTH,
-    FPS,
     RENDER_PROFILES,
-    instruction,
 )
-from lerobot_gstvla.envs.poses import world_from_mujoco_camera
+from lerobot_gstvla.envs.poses import mat_to_quat, world_from_mujoco_camera
 from lerobot_gstvla.model.geometry import intrinsics_from_fovy
 
 MAX_DEPTH_M = 10.0  # LeRobot's depth codec spans 0.01-10 m; the background (about 80 m) is no return
@@ -49,8 +47,6 @@ REACH_TASKS = ("reach-v3", "reach-wall-v3")  # the instruction names a place, no
 
 class GstvlaMetaworldEnv(MetaworldEnv):
     """One Meta-World task with corner2's RGB, depth and K (module docstring)."""
-
-    metadata = {"render_modes": ["rgb_array"], "render_fps": FPS}
 
     def __init__(
         self,
@@ -72,10 +68,8 @@ class GstvlaMetaworldEnv(MetaworldEnv):
             observation_height=observation_height,
         )
         self.render_profile = render_profile
-        self.task_description = instruction(self.task)
         self._max_episode_steps = min(episode_length or EPISODE_LENGTH, EPISODE_LENGTH)
         self.camera = CAMERA
-        self.cameras = (CAMERA,)
         self.height, self.width = observation_height, observation_width
         hw = (observation_height, observation_width)
         self.intrinsics = intrinsics_from_fovy(CORNER2_FOVY, *hw).numpy()
@@ -109,7 +103,7 @@ class GstvlaMetaworldEnv(MetaworldEnv):
 
     def render_rgbd(self) -> tuple[np.ndarray, np.ndarray]:
         """corner2's RGB (H, W, 3) uint8 and z-depth (1, H, W) float32 metres (0 = no return within
-        MAX_DEPTH_M), both rotated by 180 degrees as LeRobot's frames are, from one render pass."""
+        MAX_DEPTH_M), both rotated by 180 degrees as LeRobot's frames are (render profiles: module docstring)."""
         self._ensure_env()
         if self._depth_renderer is None:  # one pass: RGB and the z-buffer
             rgb, z = self._env.mujoco_renderer.render("rgbd_tuple")
@@ -170,16 +164,19 @@ class GstvlaMetaworldEnv(MetaworldEnv):
         return np.clip(self.expert_policy.get_action(self.raw_obs), -1.0, 1.0).astype(np.float32)
 
     def sim_state(self) -> dict:
-        """Ground truth in the world frame (metres): the hand (``agent_pos``'s point), the tool centre
-        between the fingers, the gripper opening, the task's first object, the goal, the camera pose."""
+        """Ground truth in the world frame (metres, quaternions w-first): the hand (``agent_pos``'s point)
+        and its orientation, the tool centre between the fingers, the gripper opening, the task's first
+        object and its orientation, the goal, the camera pose."""
         self._ensure_env()
         env = self._env
         goal = np.asarray(env._target_pos, dtype=np.float64).copy()
         return {
             "ee_pos": np.asarray(env.get_endeff_pos(), dtype=np.float64).copy(),
+            "ee_quat": mat_to_quat(env.data.body("hand").xmat.reshape(3, 3)),
             "tcp_pos": np.asarray(env.tcp_center, dtype=np.float64).copy(),
             "gripper_open": float(self.raw_obs[3]) if self.raw_obs is not None else float("nan"),
             "object_pos": np.asarray(env._get_pos_objects()[:3], dtype=np.float64).copy(),
+            "object_quat": np.asarray(env._get_quat_objects()[:4], dtype=np.float64).copy(),
             "goal": goal,
             "target_is_place": self.task in REACH_TASKS,
             "world_from_camera": self.world_from_camera(),

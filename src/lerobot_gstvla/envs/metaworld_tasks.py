@@ -74,16 +74,3 @@ def resolve(task: str) -> dict[str, list[str]]:
 def tasks_of(task: str) -> list[str]:
     """Every task ``--env.task`` names, in order, each once."""
     return list(dict.fromkeys(t for ts in resolve(task).values() for t in ts))
-
-
-def instruction(task: str) -> str:
-    """LeRobot's description of a task, the instruction its env and lerobot/metaworld_mt50 give."""
-    return lerobot_config()["TASK_DESCRIPTIONS"][task.removeprefix(PREFIX)]
-
-
-def difficulty(task: str) -> str:
-    """The LeRobot difficulty group a task belongs to (easy, medium, hard, very_hard)."""
-    for name, members in lerobot_config()["DIFFICULTY_TO_TASKS"].items():
-        if task in members:
-            return name
-    raise ValueError(f"{task!r} is in no difficulty group of LeRobot's metaworld_config.json")

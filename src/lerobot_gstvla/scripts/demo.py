@@ -39,7 +39,7 @@ import draccus
 from tqdm import tqdm
 
 from lerobot_gstvla.keys import OBS_DACOT, OBS_DACOT_VALID, SIM_SEGMENTATION, CameraKeys
-from lerobot_gstvla.scripts.demo_suites import Suite, difficulty_groups, suite
+from lerobot_gstvla.scripts.demo_suites import Suite, suite
 
 REPO_CONFIGS = Path(__file__).resolve().parents[3] / "policies_config"
 # disjoint seed ranges: train / DAgger / held-out / eval
@@ -720,6 +720,7 @@ class Demo:
                 ckpts[main], {s: self.out / "data" / s for s in ("train", "heldout")}, c.loss_frames
             )
         png = self.picture(ckpts[main], main)
+        groups = self.suite.difficulty_groups() if self.suite.difficulty_groups else None
         curves = self.training_curves("gstvla")
         curves_png = plot_curves(curves, self.out / "loss_curves.png")
         results = {
@@ -727,7 +728,7 @@ class Demo:
             "output_dir": str(self.out),
             "policy": main,
             "checkpoints": {k: str(v) for k, v in ckpts.items()},
-            "eval": {k: _success_by_task(v, difficulty_groups(self.suite)) for k, v in evals.items()},
+            "eval": {k: _success_by_task(v, groups) for k, v in evals.items()},
             "published": [asdict(row) for row in self.suite.published],
             "dacot_and_latency": cot,
             "loss_terms": losses,

@@ -7,6 +7,7 @@ experiments apply to it and the published results its table is printed beside.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 
@@ -32,8 +33,10 @@ class Suite:
     segmentation: bool = True  # the recordings carry sim.segmentation masks (dropped for training)
     fetch_scene: bool = False  # the Fetch scene's flags apply (cameras, goal marker, state velocity, DART)
     confidence: bool = False  # the DA-CoT-at-reset experiment (experiments.confidence) runs on it
-    # the published rows printed beside the measured table, and the columns (groups of tasks) they have
+    # the published rows printed beside the measured table, and the groups of tasks they report
+    # (group -> tasks), read when the table is made
     published: tuple[PublishedRow, ...] = ()
+    difficulty_groups: Callable[[], dict[str, tuple[str, ...]]] | None = None
 
 
 # SmolVLA (Shukor et al., arXiv 2506.01844), Table 2: Meta-World MT50, 10 episodes per task, success in %
@@ -96,6 +99,7 @@ SUITES = {
         annotate_flags=("--camera=corner2", "--locator=state"),
         segmentation=False,
         published=METAWORLD_PUBLISHED,
+        difficulty_groups=_metaworld_groups,
     ),
 }
 
@@ -104,8 +108,3 @@ def suite(name: str) -> Suite:
     if name not in SUITES:
         raise ValueError(f"--suite={name!r}; choose one of {sorted(SUITES)}")
     return SUITES[name]
-
-
-def difficulty_groups(suite: Suite) -> dict[str, tuple[str, ...]]:
-    """Group -> its tasks, for the suites whose published results are per group (Meta-World)."""
-    return _metaworld_groups() if suite.name == "metaworld" else {}

@@ -303,7 +303,7 @@ def task_cycle(tasks: list[str], weights: dict[str, int]) -> list[int]:
 
 
 def _open_dataset(
-    cfg: RecordConfig, features: dict, root: Path | None, fps: int = FPS, robot_type: str = "fetch"
+    cfg: RecordConfig, features: dict, root: Path | None, fps: int, robot_type: str
 ) -> EpisodeWriter:
     """Create the dataset, or resume it (the settings must match); the writer's entries are the kept seeds."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset

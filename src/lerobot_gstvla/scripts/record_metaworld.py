@@ -19,7 +19,6 @@ import numpy as np
 
 from lerobot_gstvla.depth import depth_as_recorded
 from lerobot_gstvla.envs.metaworld import GstvlaMetaworldEnv
-from lerobot_gstvla.envs.poses import mat_to_quat
 from lerobot_gstvla.keys import (
     ACTION,
     OBS_STATE,
@@ -61,17 +60,15 @@ def frame_dict(env: GstvlaMetaworldEnv, obs: dict, action: np.ndarray, seed: int
     """One dataset frame: the observation before ``action``, the action and the ground truth."""
     s = env.sim_state()
     keys = CameraKeys(env.camera)
-    hand_quat = mat_to_quat(env._env.data.body("hand").xmat.reshape(3, 3))
-    obj_quat = np.asarray(env._env._get_quat_objects()[:4], dtype=np.float64)
     return {
         keys.image: obs["pixels"][env.camera],
         keys.depth: depth_as_recorded(obs[f"depth.{env.camera}"].transpose(1, 2, 0)),  # (H, W, 1) uint16 mm
         keys.intrinsics: obs[f"intrinsics.{env.camera}"],
         OBS_STATE: np.asarray(obs["agent_pos"], dtype=np.float32),
         ACTION: action.astype(np.float32),
-        SIM_EE_POSE: np.concatenate([s["tcp_pos"], hand_quat]).astype(np.float32),
+        SIM_EE_POSE: np.concatenate([s["tcp_pos"], s["ee_quat"]]).astype(np.float32),
         keys.extrinsics: s["world_from_camera"].astype(np.float32),
-        SIM_OBJECT_POSES: np.concatenate([s["object_pos"], obj_quat])[None].astype(np.float32),
+        SIM_OBJECT_POSES: np.concatenate([s["object_pos"], s["object_quat"]])[None].astype(np.float32),
         SIM_OBJECT_VALID: np.array([True]),
         SIM_TARGET_OBJECT: np.array([-1 if s["target_is_place"] else 0], dtype=np.int64),
         SIM_GOAL: s["goal"].astype(np.float32),
