@@ -234,3 +234,23 @@ def test_wrong_intrinsics_in_the_config_and_stage_two_without_annotations_fail_a
     no_cot.reasoning = replace(no_cot.reasoning, use_cot=False)
     make_policy(no_cot, ds_meta=plain.meta)  # the no-DA-CoT ablation needs no annotations
     assert K.shape == (3, 3)
+
+
+def test_a_task_that_is_not_a_string_is_named(built, raw):
+    _, _, pre = built
+    with pytest.raises(TypeError, match=r"'task' is int 123; GST-VLA needs the instruction as a string"):
+        pre({**raw, "task": 123})
+
+
+def test_a_config_without_an_action_output_is_refused_before_the_model_is_built(dataset):
+    from lerobot.configs.types import FeatureType, PolicyFeature
+
+    cfg = GSTVLAConfig.tiny(device="cpu", push_to_hub=False, intrinsics={"front": K.tolist()})
+    cfg.input_features = {
+        IMG: PolicyFeature(FeatureType.VISUAL, (3, SIZE, SIZE)),
+        DEPTH: PolicyFeature(FeatureType.VISUAL, (1, SIZE, SIZE)),
+        OBS_STATE: PolicyFeature(FeatureType.STATE, (8,)),
+    }
+    cfg.output_features = {"robot.command": PolicyFeature(FeatureType.ACTION, (7,))}
+    with pytest.raises(ValueError, match=r"needs the output feature 'action'.*\['robot.command'\]"):
+        cfg.validate_features()

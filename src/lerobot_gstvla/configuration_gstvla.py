@@ -339,6 +339,12 @@ class GSTVLAConfig(PreTrainedConfig, ModelSections):
             self.validate_camera(cam)
         if OBS_STATE not in self.input_features:
             raise ValueError(f"GST-VLA needs {OBS_STATE} (proprioception); the dataset/env has none")
+        if ACTION not in self.output_features:
+            raise ValueError(
+                f"GST-VLA needs the output feature '{ACTION}' (the robot's command; LeRobot's datasets and envs "
+                f"name it so), and the output features are {sorted(self.output_features)}: give the "
+                f"policy an '{ACTION}' output feature (a dataset records the commands under it)"
+            )
         poses = self.camera_pose_sources()
         if len(self.camera_names) > 1 and 0 < len(poses) < len(self.camera_names):
             logging.warning(

@@ -510,7 +510,15 @@ class GSTVLATextProcessorStep(ObservationProcessorStep):
                 "the instruction 'task' is missing from the batch (a LeRobotDataset gives it per frame)"
             )
         batch = self._batch_size(obs)
-        texts = [task] if isinstance(task, str) else list(task)
+        if isinstance(task, str):
+            texts = [task]
+        elif isinstance(task, (list, tuple)):
+            texts = list(task)
+        else:
+            raise TypeError(
+                f"'task' is {type(task).__name__} {task!r}; GST-VLA needs the instruction as a string, or a "
+                "list of one string per frame"
+            )
         if (
             len(texts) == 1
         ):  # one instruction for the whole batch (LeRobot's to_batch wraps a string in a list)
