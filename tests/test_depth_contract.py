@@ -145,6 +145,7 @@ def test_a_dataset_and_a_checkpoint_config_of_the_former_depth_key_keep_loading(
     assert torch.isfinite(policy.forward(batch)[0])
     old = GSTVLAConfig.tiny(device="cpu", push_to_hub=False, stage=1)
     old.input_features = rename(cfg.input_features)
+    old.output_features = cfg.output_features
     old.validate_features()  # a checkpoint's config.json of the former key
     assert DEPTH in old.input_features and legacy_key not in old.input_features
 
