@@ -31,6 +31,9 @@ from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 # LeRobot names a depth camera's stream "<cam>_depth" (its robots' DepthCamera protocol), so its feature
 # is observation.images.<cam>_depth; any single-channel visual feature is a depth map.
 DEPTH_SUFFIX = "_depth"
+# A depth camera's frame packed into a three-channel uint8 image (depth.pack_depth), the form in which it
+# crosses LeRobot's remote inference: observation.images.<cam>_depth_packed (robot.PackedDepthRobot).
+DEPTH_PACKED_SUFFIX = "_depth_packed"
 # Depth as a plain tensor feature: how the simulated envs pass it through LeRobot's simulator layer (which
 # types every observation.images.* as uint8 RGB), and GST-VLA datasets' former depth key. The env
 # processor (envs.configs.RGBDFeaturesStep) and the policy's camera step rename it to CameraKeys.depth.
@@ -69,6 +72,7 @@ TRAINING_ONLY_KEYS = (OBS_DACOT, OBS_DACOT_VALID)
 
 __all__ = [
     "ACTION",
+    "DEPTH_PACKED_SUFFIX",
     "DEPTH_SUFFIX",
     "FRAME_ACTION_IS_PAD",
     "INFO_DEPTH_SCALE",
@@ -115,6 +119,11 @@ class CameraKeys:
         return f"{OBS_IMAGES}.{self.camera}{DEPTH_SUFFIX}"
 
     @property
+    def depth_packed(self) -> str:
+        """The depth frame as a packed RGB image (remote inference)."""
+        return f"{OBS_IMAGES}.{self.camera}{DEPTH_PACKED_SUFFIX}"
+
+    @property
     def depth_tensor(self) -> str:
         return f"{OBS_DEPTH_TENSOR}.{self.camera}"
 
@@ -139,9 +148,14 @@ class CameraKeys:
     def camera_of(key: str) -> str:
         """The camera name of a per-camera key: ``camera_of("observation.images.front_depth") == "front"``,
         ``camera_of("observation.intrinsics.front") == "front"``."""
-        if key.startswith(f"{OBS_IMAGES}.") and key.endswith(DEPTH_SUFFIX):
-            key = key.removesuffix(DEPTH_SUFFIX)
+        if key.startswith(f"{OBS_IMAGES}."):
+            key = key.removesuffix(DEPTH_PACKED_SUFFIX).removesuffix(DEPTH_SUFFIX)
         return key.rsplit(".", 1)[-1]
+
+    @staticmethod
+    def is_packed_depth(key: str) -> bool:
+        """Whether ``key`` is a depth camera's frame packed into an RGB image."""
+        return key.startswith(f"{OBS_IMAGES}.") and key.endswith(DEPTH_PACKED_SUFFIX)
 
     @staticmethod
     def is_depth(key: str) -> bool:

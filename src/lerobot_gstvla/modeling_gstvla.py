@@ -357,17 +357,33 @@ class GSTVLAPolicy(PreTrainedPolicy):
 
     def validate_chunk_input_features(self, features) -> None:
         """What a policy server may feed this policy: every input feature; RGB (HWC uint8) and depth
-        ((1, H, W) float) at any resolution, since the preprocessor resizes both and rescales K; K and the
-        state with the checkpoint's shapes."""
+        ((1, H, W) float, or packed into an HWC uint8 image as ``observation.images.<cam>_depth_packed``,
+        the form a robot sends through LeRobot's remote rollout) at any resolution, since the preprocessor
+        resizes both and rescales K; K and the state with the checkpoint's shapes."""
         expected = self.config.input_features
-        supplied = {f.name: f for f in features}
-        if supplied.keys() != expected.keys():
+        # a packed depth map stands for the depth map of its camera
+        supplied = {
+            (
+                CameraKeys(CameraKeys.camera_of(f.name)).depth
+                if CameraKeys.is_packed_depth(f.name)
+                else f.name
+            ): f
+            for f in features
+        }
+        if len(supplied) != len(features) or supplied.keys() != expected.keys():
             raise ValueError(
-                f"served features {sorted(supplied)} must be this policy's input features {sorted(expected)}"
+                f"served features {sorted(f.name for f in features)} must be this policy's input features "
+                f"{sorted(expected)} (a depth map <cam>_depth either as a (1, H, W) tensor or as "
+                f"<cam>_depth_packed, not both)"
             )
         for name, feature in expected.items():
             f = supplied[name]
-            if CameraKeys.is_depth(name):
+            if CameraKeys.is_packed_depth(f.name):
+                ok, want = (
+                    f.kind == "rgb" and len(f.shape) == 3 and f.shape[-1] == 3 and f.dtype == "uint8",
+                    "a packed depth image, HWC uint8 with three channels",
+                )
+            elif CameraKeys.is_depth(name):
                 ok, want = (
                     f.kind == "tensor" and len(f.shape) == 3 and f.shape[0] == 1,
                     "a (1, H, W) float depth map",
@@ -381,7 +397,7 @@ class GSTVLAPolicy(PreTrainedPolicy):
                 )
             if not ok:
                 raise ValueError(
-                    f"served feature {name} is {f.kind} {f.shape} {f.dtype}; GST-VLA needs {want}"
+                    f"served feature {f.name} is {f.kind} {f.shape} {f.dtype}; GST-VLA needs {want}"
                 )
 
     def _rtc_integrator(

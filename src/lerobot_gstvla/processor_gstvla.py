@@ -40,7 +40,7 @@ from tokenizers import Tokenizer
 from transformers import PreTrainedTokenizerFast
 
 from .configuration_gstvla import MAX_PRINCIPAL_POINT_OFFSET, GSTVLAConfig, check_pose
-from .depth import INVALID_RETURN_MM, LEROBOT_INVALID_DEPTH_M, MM_PER_M
+from .depth import INVALID_RETURN_MM, LEROBOT_INVALID_DEPTH_M, MM_PER_M, unpack_depth
 from .keys import (
     DEPTH_SUFFIX,
     FRAME_ACTION_IS_PAD,
@@ -144,6 +144,9 @@ def check_intrinsics(K: torch.Tensor, key: str, height: int, width: int) -> None
 class GSTVLAObservationCheckStep(ObservationProcessorStep):
     """The policy's input boundary for RGB and state, before anything is resized or normalised.
 
+    - a depth frame packed into an RGB image (``observation.images.<cam>_depth_packed``, how depth crosses
+      LeRobot's remote inference: :func:`lerobot_gstvla.depth.pack_depth`) is unpacked to
+      ``observation.images.<cam>_depth`` in millimetres, exactly, or refused if its check bytes fail;
     - every camera the policy reads is in the observation (a missing one is an error naming it and
       the cameras the policy was trained with: GST-VLA does not act on a partial view);
     - RGB ``observation.images.<cam>``: uint8 becomes float in [0, 1] (its one meaning); float16/64
@@ -163,6 +166,12 @@ class GSTVLAObservationCheckStep(ObservationProcessorStep):
             self.cameras, self.camera = [self.camera], None
 
     def observation(self, obs: dict[str, Any]) -> dict[str, Any]:
+        for cam in self.cameras:  # depth that crossed remote inference as an RGB image
+            keys = CameraKeys(cam)
+            if keys.depth_packed in obs:
+                if keys.depth in obs:
+                    raise ValueError(f"both {keys.depth} and {keys.depth_packed} given: send one of them")
+                obs[keys.depth] = unpack_depth(obs.pop(keys.depth_packed), keys.depth_packed)
         missing = [c for c in self.cameras if CameraKeys(c).image not in obs]
         if missing:
             raise KeyError(  # no single quotes: KeyError shows its message through repr

@@ -8,6 +8,10 @@ cannot back-project it. This command loads the deployment with LeRobot's ``load_
 warm-up turned off, then warms up ``execution.warmup_calls`` times on a geometrically valid observation
 (grey image, a fronto-parallel plane 1 m away, a 53-degree pinhole camera, zero state) and resets.
 
+A robot's depth camera crosses LeRobot's remote rollout packed into an RGB image
+(``observation.images.<cam>_depth_packed``, ``--robot.type=so101_follower_packed_depth``); the policy's processor
+unpacks it exactly, and a client asking for a lossy image encoding is refused at admission.
+
     gstvla-serve --config_path=server.yaml     # the YAML of lerobot-policy-server
 """
 
@@ -16,24 +20,30 @@ import signal
 
 import numpy as np
 
+from lerobot_gstvla.depth import pack_depth
 from lerobot_gstvla.keys import OBS_INTRINSICS, CameraKeys
 
 WARMUP_DEPTH_M = 1.0  # the warm-up plane's distance
 
 
 def warmup_values(features) -> dict[str, np.ndarray]:
-    """A valid observation for each served feature: grey RGB, a plane at WARMUP_DEPTH_M, a pinhole K whose
-    focal length is the image width (a 53-degree field of view), zeros elsewhere."""
+    """A valid observation for each served feature: grey RGB, a plane at WARMUP_DEPTH_M (packed for a
+    ``<cam>_depth_packed`` feature), a pinhole K whose focal length is the image width (a 53-degree field
+    of view), zeros elsewhere."""
     sizes = {}
     for f in features:  # observation.images.front, observation.images.front_depth -> front
-        if f.kind == "rgb" and not CameraKeys.is_depth(f.name):
+        if f.kind == "rgb" and not CameraKeys.is_packed_depth(f.name) and not CameraKeys.is_depth(f.name):
             sizes[CameraKeys.camera_of(f.name)] = f.shape[:2]
+        elif CameraKeys.is_packed_depth(f.name):
+            sizes.setdefault(CameraKeys.camera_of(f.name), f.shape[:2])
         elif CameraKeys.is_depth(f.name) and len(f.shape) == 3:
             sizes.setdefault(CameraKeys.camera_of(f.name), f.shape[1:])
     values = {}
     for f in features:
         cam = CameraKeys.camera_of(f.name)
-        if CameraKeys.is_depth(f.name):
+        if CameraKeys.is_packed_depth(f.name):
+            values[f.name] = pack_depth(np.full(f.shape[:2], WARMUP_DEPTH_M, dtype=np.float32))
+        elif CameraKeys.is_depth(f.name):
             values[f.name] = np.full(f.shape, WARMUP_DEPTH_M, dtype=f.dtype)
         elif f.kind == "rgb":
             values[f.name] = np.full(f.shape, 128, dtype=np.uint8)
@@ -66,8 +76,29 @@ def load_deployment(cfg):
     return runner, identity
 
 
+def lossless_session_worker():
+    """LeRobot's ``SessionWorker`` that also refuses, at admission, a client sending its images with a
+    lossy encoding while a served feature is a packed depth map: JPEG would change the depth's bytes."""
+    from lerobot.remote_inference import SessionWorker
+    from lerobot.transport.protocol import ErrorCode, ProtocolError
+
+    class LosslessDepthSessionWorker(SessionWorker):
+        def _validate_open(self, body):
+            super()._validate_open(body)
+            packed = [f.name for f in self.runner.capabilities.features if CameraKeys.is_packed_depth(f.name)]
+            if packed and body.get("encoding") != "raw":
+                raise ProtocolError(
+                    ErrorCode.UNSUPPORTED,
+                    f"{packed[0]} carries depth in the bytes of an RGB image, which "
+                    f"--inference.encoding={body.get('encoding')} would change: run the robot with "
+                    "--inference.encoding=raw",
+                )
+
+    return LosslessDepthSessionWorker
+
+
 def serve(cfg) -> None:
-    from lerobot.remote_inference import PolicyServer, SessionWorker
+    from lerobot.remote_inference import PolicyServer
     from lerobot.transport import ZenohTransport
     from lerobot.utils.utils import init_logging
 
@@ -75,7 +106,7 @@ def serve(cfg) -> None:
     log = logging.getLogger("gstvla-serve")
     log.info("loading %s from %s on %s", cfg.deployment, cfg.model.repo_or_path, cfg.model.device)
     runner, identity = load_deployment(cfg)
-    worker = SessionWorker(
+    worker = lossless_session_worker()(
         runner,
         deployment=cfg.deployment,
         artifact_identity=identity,

@@ -1,0 +1,5 @@
+"""The robot side: LeRobot robot and camera plugins that bring a depth camera to GST-VLA.
+
+- ``--robot.type=so101_follower_packed_depth`` (:mod:`.packed_depth`): LeRobot's SO follower with its depth
+  frames also packed into RGB images, so that they cross LeRobot's remote inference exactly.
+"""
