@@ -1,11 +1,11 @@
-"""An SO-101 follower with a RealSense ``front`` (``use_depth: true``) without the hardware: the one thing
+"""An SO-101 follower with a RealSense ``camera`` (``front``; ``use_depth: true``) without the hardware, the one thing
 the robot tests stand in for. ``--robot.type=fake_so101_rgbd`` (registered on import; with the
 package's packed-depth layer ``fake_so101_rgbd_packed_depth``, as ``so101_follower_packed_depth`` is
 LeRobot's SO follower with it) returns what
 ``SOFollower.get_observation()`` returns, ``<motor>.pos`` floats, ``front`` RGB uint8 (H, W, 3) and
 ``front_depth`` uint16 millimetres (H, W, 1), of the box scene of :mod:`lerobot_layouts` (the same frame on
-every tick: its joints are the last command); each command it receives is appended to ``log`` as one JSON
-line. A fault from tick ``fault_tick`` on:
+every tick: its joints are the last command); each command it receives and each observation it gives
+(its tick and fault) is appended to ``log`` as one JSON line. A fault from tick ``fault_tick`` on:
 
 - ``missing``: no ``front_depth`` in the observation;
 - ``zero``: every depth pixel 0 (no return);
@@ -33,6 +33,7 @@ FAULTS = ("", "missing", "zero", "nan", "stop")
 @dataclass(kw_only=True)
 class FakeSO101RGBDConfig(RobotConfig):
     log: str = ""
+    camera: str = "front"
     height: int = 48
     width: int = 64
     fault: str = ""
@@ -61,7 +62,8 @@ class FakeSO101RGBD(Robot):
     @property
     def observation_features(self) -> dict:
         h, w = self.config.height, self.config.width
-        return {**dict.fromkeys(self.q, float), "front": (h, w, 3), "front_depth": (h, w, 1)}
+        cam = self.config.camera
+        return {**dict.fromkeys(self.q, float), cam: (h, w, 3), f"{cam}_depth": (h, w, 1)}
 
     @property
     def action_features(self) -> dict:
@@ -87,23 +89,28 @@ class FakeSO101RGBD(Robot):
     def get_observation(self) -> dict:
         fault = self.config.fault if self.ticks >= self.config.fault_tick else ""
         self.ticks += 1
-        obs = {**self.q, "front": self.rgb.copy(), "front_depth": self.depth.copy()}
+        self._log({"obs": self.ticks - 1, "fault": fault})
+        cam = self.config.camera
+        obs = {**self.q, cam: self.rgb.copy(), f"{cam}_depth": self.depth.copy()}
         if fault == "missing":
-            del obs["front_depth"]
+            del obs[f"{cam}_depth"]
         elif fault == "zero":
-            obs["front_depth"][:] = 0
+            obs[f"{cam}_depth"][:] = 0
         elif fault == "nan":
-            obs["front_depth"] = np.full(self.depth.shape, np.nan, np.float32)
+            obs[f"{cam}_depth"] = np.full(self.depth.shape, np.nan, np.float32)
         elif fault == "stop":
-            raise TimeoutError("front: timed out waiting for a depth frame after 500 ms")
+            raise TimeoutError(f"{cam}: timed out waiting for a depth frame after 500 ms")
         return obs
 
     def send_action(self, action: dict) -> dict:
         self.q = {k: float(action[k]) for k in self.q}
+        self._log(self.q)
+        return dict(self.q)
+
+    def _log(self, entry: dict) -> None:
         if self.config.log:
             with open(self.config.log, "a") as f:
-                f.write(json.dumps({"t": time.monotonic(), **self.q}) + "\n")
-        return dict(self.q)
+                f.write(json.dumps({"t": time.monotonic(), **entry}) + "\n")
 
     def disconnect(self) -> None:
         self.connected = False

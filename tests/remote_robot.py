@@ -19,7 +19,10 @@ from paths import BIN
 
 TESTS = Path(__file__).resolve().parent
 DEPLOYMENT, SEMANTICS, TASK = "gstvla-so101", "so101-rgbd-v1", "pick up the red cube"
-H, W, FPS = 48, 64, 10
+# 5 actions per second: a chunk's slice (5 actions) lasts 1 s, room for the turnaround of a tiny policy on
+# two busy CPU cores (0.17 s mean, 0.6 s worst at 10 Hz beside a training)
+H, W, FPS = 48, 64, 5
+STARVATION_GRACE_S = 2.0  # LeRobot holds up to this long for a late chunk before it stops (default 1 s)
 # the D435 dump's 640x480 Color K at a tenth (docs/own_data.md, Tested)
 K_FRONT = [[61.525, 0.0, 32.175], [0.0, 61.55, 24.15], [0.0, 0.0, 1.0]]
 JOINTS = [f"{m}.pos" for m in SO101_MOTORS]
@@ -123,35 +126,82 @@ class Server:
 
 
 def rollout_cmd(port: int, log: Path, *extra: str, duration: float = 6.0) -> list[str]:
-    """lerobot-rollout (LeRobot's own CLI entry, after importing the fake robot) on the remote server."""
+    """lerobot-rollout (LeRobot's own CLI entry, after importing the fake robot) on the remote server;
+    ``duration`` 0 with ``--strategy.type=episodic`` among ``extra`` records episodes instead."""
     boot = (
         f"import sys; sys.path.insert(0, {str(TESTS)!r}); import fake_so101; "
         "from lerobot.scripts.lerobot_rollout import main; main()"
     )
+    strategy = [] if any(e.startswith("--strategy.type") for e in extra) else ["--strategy.type=base"]
     return [
         sys.executable,
         "-c",
         boot,
-        "--strategy.type=base",
+        *strategy,
         "--inference.type=remote",
         f"--inference.endpoint=tcp/127.0.0.1:{port}",
         f"--inference.deployment={DEPLOYMENT}",
         f"--inference.semantics={SEMANTICS}",
         "--inference.chunk_merge=append",
+        f"--inference.action_starvation_grace_s={STARVATION_GRACE_S}",
         "--robot.type=fake_so101_rgbd_packed_depth",
         f"--robot.log={log}",
         f"--task={TASK}",
-        f"--duration={duration}",
+        *([f"--duration={duration}"] if duration else []),
         f"--fps={FPS}",
         *extra,
     ]
 
 
+def recording_flags(root: Path, episode_s: float = 3.0) -> list[str]:
+    """LeRobot's episodic strategy: episodes of ``episode_s`` written to ``root`` as images (no video)."""
+    return [
+        "--strategy.type=episodic",
+        "--dataset.repo_id=local/rollout_so101",
+        f"--dataset.root={root}",
+        f"--dataset.single_task={TASK}",
+        f"--dataset.episode_time_s={episode_s}",
+        "--dataset.reset_time_s=0",
+        "--dataset.num_episodes=50",
+        "--dataset.video=false",
+        "--dataset.push_to_hub=false",
+        f"--dataset.fps={FPS}",
+    ]
+
+
+def assert_only_hold_and_return(actions: list[dict], since: float, initial: np.ndarray) -> np.ndarray:
+    """Every command from time ``since`` on lies on the straight line from the first of them back to the
+    robot's initial joints, never moving away, the last at the initial joints: a hold (repeats) and
+    LeRobot's return to the initial position, nothing a policy computed (or, if none came after ``since``,
+    the last command was the initial joints). Returns those commands."""
+    after = as_array([a for a in actions if a["t"] >= since])
+    if not len(after):  # the return had ended by then
+        np.testing.assert_allclose(as_array(actions[-1:])[0], initial, atol=1e-6)
+        return after
+    start = after[0] - initial
+    if np.abs(start).max() < 1e-9:
+        np.testing.assert_allclose(after, np.broadcast_to(initial, after.shape), atol=1e-6)
+        return after
+    remaining = (after - initial) @ start / (start @ start)  # 1 at the start, 0 at the initial joints
+    np.testing.assert_allclose(after, initial + remaining[:, None] * start, atol=1e-4)
+    assert (np.diff(remaining) <= 1e-6).all() and abs(remaining[-1]) < 1e-6, remaining
+    return after
+
+
 def sent_actions(log: Path) -> list[dict]:
-    """The commands the fake robot received, in order (its JSON lines)."""
+    """The commands the fake robot received, in order."""
+    return [e for e in log_entries(log) if "obs" not in e]
+
+
+def log_entries(log: Path) -> list[dict]:
+    """Everything the fake robot logged: commands and observations (``{"obs": tick, "fault": ...}``)."""
     if not log.exists():
         return []
     return [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+
+
+def first_fault_time(log: Path) -> float:
+    return next(e["t"] for e in log_entries(log) if e.get("fault"))
 
 
 def as_array(actions: list[dict]) -> np.ndarray:
