@@ -31,6 +31,7 @@ SECTIONS = {
     "policies": "lerobot_gstvla.bench.policies",
     "confidence": "lerobot_gstvla.bench.confidence",
     "train": "lerobot_gstvla.bench.train",
+    "remote": "lerobot_gstvla.bench.remote",
 }
 
 
