@@ -170,3 +170,59 @@ def test_client_gets_chunks_and_a_malformed_observation_is_rejected_while_servin
         assert again.shape == (5, ACTION_DIM) and torch.isfinite(again).all()
     finally:
         client.close()
+
+
+def rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    raise AssertionError("no VmRSS")
+
+
+def test_the_server_survives_a_misbehaving_client_and_serves_the_next_good_request(server):
+    """A malformed message, an image of the wrong shape, one larger than LeRobot's codec accepts (32 MB)
+    and a burst of 50 copies of a request: each is answered or dropped, the server's memory stays bounded,
+    and the next good request gets its chunk."""
+    port, feats, action, log, proc = server
+    rng = np.random.default_rng(1)
+    client = connect(port, feats, action, log, proc)
+    payloads: list[tuple[str, bytes]] = []
+    publish = client.transport.publish
+
+    def recording(key, payload):  # keep a valid request's bytes for the burst
+        payloads.append((key, payload))
+        return publish(key, payload)
+
+    try:
+        good = lambda: torch.as_tensor(client.infer(request(client, observation(rng))).canonical_actions)  # noqa: E731
+        assert good().shape == (5, ACTION_DIM)
+        before = rss_mb(proc.pid)
+        key = client._key + "/obs"  # the server's observation key of this session
+        publish(key, b"\x93not a message")  # malformed: not LeRobot's envelope
+        # (a request published within a few ms of it can go unanswered, LeRobot's server loop: wait a moment)
+        time.sleep(1.0)
+        assert good().shape == (5, ACTION_DIM)
+        assert "Rejected malformed inference envelope" in log.read_text()
+
+        wrong = observation(rng)
+        wrong["observation.images.front"] = np.zeros((SIZE * 2, SIZE, 3), np.uint8)
+        with pytest.raises(Exception, match="observation.images.front|shape"):
+            client.infer(request(client, wrong))
+        huge = observation(rng)
+        huge["observation.images.front"] = np.zeros((3500, 3500, 3), np.uint8)  # 36.8 MB raw
+        with pytest.raises(Exception):  # noqa: B017  (refused by the client's or the server's codec bound)
+            client.infer(request(client, huge))
+        assert good().shape == (5, ACTION_DIM)
+
+        client.transport.publish = recording
+        good()
+        client.transport.publish = publish
+        burst_key, burst = payloads[-1]
+        for _ in range(50):
+            publish(burst_key, burst)
+        time.sleep(2.0)
+        again = good()
+        assert again.shape == (5, ACTION_DIM) and torch.isfinite(again).all()
+        assert proc.poll() is None and rss_mb(proc.pid) - before < 300, (before, rss_mb(proc.pid))
+    finally:
+        client.close()

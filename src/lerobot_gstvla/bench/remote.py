@@ -30,7 +30,9 @@ from lerobot_gstvla.bench.cli import section_main
 from lerobot_gstvla.bench.timing import time_ms
 
 DEPLOYMENT, SEMANTICS, TASK = "gstvla-bench", "so101-rgbd-bench", "pick up the red cube"
-JOINTS = [f"{m}.pos" for m in ("shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll", "gripper")]
+JOINTS = [
+    f"{m}.pos" for m in ("shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll", "gripper")
+]
 RESOLUTIONS = ((480, 640), (240, 320))  # a RealSense at LeRobot's default, and at half
 FPS = 10
 
@@ -45,7 +47,9 @@ def _checkpoint(root: Path, height: int, width: int) -> Path:
 
     f = 615.0 * width / 640  # a D435's colour focal length at this width
     cfg = GSTVLAConfig.tiny(
-        device="cpu", push_to_hub=False, intrinsics={"front": [[f, 0, width / 2], [0, f, height / 2], [0, 0, 1]]}
+        device="cpu",
+        push_to_hub=False,
+        intrinsics={"front": [[f, 0, width / 2], [0, f, height / 2], [0, 0, 1]]},
     )
     cfg.input_features = {
         "observation.images.front": PolicyFeature(FeatureType.VISUAL, (3, height, width)),
@@ -135,6 +139,7 @@ def _serve(yaml: Path, log: Path) -> subprocess.Popen:
 def _rows(root: Path, height: int, width: int, repeats: int) -> list[dict]:
     from lerobot.inference import ObservationSnapshot, RemoteInferenceConfig
     from lerobot.remote_inference import RemoteClient, ServerConfig
+
     from lerobot_gstvla.scripts.serve import load_deployment
 
     ckpt = _checkpoint(root, height, width)
