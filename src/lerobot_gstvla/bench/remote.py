@@ -157,7 +157,7 @@ def _rows(root: Path, height: int, width: int, repeats: int) -> list[dict]:
     runner, _ = load_deployment(server_cfg)
     snapshot = ObservationSnapshot(values, time.monotonic(), TASK, observation_id="local")
     local = time_ms(lambda: runner.predict(snapshot), repeats, warmup=1)
-    del runner
+    runner.reset(full=True)
 
     proc = _serve(yaml, root / f"server_{height}.log")
     try:
