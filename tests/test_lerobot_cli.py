@@ -237,7 +237,7 @@ def test_push_to_hub_uploads_everything_needed_to_reload(checkpoints, tmp_path):
     assert "**Training stage:** stage 1" in text and f"**Steps in this stage:** {cfg.steps}" in text
     assert "`local/synthetic_rgbd`" in text and "lerobot-eval --policy.path=user/gstvla-tiny" in text
     assert "title = {GST-VLA: Structured Gaussian Spatial Tokens for 3D Depth-Aware" in text
-    assert "year = {2025}" in text and "Measured results" not in text  # no numbers were given
+    assert "year = {2026}" in text and "Measured results" not in text  # no numbers were given
     assert "a **gstvla** policy trained with" not in text  # not LeRobot's generic body
 
 

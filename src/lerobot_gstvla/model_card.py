@@ -19,11 +19,11 @@ from .model.config import EncoderConfig, ReasoningConfig
 
 PAPER_TITLE = "GST-VLA: Structured Gaussian Spatial Tokens for 3D Depth-Aware Vision-Language-Action Models"
 PAPER_ARXIV = "2603.09079"  # docs/method.md
-CITATION = f"""@article{{gstvla2025,
+CITATION = f"""@article{{gstvla2026,
     title = {{{PAPER_TITLE}}},
     author = {{Sarowar and Tariq and Kim}},
     journal = {{arXiv preprint arXiv:{PAPER_ARXIV}}},
-    year = {{2025}}
+    year = {{2026}}
 }}"""
 
 SUMMARY = (
