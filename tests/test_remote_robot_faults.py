@@ -119,13 +119,25 @@ def test_a_robot_whose_features_differ_is_refused_at_admission_with_their_names(
     assert not sent_actions(log)
 
 
-def test_a_server_whose_features_differ_from_the_checkpoint_does_not_start(ckpt, tmp_path):
-    port = free_port()
-    yaml = server_yaml(ckpt, port, tmp_path / "wrist.yaml")
-    yaml.write_text(yaml.read_text().replace("observation.images.front,", "observation.images.wrist,"))
-    code, text = run([str(BIN / "gstvla-serve"), f"--config_path={yaml}"], timeout=180)
-    assert code != 0, text[-3000:]
-    assert "observation.images.wrist" in text and "must be this policy's input features" in text
+@pytest.mark.parametrize(
+    "edit,named",
+    [
+        (("observation.images.front,", "observation.images.wrist,"), "observation.images.wrist"),
+        (
+            ("shape: [6], dtype: float32, names: [", 'shape: [7], dtype: float32, names: ["base.pos", '),
+            "(7,)",
+        ),
+    ],
+    ids=["camera name", "state width"],
+)
+def test_a_server_whose_features_differ_from_the_checkpoint_does_not_start(ckpt, tmp_path, edit, named):
+    yaml = server_yaml(ckpt, free_port(), tmp_path / "server.yaml")
+    text = yaml.read_text()
+    assert edit[0] in text
+    yaml.write_text(text.replace(edit[0], edit[1], 1))
+    code, out = run([str(BIN / "gstvla-serve"), f"--config_path={yaml}"], timeout=180)
+    assert code != 0 and named in out, out[-3000:]
+    assert "must be this policy's input features" in out or "GST-VLA needs a tensor of shape (6,)" in out
 
 
 def test_a_checkpoint_giving_non_finite_actions_is_never_served(ckpt, tmp_path):
