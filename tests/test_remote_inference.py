@@ -8,7 +8,6 @@ import os
 import socket
 import subprocess
 import time
-import uuid
 from pathlib import Path
 
 import numpy as np
@@ -124,19 +123,9 @@ def connect(port, feats, action, log: Path, proc, timeout_s: float = 240.0):
 
 
 def request(client, values: dict):
-    from lerobot.inference import ChunkRequest, ExecutionMode, ObservationSnapshot
-    from lerobot.policies import QueueSnapshot
+    from lerobot_gstvla.bench.remote import chunk_request
 
-    obs = ObservationSnapshot(values, time.monotonic(), TASKS[0], observation_id=uuid.uuid4().hex)
-    return ChunkRequest(
-        obs,
-        QueueSnapshot(client.generation, 0, 0, None, None, ()),
-        uuid.uuid4().hex,
-        client.generation,
-        ExecutionMode.CHUNK,
-        0,
-        time.monotonic(),
-    )
+    return chunk_request(client, values, TASKS[0])
 
 
 def observation(rng) -> dict:

@@ -104,11 +104,13 @@ def _observation(height: int, width: int) -> dict[str, np.ndarray]:
     }
 
 
-def _request(client, values):
+def chunk_request(client, values: dict, task: str = TASK):
+    """One chunk request for LeRobot's ``RemoteClient.infer``, as its remote engine builds one: the
+    observation ``values``, an empty queue, the client's generation."""
     from lerobot.inference import ChunkRequest, ExecutionMode, ObservationSnapshot
     from lerobot.policies import QueueSnapshot
 
-    obs = ObservationSnapshot(values, time.monotonic(), TASK, observation_id=uuid.uuid4().hex)
+    obs = ObservationSnapshot(values, time.monotonic(), task, observation_id=uuid.uuid4().hex)
     return ChunkRequest(
         obs,
         QueueSnapshot(client.generation, 0, 0, None, None, ()),
@@ -181,7 +183,7 @@ def _rows(root: Path, height: int, width: int, repeats: int) -> list[dict]:
             return publish(key, payload)
 
         client.transport.publish = counting
-        remote = time_ms(lambda: client.infer(_request(client, values)), repeats, warmup=1)
+        remote = time_ms(lambda: client.infer(chunk_request(client, values)), repeats, warmup=1)
         client.close()
     finally:
         proc.terminate()
