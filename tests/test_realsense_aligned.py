@@ -9,7 +9,7 @@ import threading
 import time
 
 import numpy as np
-import pyrealsense2 as rs  # the [realsense] extra
+import pyrealsense2 as rs  # the [robot] extra
 import pytest
 
 import lerobot_policy_gstvla  # noqa: F401

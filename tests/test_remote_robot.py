@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 from remote_robot import (
+    JOINTS,
     TASK,
     Server,
     as_array,
@@ -111,3 +112,24 @@ def test_lerobot_rollout_runs_gstvla_remotely_with_depth_and_the_chunk_equals_lo
     assert first > 0 and not actions[:first].any()
     n = 5  # one chunk's execution slice (tiny preset: n_action_steps 5)
     np.testing.assert_allclose(actions[first : first + n], local_chunk(ckpt, n), rtol=1e-5, atol=1e-5)
+
+
+def test_the_shipped_so101_type_is_lerobots_so_follower_with_packed_depth_streams():
+    """``--robot.type=so101_follower_packed_depth`` with an aligned RealSense, built by LeRobot's factories
+    (nothing connects): LeRobot's SO follower, its features plus the packed stream."""
+    from lerobot.robots.so_follower import SOFollower
+    from lerobot.robots.utils import make_robot_from_config
+
+    from lerobot_gstvla.robot.packed_depth import SOFollowerPackedDepth, SOFollowerPackedDepthConfig
+    from lerobot_gstvla.robot.realsense import AlignedRealSenseCamera, AlignedRealSenseCameraConfig
+
+    cam = AlignedRealSenseCameraConfig("817612070456", fps=30, width=640, height=480, use_depth=True)
+    cfg = SOFollowerPackedDepthConfig(port="/dev/ttyACM0", id="my_follower", cameras={"front": cam})
+    robot = make_robot_from_config(cfg)
+    assert isinstance(robot, SOFollowerPackedDepth) and isinstance(robot, SOFollower)
+    assert isinstance(robot.cameras["front"], AlignedRealSenseCamera)
+    features = robot.observation_features
+    assert features["front"] == (480, 640, 3) and features["front_depth"] == (480, 640, 1)
+    assert features["front_depth_packed"] == (480, 640, 3)
+    assert [k for k in features if k.endswith(".pos")] == JOINTS
+    assert robot.name == SOFollower.name and robot.supports_position_hold  # its calibration files, its hold
