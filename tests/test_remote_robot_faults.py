@@ -180,7 +180,9 @@ def test_a_server_that_dies_mid_episode_stops_the_robot_and_keeps_the_recorded_e
         while not list((root / "meta" / "episodes").rglob("*.parquet")) and time.monotonic() < deadline:
             assert proc.poll() is None, proc.stdout.read()[-3000:]
             time.sleep(0.1)
-        time.sleep(1.0)
+        # into the second episode: killed before its first frame, LeRobot's episodic strategy fails on saving
+        # the empty episode ("You must add one or several frames") instead of reporting the server
+        time.sleep(2.0)
         t_kill = time.monotonic()
         server.kill()
         if restart:
