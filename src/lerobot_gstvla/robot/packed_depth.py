@@ -50,7 +50,7 @@ class PackedDepthMixin:
     @property
     def observation_features(self) -> dict:
         features = dict(super().observation_features)
-        streams = depth_streams(features)
+        streams = self._depth_streams(features)
         if not streams:
             raise ValueError(
                 f"{self}: no depth stream (a '<cam>{DEPTH_SUFFIX}' feature of shape (H, W, 1); its features: "
@@ -62,9 +62,17 @@ class PackedDepthMixin:
             features[key + PACKED_SUFFIX] = (h, w, 3)
         return features
 
+    def _depth_streams(self, features: dict | None = None) -> list[str]:
+        """The robot's depth streams, found once (its cameras do not change while it runs)."""
+        if "_packed_depth_streams" not in self.__dict__:
+            self._packed_depth_streams = depth_streams(
+                features if features is not None else super().observation_features
+            )
+        return self._packed_depth_streams
+
     def get_observation(self) -> dict[str, Any]:
         obs = super().get_observation()
-        for key in depth_streams(super().observation_features):
+        for key in self._depth_streams():
             if obs.get(key) is None:
                 raise KeyError(
                     f"camera {key.removesuffix(DEPTH_SUFFIX)!r} delivered no depth frame ({key} missing from the "

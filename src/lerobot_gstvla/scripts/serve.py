@@ -32,10 +32,10 @@ def warmup_values(features) -> dict[str, np.ndarray]:
     of view), zeros elsewhere."""
     sizes = {}
     for f in features:  # observation.images.front, observation.images.front_depth -> front
-        if f.kind == "rgb" and not CameraKeys.is_packed_depth(f.name) and not CameraKeys.is_depth(f.name):
-            sizes[CameraKeys.camera_of(f.name)] = f.shape[:2]
-        elif CameraKeys.is_packed_depth(f.name):
+        if CameraKeys.is_packed_depth(f.name):
             sizes.setdefault(CameraKeys.camera_of(f.name), f.shape[:2])
+        elif f.kind == "rgb" and not CameraKeys.is_depth(f.name):
+            sizes[CameraKeys.camera_of(f.name)] = f.shape[:2]
         elif CameraKeys.is_depth(f.name) and len(f.shape) == 3:
             sizes.setdefault(CameraKeys.camera_of(f.name), f.shape[1:])
     values = {}
