@@ -139,6 +139,7 @@ def _serve(yaml: Path, log: Path) -> subprocess.Popen:
 
 
 def _rows(root: Path, height: int, width: int, repeats: int) -> list[dict]:
+    import draccus
     from lerobot.inference import ObservationSnapshot, RemoteInferenceConfig
     from lerobot.remote_inference import RemoteClient, ServerConfig
 
@@ -152,8 +153,6 @@ def _rows(root: Path, height: int, width: int, repeats: int) -> list[dict]:
     values = _observation(height, width)
 
     # local: the server's own runner, in this process
-    import draccus
-
     with open(yaml) as f:
         server_cfg = draccus.load(ServerConfig, f)  # the YAML gstvla-serve reads
     runner, _ = load_deployment(server_cfg)
@@ -167,9 +166,8 @@ def _rows(root: Path, height: int, width: int, repeats: int) -> list[dict]:
             endpoint=f"tcp/127.0.0.1:{port}", deployment=DEPLOYMENT, semantics=SEMANTICS, chunk_merge="append"
         )
         client = RemoteClient.connect(cfg)
-        features = tuple(server_cfg.features)
         client.admit(
-            features=features,
+            features=tuple(server_cfg.features),
             action_feature=server_cfg.action_feature,
             semantics=SEMANTICS,
             action_interval=1.0 / FPS,
