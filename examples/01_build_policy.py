@@ -8,10 +8,10 @@ import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 
 import lerobot_policy_gstvla  # noqa: F401  (registers --policy.type=gstvla, as LeRobot's plugin discovery does)
-from lerobot_gstvla.configuration_gstvla import GSTVLAConfig
 from lerobot_gstvla.model.gstvla import GSTVLAModel
 from lerobot_gstvla.model.presets import paper_model_config
-from lerobot_gstvla.modeling_gstvla import GSTVLAPolicy
+from lerobot_gstvla.policy.configuration_gstvla import GSTVLAConfig
+from lerobot_gstvla.policy.modeling_gstvla import GSTVLAPolicy
 
 
 def millions(module: torch.nn.Module) -> str:

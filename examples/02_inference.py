@@ -14,9 +14,9 @@ from example_data import make_dataset
 from lerobot.policies.factory import make_policy, make_pre_post_processors
 
 import lerobot_policy_gstvla  # noqa: F401  (registers the plugin)
-from lerobot_gstvla.configuration_gstvla import GSTVLAConfig
+from lerobot_gstvla.analysis.figures import single_frame_batch
 from lerobot_gstvla.dacot.schema import render_text
-from lerobot_gstvla.figures import single_frame_batch
+from lerobot_gstvla.policy.configuration_gstvla import GSTVLAConfig
 
 parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
 parser.add_argument("--root", default="/tmp/gstvla_example_data", help="where the example dataset is written")

@@ -18,7 +18,7 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.policies.factory import make_policy, make_pre_post_processors
 
 import lerobot_policy_gstvla  # noqa: F401  (registers the plugin)
-from lerobot_gstvla.configuration_gstvla import GSTVLAConfig
+from lerobot_gstvla.policy.configuration_gstvla import GSTVLAConfig
 
 parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
 parser.add_argument("--root", default="/tmp/gstvla_example_data", help="where the example dataset is written")

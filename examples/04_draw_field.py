@@ -15,10 +15,10 @@ from lerobot.policies.factory import make_policy, make_pre_post_processors
 from lerobot.processor import PolicyProcessorPipeline
 
 import lerobot_policy_gstvla  # noqa: F401  (registers the plugin)
-from lerobot_gstvla.configuration_gstvla import GSTVLAConfig
+from lerobot_gstvla.analysis.figures import capture, save_field_figure, single_frame_batch
 from lerobot_gstvla.dacot.schema import DaCoT
-from lerobot_gstvla.figures import capture, save_field_figure, single_frame_batch
-from lerobot_gstvla.modeling_gstvla import GSTVLAPolicy
+from lerobot_gstvla.policy.configuration_gstvla import GSTVLAConfig
+from lerobot_gstvla.policy.modeling_gstvla import GSTVLAPolicy
 
 parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
 parser.add_argument("--root", default="/tmp/gstvla_example_data", help="where the example dataset is written")

@@ -21,7 +21,7 @@ from synthetic_data import FPS, REPO_ID, make_dataset
 @pytest.fixture(scope="session")
 def tiny_config():
     """``tiny_config(**overrides)``: the tiny preset on the CPU, never pushed to the Hub."""
-    from lerobot_gstvla.configuration_gstvla import GSTVLAConfig
+    from lerobot_gstvla.policy.configuration_gstvla import GSTVLAConfig
 
     def make(**overrides):
         return GSTVLAConfig.tiny(**{"device": "cpu", "push_to_hub": False, **overrides})

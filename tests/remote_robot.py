@@ -43,7 +43,7 @@ def make_checkpoint(tmp: Path) -> Path:
     from lerobot.policies.factory import make_policy, make_pre_post_processors
     from lerobot_layouts import so101_realsense_dataset
 
-    from lerobot_gstvla.configuration_gstvla import GSTVLAConfig
+    from lerobot_gstvla.policy.configuration_gstvla import GSTVLAConfig
 
     so101_realsense_dataset(tmp / "data", episodes=1, frames=4, height=H, width=W, video=False)
     ds = LeRobotDataset("local/so101_realsense", root=tmp / "data")

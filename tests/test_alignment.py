@@ -1,4 +1,4 @@
-"""``lerobot_gstvla.alignment`` (is the depth aligned to the colour image?) and the check that
+"""``lerobot_gstvla.data.alignment`` (is the depth aligned to the colour image?) and the check that
 ``gstvla-intrinsics`` runs with it on a real LeRobot dataset. The frames are drawn here with numpy: a
 table seen at a slant and three boxes of distinct colours at distinct depths, so every edge is known.
 
@@ -18,11 +18,11 @@ import numpy as np
 import pytest
 from lerobot_layouts import so101_recording
 
-from lerobot_gstvla.alignment import colour_edges, depth_edges, edge_agreement
-from lerobot_gstvla.depth import depth_as_recorded
+from lerobot_gstvla.data.alignment import colour_edges, depth_edges, edge_agreement
+from lerobot_gstvla.data.depth import depth_as_recorded
 from lerobot_gstvla.keys import INFO_INTRINSICS
+from lerobot_gstvla.scripts.attach_intrinsics import IntrinsicsConfig, _sample_indices, attach_intrinsics
 from lerobot_gstvla.scripts.cli_args import LocalDatasetArg
-from lerobot_gstvla.scripts.intrinsics import IntrinsicsConfig, _sample_indices, attach_intrinsics
 
 H, W = 96, 128
 TABLE = (150, 120, 90)  # grey 125.6 (0.299 R + 0.587 G + 0.114 B)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from lerobot_gstvla.analysis import AttentionStats, patch_surfaces
+from lerobot_gstvla.analysis.attention import AttentionStats, patch_surfaces
 
 
 def test_patch_classes_follow_the_segmentation():

@@ -21,10 +21,10 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset  # noqa: E402
 from tiny_models import TINY_DEPTH  # noqa: E402
 
 import lerobot_gstvla.scripts.annotate as script  # noqa: E402
-from lerobot_gstvla.dacot.episodes import DepthConfig, IntrinsicsConfig  # noqa: E402
 from lerobot_gstvla.dacot.schema import SLICES, WAYPOINTS  # noqa: E402
+from lerobot_gstvla.data.annotation.episodes import DepthConfig, IntrinsicsConfig  # noqa: E402
+from lerobot_gstvla.data.poses import camera_from_world, quat_to_mat  # noqa: E402
 from lerobot_gstvla.envs.configs import GstvlaFetchEnvConfig  # noqa: E402
-from lerobot_gstvla.envs.poses import camera_from_world, quat_to_mat  # noqa: E402
 from lerobot_gstvla.envs.tasks import TABLE_TOP_Z  # noqa: E402
 from lerobot_gstvla.model.geometry import intrinsics_from_fovy  # noqa: E402
 from lerobot_gstvla.scripts.annotate import AnnotateConfig  # noqa: E402
@@ -133,7 +133,7 @@ def test_centroid_from_masks_within_1cm_of_the_simulator(annotated):
     assert len(box_err) >= 15  # the unoccluded frames before the gripper reaches the cube
     assert np.median(box_err) < 0.01
     # The raw visible-surface centroid lies in front of the centre: the box fit is what brings it under 1 cm.
-    from lerobot_gstvla.dacot.locators import backproject_depth
+    from lerobot_gstvla.data.annotation.locators import backproject_depth
 
     ds = LeRobotDataset("local/pp", root=annotated[0], depth_output_unit="m")
     for i in (0, 20, 40):
@@ -354,7 +354,7 @@ def test_lerobot_train_stage2_consumes_the_annotation(annotated, tmp_path):
 
 
 def test_rotation_vector_is_the_axis_angle_of_the_matrix():
-    from lerobot_gstvla.dacot.annotator import rotation_vector
+    from lerobot_gstvla.data.annotation.annotator import rotation_vector
 
     rng = np.random.default_rng(0)
     for angle in (0.0, 0.3, 2.0, np.pi - 1e-6, np.pi):
@@ -369,7 +369,12 @@ def test_rotation_vector_is_the_axis_angle_of_the_matrix():
 
 
 def test_stops_below_half_a_centimetre_per_second_are_phase_boundaries():
-    from lerobot_gstvla.dacot.annotator import AnnotatorConfig, find_waypoints, phase_boundaries, speeds
+    from lerobot_gstvla.data.annotation.annotator import (
+        AnnotatorConfig,
+        find_waypoints,
+        phase_boundaries,
+        speeds,
+    )
 
     # 10 Hz: move 5 mm/step, halt 3 frames (0.2 cm/s drift), move, halt 4 frames (0.1 cm/s), move; no gripper signal.
     steps = [0.005] * 5 + [0.0002] * 3 + [0.005] * 4 + [0.0001] * 4 + [0.005] * 3
@@ -386,8 +391,8 @@ def test_stops_below_half_a_centimetre_per_second_are_phase_boundaries():
 
 def test_detector_boxes_on_the_depth_map_give_the_centroid_within_1cm(annotated):
     """The detector back-end's geometry with a perfect detector: the segmentation's bounding box, 2 px loose."""
-    from lerobot_gstvla.dacot.annotator import AnnotatorConfig, Episode, annotate_episode
-    from lerobot_gstvla.dacot.locators import backproject_depth, box_to_mask
+    from lerobot_gstvla.data.annotation.annotator import AnnotatorConfig, Episode, annotate_episode
+    from lerobot_gstvla.data.annotation.locators import backproject_depth, box_to_mask
 
     ds = LeRobotDataset("local/pp", root=annotated[0], depth_output_unit="m")
     n = int(ds.meta.episodes["length"][0])
@@ -413,7 +418,7 @@ def test_detector_boxes_on_the_depth_map_give_the_centroid_within_1cm(annotated)
 
 
 def test_a_gripper_closing_during_a_halt_marks_the_halt_as_the_grasp():
-    from lerobot_gstvla.dacot.annotator import AnnotatorConfig, find_waypoints
+    from lerobot_gstvla.data.annotation.annotator import AnnotatorConfig, find_waypoints
 
     # 10 Hz: approach, slow to a hover, descend, halt 5 frames (closing from the 3rd), lift, halt, carry.
     steps = [0.01] * 4 + [0.0003] * 2 + [0.01] * 3 + [0.0001] * 5 + [0.01] * 3 + [0.0001] * 2 + [0.01] * 2
@@ -426,7 +431,7 @@ def test_a_gripper_closing_during_a_halt_marks_the_halt_as_the_grasp():
 
 def _cube(centre, half=0.025):
     """A measured box of a cube resting on the plane z = 0 (normal +z, camera above)."""
-    from lerobot_gstvla.dacot.annotator import ObjectBox
+    from lerobot_gstvla.data.annotation.annotator import ObjectBox
 
     c = np.asarray(centre, float)
     axes = np.array(
@@ -436,7 +441,7 @@ def _cube(centre, half=0.025):
 
 
 def _hidden_episode(ee, gripper=None, rot=None):
-    from lerobot_gstvla.dacot.annotator import Episode
+    from lerobot_gstvla.data.annotation.annotator import Episode
 
     T = len(ee)
     return Episode(
@@ -451,8 +456,8 @@ def _hidden_episode(ee, gripper=None, rot=None):
 
 
 def test_a_hidden_held_object_moves_rigidly_with_the_gripper():
-    from lerobot_gstvla.dacot.annotator import AnnotatorConfig, carry_hidden
-    from lerobot_gstvla.dacot.locators import Plane
+    from lerobot_gstvla.data.annotation.annotator import AnnotatorConfig, carry_hidden
+    from lerobot_gstvla.data.annotation.locators import Plane
 
     # seen at frames 0-1, grasped at frame 1 (gripper tip 1 cm from the centre), then hidden while the
     # gripper rises 10 cm and turns 90 degrees about z
@@ -468,8 +473,8 @@ def test_a_hidden_held_object_moves_rigidly_with_the_gripper():
 
 
 def test_a_hidden_object_slides_with_a_closed_pushing_gripper_and_rests_otherwise():
-    from lerobot_gstvla.dacot.annotator import AnnotatorConfig, carry_hidden
-    from lerobot_gstvla.dacot.locators import Plane
+    from lerobot_gstvla.data.annotation.annotator import AnnotatorConfig, carry_hidden
+    from lerobot_gstvla.data.annotation.locators import Plane
 
     plane, cfg = Plane(np.array([0.0, 0, 1]), 0.0), AnnotatorConfig()  # touching within 2.5 + 2 cm
     boxes = [_cube([0, 0, 0.025])] + [None] * 3
@@ -528,8 +533,8 @@ def test_bad_inputs_are_refused_before_anything_is_created(recorded, tmp_path):
 
 def test_in_frame_moves_the_centroid_as_a_point_and_every_other_field_as_a_vector():
     """By hand: a quarter turn about z, (x, y, z) -> (-y, x, z), and a shift (1, 2, 3)."""
-    from lerobot_gstvla.dacot.annotator import rotation_vector
     from lerobot_gstvla.dacot.schema import DACOT_DIM, in_frame
+    from lerobot_gstvla.data.annotation.annotator import rotation_vector
 
     Q = np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])
     T = np.eye(4)
@@ -597,7 +602,7 @@ def test_another_cameras_masks_annotate_in_the_reference_cameras_frame(two_camer
 def test_a_policy_refuses_a_dacot_in_another_cameras_frame(two_cameras):
     from lerobot.utils.feature_utils import dataset_to_policy_features
 
-    from lerobot_gstvla.configuration_gstvla import GSTVLAConfig
+    from lerobot_gstvla.policy.configuration_gstvla import GSTVLAConfig
 
     _, out = two_cameras
     features = dict(LeRobotDataset("local/pp", root=out["side"]).meta.features)

@@ -18,7 +18,7 @@ from lerobot.utils.constants import ACTION, OBS_STATE
 from synthetic_data import SIZE, K, make_dataset, synthetic_dataset
 
 import lerobot_policy_gstvla  # noqa: F401
-from lerobot_gstvla.configuration_gstvla import GSTVLAConfig
+from lerobot_gstvla.policy.configuration_gstvla import GSTVLAConfig
 
 IMG, DEPTH, KEY_K = (
     "observation.images.front",

@@ -14,11 +14,11 @@ from lerobot.policies.factory import make_policy, make_pre_post_processors
 from lerobot_layouts import DOWN_LOOKING_CAMERA, two_camera_rgbd_dataset, wrist_pose
 
 import lerobot_policy_gstvla  # noqa: F401
-from lerobot_gstvla.configuration_gstvla import GSTVLAConfig
-from lerobot_gstvla.intrinsics import attach, from_fov
+from lerobot_gstvla.data.intrinsics import attach, from_fov
 from lerobot_gstvla.model.config import GSTConfig
 from lerobot_gstvla.model.geometry import reference_from_cameras, transform_points
 from lerobot_gstvla.model.gst import GaussianSpatialTokenizer
+from lerobot_gstvla.policy.configuration_gstvla import GSTVLAConfig
 
 CHUNK = {"action": [i / 30 for i in range(10)]}
 H, W = 48, 64
@@ -196,7 +196,7 @@ def test_a_camera_after_the_first_may_see_nothing_in_range():
     out-of-range pixels invalid (0) and the in-range ones in metres, and no median held against the
     training data's; a surface 3 cm away is read in metres; the same images from the first camera are an
     error."""
-    from lerobot_gstvla.processor_gstvla import GSTVLACameraProcessorStep
+    from lerobot_gstvla.policy.processor_gstvla import GSTVLACameraProcessorStep
 
     K = [[40.0, 0, 16], [0, 40.0, 16], [0, 0, 1]]
     depth = torch.zeros(3, 1, 32, 32)

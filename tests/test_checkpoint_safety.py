@@ -13,7 +13,7 @@ from lerobot.policies.factory import make_pre_post_processors
 from synthetic_data import make_dataset, save_untrained_checkpoint
 
 import lerobot_policy_gstvla  # noqa: F401
-from lerobot_gstvla.configuration_gstvla import GSTVLAConfig
+from lerobot_gstvla.policy.configuration_gstvla import GSTVLAConfig
 
 
 @pytest.fixture(scope="module")
@@ -104,8 +104,8 @@ def _copy(path, to):
 def test_the_architecture_is_recorded_and_a_different_one_is_refused(checkpoint, tmp_path):
     from dataclasses import replace
 
-    from lerobot_gstvla.configuration_gstvla import ARCHITECTURE_FILE
-    from lerobot_gstvla.modeling_gstvla import GSTVLAPolicy
+    from lerobot_gstvla.policy.configuration_gstvla import ARCHITECTURE_FILE
+    from lerobot_gstvla.policy.modeling_gstvla import GSTVLAPolicy
 
     cfg, path = checkpoint
     recorded = json.loads((path / ARCHITECTURE_FILE).read_text())
@@ -125,7 +125,7 @@ def test_the_architecture_is_recorded_and_a_different_one_is_refused(checkpoint,
 def test_nan_weights_and_a_truncated_file_name_the_file(checkpoint, tmp_path):
     from safetensors.torch import load_file, save_file
 
-    from lerobot_gstvla.modeling_gstvla import GSTVLAPolicy
+    from lerobot_gstvla.policy.modeling_gstvla import GSTVLAPolicy
 
     _, path = checkpoint
     nan = _copy(path, tmp_path / "nan")
@@ -158,7 +158,7 @@ def test_normaliser_statistics_of_another_shape_fail_at_load(checkpoint, tmp_pat
 
 
 def test_a_broken_config_json_names_the_file(checkpoint, tmp_path):
-    from lerobot_gstvla.modeling_gstvla import GSTVLAPolicy
+    from lerobot_gstvla.policy.modeling_gstvla import GSTVLAPolicy
 
     _, path = checkpoint
     bad = _copy(path, tmp_path / "cfg")
@@ -176,7 +176,7 @@ def test_a_broken_config_json_names_the_file(checkpoint, tmp_path):
 
 
 def test_a_hub_id_that_cannot_be_downloaded_names_the_file(checkpoint, monkeypatch):
-    from lerobot_gstvla.processor_gstvla import make_gstvla_pre_post_processors_from_pretrained
+    from lerobot_gstvla.policy.processor_gstvla import make_gstvla_pre_post_processors_from_pretrained
 
     cfg, _ = checkpoint
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
@@ -189,7 +189,7 @@ def test_a_hub_id_that_cannot_be_downloaded_names_the_file(checkpoint, monkeypat
 def test_a_hub_checkpoint_in_the_local_cache_is_checked_and_loads(checkpoint, tmp_path, monkeypatch):
     """The Hub branch: files come from hf_hub_download (here served from a local folder standing in for
     the Hub's cache), are checked, then loaded."""
-    import lerobot_gstvla.processor_gstvla as proc
+    import lerobot_gstvla.policy.processor_gstvla as proc
 
     cfg, path = checkpoint
     asked = []

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from lerobot_gstvla.dacot.confidence import depth_agreement
-from lerobot_gstvla.experiments.confidence import auroc, first_thoughts, summarize
+from lerobot_gstvla.experiments.cot_success import auroc, first_thoughts, summarize
 
 K = np.array([[100.0, 0, 32.0], [0, 100.0, 32.0], [0, 0, 1]])
 
@@ -70,7 +70,7 @@ def test_first_thoughts_keeps_the_first_call_of_each_rollout(tmp_path):
 def test_true_centroid_projects_onto_the_target_object(task):
     pytest.importorskip("mujoco")
     from lerobot_gstvla.envs.fetch import GstvlaFetchEnv
-    from lerobot_gstvla.experiments.confidence import true_centroid
+    from lerobot_gstvla.experiments.cot_success import true_centroid
 
     env = GstvlaFetchEnv(task, observation_height=128, observation_width=128)
     try:

@@ -1,10 +1,10 @@
-"""DA-CoT targets from the simulator's state (dacot/state.py) against a hand-worked grasp and a reach."""
+"""DA-CoT targets from the simulator's state (data/annotation/state.py) against a hand-worked grasp and a reach."""
 
 import numpy as np
 import pytest
 
 from lerobot_gstvla.dacot.schema import SLICES, DaCoT
-from lerobot_gstvla.dacot.state import (
+from lerobot_gstvla.data.annotation.state import (
     StateAnnotatorConfig,
     StateEpisode,
     annotate_state_episode,

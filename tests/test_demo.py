@@ -110,7 +110,7 @@ def test_miniature_demo_runs_every_step_and_writes_the_results(tmp_path):
 
 
 def test_train_log_parsing_reads_loss_terms_and_the_time_split(tmp_path):
-    from lerobot_gstvla.scripts.demo import parse_train_log
+    from lerobot_gstvla.scripts.demo_report import parse_train_log
 
     log = tmp_path / "train.log"
     log.write_text(
@@ -245,7 +245,7 @@ def test_the_metaworld_suite_runs_the_same_pipeline(tmp_path):
 def test_success_by_task_pools_difficulty_groups_with_lerobots_interval():
     """Two tasks of easy (3/4 and 1/4) and one of hard (0/2): easy pooled 4/8 with its Wilson interval, the
     average the mean of the two groups' rates, as SmolVLA's Table 2 averages its groups."""
-    from lerobot_gstvla.scripts.demo import _success_by_task
+    from lerobot_gstvla.scripts.demo_report import success_by_task
 
     def task(name, successes):
         return {"task_group": name, "task_id": 0, "metrics": {"successes": successes}}
@@ -258,7 +258,7 @@ def test_success_by_task_pools_difficulty_groups_with_lerobots_interval():
         "per_group": {"a": group(3, 4), "b": group(1, 4), "c": group(0, 2)},
         "overall": group(4, 10),
     }
-    out = _success_by_task(info, {"easy": ("a", "b"), "hard": ("c",), "medium": ("d",)})
+    out = success_by_task(info, {"easy": ("a", "b"), "hard": ("c",), "medium": ("d",)})
     assert out["group easy"]["pc_success"] == 50.0 and out["group easy"]["n_episodes"] == 8
     # Wilson 95 % for 4 of 8: centre (0.5 + 1.92 / 8) / (1 + 3.84 / 8) = 0.5, half-width 0.285
     lo, hi = out["group easy"]["ci95"]

@@ -14,9 +14,9 @@ from lerobot_layouts import BOX_MM, TABLE_MM, box_scene, so101_realsense_dataset
 from synthetic_data import FPS
 
 import lerobot_policy_gstvla  # noqa: F401
-from lerobot_gstvla.configuration_gstvla import GSTVLAConfig
-from lerobot_gstvla.intrinsics import attach, from_fov
-from lerobot_gstvla.processor_gstvla import GSTVLACameraProcessorStep
+from lerobot_gstvla.data.intrinsics import attach, from_fov
+from lerobot_gstvla.policy.configuration_gstvla import GSTVLAConfig
+from lerobot_gstvla.policy.processor_gstvla import GSTVLACameraProcessorStep
 
 H, W = 48, 64
 DEPTH = "observation.images.front_depth"

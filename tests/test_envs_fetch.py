@@ -16,14 +16,14 @@ pytest.importorskip("gymnasium_robotics")
 
 from gstvla_contract_policy import save_contract_checkpoint  # noqa: E402  (tests/ is on sys.path)
 
-from lerobot_gstvla.envs.configs import STATE_DIM, GstvlaFetchEnvConfig  # noqa: E402
-from lerobot_gstvla.envs.experts import make_expert  # noqa: E402
-from lerobot_gstvla.envs.fetch import GstvlaFetchEnv  # noqa: E402
-from lerobot_gstvla.envs.poses import (  # noqa: E402
+from lerobot_gstvla.data.poses import (  # noqa: E402
     camera_from_world,
     project,
     quat_to_mat,
 )
+from lerobot_gstvla.envs.configs import STATE_DIM, GstvlaFetchEnvConfig  # noqa: E402
+from lerobot_gstvla.envs.experts import make_expert  # noqa: E402
+from lerobot_gstvla.envs.fetch import GstvlaFetchEnv  # noqa: E402
 from lerobot_gstvla.envs.tasks import TABLE_TOP_Z, TASKS  # noqa: E402
 from lerobot_gstvla.model.geometry import backproject  # noqa: E402
 

@@ -12,8 +12,8 @@ import pytest
 from gstvla_contract_policy import save_contract_checkpoint  # noqa: E402  (tests/ is on sys.path)
 from paths import REPO
 
+from lerobot_gstvla.data.poses import camera_from_world, project  # noqa: E402
 from lerobot_gstvla.envs.libero import libero_intrinsics  # noqa: E402
-from lerobot_gstvla.envs.poses import camera_from_world, project  # noqa: E402
 
 
 @pytest.fixture(scope="module")

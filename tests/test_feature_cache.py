@@ -9,8 +9,8 @@ from lerobot.policies.factory import make_policy, make_pre_post_processors
 from synthetic_data import synthetic_dataset
 
 import lerobot_policy_gstvla  # noqa: F401
-from lerobot_gstvla.configuration_gstvla import GSTVLAConfig
 from lerobot_gstvla.model.encoders import FrozenFeatureCache
+from lerobot_gstvla.policy.configuration_gstvla import GSTVLAConfig
 
 
 @pytest.fixture(scope="module")

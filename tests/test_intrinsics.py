@@ -1,4 +1,4 @@
-"""``lerobot_gstvla.intrinsics`` and ``gstvla-intrinsics``: K from a field of view, OpenCV, ROS and
+"""``lerobot_gstvla.data.intrinsics`` and ``gstvla-intrinsics``: K from a field of view, OpenCV, ROS and
 RealSense files, its rescaling to the stored images, and its place in a real LeRobot dataset's info.json.
 Every expected value is worked out by hand in the comments."""
 
@@ -15,20 +15,18 @@ import pytest
 from lerobot_layouts import so101_recording
 from paths import BIN
 
-from lerobot_gstvla.intrinsics import (
+from lerobot_gstvla.data.calibration import from_opencv, from_realsense, from_ros_camera_info
+from lerobot_gstvla.data.intrinsics import (
     CameraIntrinsics,
     attach,
     from_fov,
-    from_opencv,
-    from_realsense,
-    from_ros_camera_info,
     pinhole,
     read_attached,
     rescale_to,
 )
 from lerobot_gstvla.keys import INFO_DEPTH_SCALE, INFO_INTRINSICS, INFO_INTRINSICS_SOURCE
+from lerobot_gstvla.scripts.attach_intrinsics import IntrinsicsConfig, attach_intrinsics
 from lerobot_gstvla.scripts.cli_args import LocalDatasetArg
-from lerobot_gstvla.scripts.intrinsics import IntrinsicsConfig, attach_intrinsics
 
 # --- field of view -------------------------------------------------------------------------------------
 

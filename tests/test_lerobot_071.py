@@ -11,8 +11,8 @@ from lerobot.policies.rtc.configuration_rtc import RTCConfig
 from synthetic_data import ACTION_DIM
 
 import lerobot_policy_gstvla  # noqa: F401  (registers the plugin as LeRobot would)
-from lerobot_gstvla.configuration_gstvla import GSTVLAConfig
 from lerobot_gstvla.keys import OBS_DACOT, OBS_DACOT_VALID
+from lerobot_gstvla.policy.configuration_gstvla import GSTVLAConfig
 
 CHUNK = 10
 

@@ -21,7 +21,7 @@ from safetensors.torch import load_file
 from synthetic_data import ACTION_DIM
 
 import lerobot_policy_gstvla  # noqa: F401
-from lerobot_gstvla.modeling_gstvla import GSTVLAPolicy
+from lerobot_gstvla.policy.modeling_gstvla import GSTVLAPolicy
 
 COMMON = ["--steps=2", "--batch_size=2", "--num_workers=0", "--save_freq=2", "--log_freq=1"]
 
@@ -143,7 +143,7 @@ def test_lerobot_eval_runs_several_tasks_at_another_image_size(checkpoints, tmp_
         [
             sys.executable,
             "-m",
-            "lerobot_gstvla.experiments.confidence",
+            "lerobot_gstvla.experiments.cot_success",
             f"--eval_dir={out}",
             "--env.type=gstvla_fetch",
             "--env.task=reach,push",
@@ -226,7 +226,7 @@ def test_push_to_hub_uploads_everything_needed_to_reload(checkpoints, tmp_path):
         for a, b in zip(reloaded.state_dict().values(), policy.state_dict().values(), strict=True)
     )
     PolicyProcessorPipeline.from_pretrained(mirror, config_filename="policy_preprocessor.json")
-    # Pins GST-VLA's own card (lerobot_gstvla.model_card through LeRobot's card function) with LeRobot's
+    # Pins GST-VLA's own card (lerobot_gstvla.policy.model_card through LeRobot's card function) with LeRobot's
     # metadata header: the preset's encoder and LM, the stage and steps, the dataset id, the citation.
     card = ModelCard((mirror / "README.md").read_text())
     assert card.data.library_name == "lerobot" and card.data.pipeline_tag == "robotics"

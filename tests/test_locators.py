@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from lerobot_gstvla.dacot.locators import (
+from lerobot_gstvla.data.annotation.locators import (
     DetectorLocator,
     SegmentationLocator,
     backproject_depth,

@@ -19,11 +19,11 @@ from lerobot.utils.constants import OBS_LANGUAGE_TOKENS, OBS_STATE
 from synthetic_data import ACTION_DIM, SIZE, STATE_DIM, K
 
 import lerobot_policy_gstvla  # noqa: F401  (registers the plugin as LeRobot would)
-from lerobot_gstvla.configuration_gstvla import GSTVLAConfig
 from lerobot_gstvla.keys import OBS_DACOT_TOKENS
 from lerobot_gstvla.model.gstvla import STAGE_ROLES
-from lerobot_gstvla.modeling_gstvla import GSTVLAPolicy
-from lerobot_gstvla.processor_gstvla import GSTVLACameraProcessorStep
+from lerobot_gstvla.policy.configuration_gstvla import GSTVLAConfig
+from lerobot_gstvla.policy.modeling_gstvla import GSTVLAPolicy
+from lerobot_gstvla.policy.processor_gstvla import GSTVLACameraProcessorStep
 
 CHUNK = 10
 
@@ -208,7 +208,7 @@ def test_cot_confidence_is_computed_only_when_read_or_logged(built, dataset, tmp
     import json
     import math
 
-    import lerobot_gstvla.modeling_gstvla as modeling
+    import lerobot_gstvla.policy.modeling_gstvla as modeling
     from lerobot_gstvla.dacot.confidence import depth_agreement
     from lerobot_gstvla.dacot.schema import DaCoT, render
 

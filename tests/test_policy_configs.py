@@ -10,8 +10,8 @@ import pytest
 from lerobot.configs.train import TrainPipelineConfig
 
 import lerobot_policy_gstvla  # noqa: F401
-from lerobot_gstvla.configuration_gstvla import GSTVLAConfig
 from lerobot_gstvla.model.presets import PAPER_DECODE, TINY_DECODE
+from lerobot_gstvla.policy.configuration_gstvla import GSTVLAConfig
 
 CONFIGS = Path(__file__).resolve().parents[1] / "policies_config"
 

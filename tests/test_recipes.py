@@ -178,7 +178,7 @@ def tiny_depth_anything(tmp_path_factory) -> str:
 def so101(tmp_path_factory, tiny_owlv2, run_cli) -> SimpleNamespace:
     """The recipe's commands, in order, on a 2-episode recording of 10 frames."""
     from lerobot_gstvla.scripts.annotate import annotate
-    from lerobot_gstvla.scripts.intrinsics import main_config as intrinsics
+    from lerobot_gstvla.scripts.attach_intrinsics import main_config as intrinsics
 
     tmp = tmp_path_factory.mktemp("so101")
     recorded = tmp / "so101"
@@ -442,8 +442,8 @@ def test_metaworld_hub_layout_trains_three_stages_then_lerobot_eval(tmp_path, ti
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot_layouts import metaworld_mt50_dataset
 
-    from lerobot_gstvla.scripts.intrinsics import main as intrinsics_main
-    from lerobot_gstvla.writer import rename_feature
+    from lerobot_gstvla.data.writer import rename_feature
+    from lerobot_gstvla.scripts.attach_intrinsics import main as intrinsics_main
 
     size = 48
     hub = metaworld_mt50_dataset(tmp_path / "metaworld_mt50", size=size)

@@ -15,7 +15,7 @@ pytest.importorskip("mujoco")
 
 from lerobot.datasets.lerobot_dataset import LeRobotDataset  # noqa: E402
 
-from lerobot_gstvla.depth import metric_depth  # noqa: E402
+from lerobot_gstvla.data.depth import metric_depth  # noqa: E402
 from lerobot_gstvla.envs.configs import GstvlaFetchEnvConfig  # noqa: E402
 from lerobot_gstvla.envs.fetch import GstvlaFetchEnv  # noqa: E402
 from lerobot_gstvla.scripts.record import PROGRESS_FILE, RecordConfig, RecordDatasetConfig, record  # noqa: E402
@@ -389,7 +389,7 @@ def test_episodes_in_memory_at_a_kill_are_recorded_again_in_seed_order(tmp_path)
 
 
 def test_writer_commits_in_batches_and_tells_what_a_kill_lost(tmp_path):
-    from lerobot_gstvla.writer import EpisodeWriter
+    from lerobot_gstvla.data.writer import EpisodeWriter
 
     feats = {"x": {"dtype": "float32", "shape": (1,), "names": None}}
     root = tmp_path / "w"
@@ -429,7 +429,7 @@ def test_writer_commits_in_batches_and_tells_what_a_kill_lost(tmp_path):
 
 
 def test_a_positions_only_recording_has_the_4d_state_and_resumes_only_with_it(tmp_path):
-    from lerobot_gstvla.envs.poses import camera_from_world
+    from lerobot_gstvla.data.poses import camera_from_world
 
     root = tmp_path / "still"
 

@@ -14,7 +14,7 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset  # noqa: E402
 from lerobot_gstvla.envs.configs import GstvlaFetchEnvConfig  # noqa: E402
 from lerobot_gstvla.envs.experts import STEP_M, make_expert  # noqa: E402
 from lerobot_gstvla.envs.fetch import GstvlaFetchEnv  # noqa: E402
-from lerobot_gstvla.rollout import PolicyDriver  # noqa: E402
+from lerobot_gstvla.envs.rollout import PolicyDriver  # noqa: E402
 from lerobot_gstvla.scripts.record import (  # noqa: E402
     PROGRESS_FILE,
     RecordConfig,

@@ -14,10 +14,10 @@ pytest.importorskip("metaworld")
 from lerobot.datasets.lerobot_dataset import LeRobotDataset  # noqa: E402
 
 from lerobot_gstvla.dacot.schema import SLICES  # noqa: E402
-from lerobot_gstvla.depth import metric_depth  # noqa: E402
+from lerobot_gstvla.data.depth import metric_depth  # noqa: E402
+from lerobot_gstvla.data.poses import camera_from_world  # noqa: E402
 from lerobot_gstvla.envs.configs import GstvlaMetaworldEnvConfig  # noqa: E402
 from lerobot_gstvla.envs.metaworld import GstvlaMetaworldEnv  # noqa: E402
-from lerobot_gstvla.envs.poses import camera_from_world  # noqa: E402
 from lerobot_gstvla.scripts.record import RecordConfig, RecordDatasetConfig, record  # noqa: E402
 
 TASKS = "reach-v3,drawer-close-v3"

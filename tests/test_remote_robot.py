@@ -24,7 +24,7 @@ from remote_robot import (
 )
 
 import lerobot_policy_gstvla  # noqa: F401
-from lerobot_gstvla.depth import pack_depth, unpack_depth
+from lerobot_gstvla.data.depth import pack_depth, unpack_depth
 
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1"}
 
@@ -85,7 +85,7 @@ def local_chunk(ckpt, n: int) -> np.ndarray:
     from lerobot.policies.utils import prepare_observation_for_inference
     from lerobot.utils.feature_utils import build_dataset_frame, hw_to_dataset_features
 
-    from lerobot_gstvla.modeling_gstvla import GSTVLAPolicy
+    from lerobot_gstvla.policy.modeling_gstvla import GSTVLAPolicy
 
     robot = FakeSO101RGBD(FakeSO101RGBDConfig())
     features = hw_to_dataset_features(robot.observation_features, "observation")

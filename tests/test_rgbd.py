@@ -13,8 +13,7 @@ from paths import BIN
 from PIL import Image
 from synthetic_data import REPO_ID, SIZE
 
-from lerobot_gstvla.keys import ACTION, FRAME_ACTION_IS_PAD, OBS_STATE, CameraKeys
-from lerobot_gstvla.rgbd import (
+from lerobot_gstvla.data.rgbd import (
     FrameFiles,
     load_frame,
     ray_to_z,
@@ -24,6 +23,7 @@ from lerobot_gstvla.rgbd import (
     square_crop_resize,
     write_scannet_sequence,
 )
+from lerobot_gstvla.keys import ACTION, FRAME_ACTION_IS_PAD, OBS_STATE, CameraKeys
 
 KEYS = CameraKeys("front")
 
@@ -236,7 +236,7 @@ def stage1(mixed):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.policies.factory import make_policy, make_pre_post_processors
 
-    from lerobot_gstvla.configuration_gstvla import GSTVLAConfig
+    from lerobot_gstvla.policy.configuration_gstvla import GSTVLAConfig
 
     ds = LeRobotDataset(
         "local/stage1",
@@ -298,7 +298,7 @@ def test_nan_state_and_empty_task_are_accepted_on_scene_frames_only(stage1):
 
 
 def test_depth_errors_by_hand():
-    from lerobot_gstvla.analysis import depth_errors
+    from lerobot_gstvla.analysis.attention import depth_errors
 
     rendered, target = torch.tensor([1.0, 2.0, 4.0, 9.0]), torch.tensor([1.0, 1.0, 4.0, 0.0])
     valid = target > 0

@@ -8,9 +8,9 @@ import pytest
 
 pytest.importorskip("mujoco")
 
+from lerobot_gstvla.data.poses import camera_from_world  # noqa: E402
 from lerobot_gstvla.envs.configs import GstvlaFetchEnvConfig  # noqa: E402
 from lerobot_gstvla.envs.fetch import GstvlaFetchEnv  # noqa: E402
-from lerobot_gstvla.envs.poses import camera_from_world  # noqa: E402
 from lerobot_gstvla.experiments.visibility import (  # noqa: E402
     ANY_CAMERA,
     VisibilityConfig,

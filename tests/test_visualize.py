@@ -11,8 +11,7 @@ import torch
 from PIL import Image
 
 import lerobot_policy_gstvla  # noqa: F401  (registers the plugin)
-from lerobot_gstvla.dacot.schema import DaCoT
-from lerobot_gstvla.figures import (
+from lerobot_gstvla.analysis.figures import (
     FieldView,
     attention_grid,
     capture,
@@ -26,6 +25,7 @@ from lerobot_gstvla.figures import (
     top_queries,
     waypoint_positions,
 )
+from lerobot_gstvla.dacot.schema import DaCoT
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
 from example_data import REPO_ID, make_dataset  # noqa: E402
@@ -148,7 +148,7 @@ def assert_has_content(pixels: np.ndarray) -> None:
 def checkpoint(tmp_path_factory):
     from lerobot.policies.factory import make_policy, make_pre_post_processors
 
-    from lerobot_gstvla.configuration_gstvla import GSTVLAConfig
+    from lerobot_gstvla.policy.configuration_gstvla import GSTVLAConfig
 
     root = tmp_path_factory.mktemp("vis")
     ds = make_dataset(root / "data", episodes=1, frames=4)
@@ -242,8 +242,8 @@ def test_cli_draws_a_live_fetch_step(monkeypatch, tmp_path):
     from lerobot.configs.types import FeatureType, PolicyFeature
     from lerobot.policies.factory import make_pre_post_processors
 
-    from lerobot_gstvla.configuration_gstvla import GSTVLAConfig
-    from lerobot_gstvla.modeling_gstvla import GSTVLAPolicy
+    from lerobot_gstvla.policy.configuration_gstvla import GSTVLAConfig
+    from lerobot_gstvla.policy.modeling_gstvla import GSTVLAPolicy
 
     cfg = GSTVLAConfig.tiny(device="cpu", push_to_hub=False)
     cfg.input_features = {

@@ -13,8 +13,8 @@ __version__ = "0.1.0"
 
 # The policy API, imported on first use (importing it registers "gstvla" and the processor steps).
 _LAZY = {
-    "GSTVLAConfig": "lerobot_gstvla.configuration_gstvla",
-    "make_gstvla_pre_post_processors": "lerobot_gstvla.processor_gstvla",
+    "GSTVLAConfig": "lerobot_gstvla.policy.configuration_gstvla",
+    "make_gstvla_pre_post_processors": "lerobot_gstvla.policy.processor_gstvla",
 }
 
 

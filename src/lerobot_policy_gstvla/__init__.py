@@ -8,8 +8,8 @@ registers nothing, so that ``lerobot_gstvla.model`` stays free of LeRobot (docs/
 """
 
 from lerobot_gstvla import __version__, envs  # noqa: F401  (registers the EnvConfigs and gym ids)
-from lerobot_gstvla.configuration_gstvla import GSTVLAConfig  # (registers "gstvla")
-from lerobot_gstvla.processor_gstvla import make_gstvla_pre_post_processors  # (registers the steps)
+from lerobot_gstvla.policy.configuration_gstvla import GSTVLAConfig  # (registers "gstvla")
+from lerobot_gstvla.policy.processor_gstvla import make_gstvla_pre_post_processors  # (registers the steps)
 from lerobot_gstvla.robot import (
     packed_depth,  # noqa: F401  (registers --robot.type=so10x_follower_packed_depth)
     realsense,  # noqa: F401  (registers the camera type intelrealsense_aligned)

@@ -15,7 +15,7 @@ from lerobot.policies.factory import make_policy, make_pre_post_processors
 from torch.nn.parallel import DistributedDataParallel
 
 import lerobot_policy_gstvla  # noqa: F401
-from lerobot_gstvla.configuration_gstvla import GSTVLAConfig
+from lerobot_gstvla.policy.configuration_gstvla import GSTVLAConfig
 
 STEPS_PER_STAGE = 3
 

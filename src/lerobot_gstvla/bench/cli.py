@@ -20,16 +20,16 @@ from pathlib import Path
 
 import torch
 
+from lerobot_gstvla.analysis.tables import format_table
 from lerobot_gstvla.bench.timing import matmul_peak_gflops
-from lerobot_gstvla.tables import format_table
 
 SECTIONS = {
     "gst": "lerobot_gstvla.bench.perception",
-    "reasoning": "lerobot_gstvla.bench.decoding",
+    "reasoning": "lerobot_gstvla.bench.generation",
     "expert": "lerobot_gstvla.bench.expert",
     "latency": "lerobot_gstvla.bench.latency",
     "policies": "lerobot_gstvla.bench.policies",
-    "confidence": "lerobot_gstvla.bench.confidence",
+    "confidence": "lerobot_gstvla.bench.confidence_cost",
     "train": "lerobot_gstvla.bench.train",
     "remote": "lerobot_gstvla.bench.remote",
 }

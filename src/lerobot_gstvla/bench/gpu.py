@@ -35,12 +35,12 @@ from pathlib import Path
 
 import torch
 
+from lerobot_gstvla.analysis.tables import format_table
 from lerobot_gstvla.bench.latency import PHASES, _inputs, measure_latency
 from lerobot_gstvla.bench.timing import memory_bandwidth_gbs, peak_memory_mb, time_ms
 from lerobot_gstvla.model.gstvla import GSTVLAModel, ModelInputs
 from lerobot_gstvla.model.presets import paper_model_config, tiny_model_config
 from lerobot_gstvla.model.render import depth_render_loss
-from lerobot_gstvla.tables import format_table
 
 PAPER_BATCH = 32  # stage 1 per-GPU batch of the paper's protocol (docs/method.md §7)
 

@@ -83,9 +83,9 @@ def _raw(batch: int, horizon: int, n_obs: int | None = None, gstvla: bool = Fals
 def _gstvla():
     from dataclasses import replace
 
-    from lerobot_gstvla.configuration_gstvla import GSTVLAConfig
-    from lerobot_gstvla.modeling_gstvla import GSTVLAPolicy
-    from lerobot_gstvla.processor_gstvla import make_gstvla_pre_post_processors
+    from lerobot_gstvla.policy.configuration_gstvla import GSTVLAConfig
+    from lerobot_gstvla.policy.modeling_gstvla import GSTVLAPolicy
+    from lerobot_gstvla.policy.processor_gstvla import make_gstvla_pre_post_processors
 
     inputs, outputs = _features(depth=True)
     cfg = GSTVLAConfig.tiny(

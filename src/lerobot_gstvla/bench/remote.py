@@ -42,8 +42,8 @@ def _checkpoint(root: Path, height: int, width: int) -> Path:
     from lerobot.configs.types import FeatureType, PolicyFeature
     from lerobot.policies.factory import make_pre_post_processors
 
-    from lerobot_gstvla.configuration_gstvla import GSTVLAConfig
-    from lerobot_gstvla.modeling_gstvla import GSTVLAPolicy
+    from lerobot_gstvla.policy.configuration_gstvla import GSTVLAConfig
+    from lerobot_gstvla.policy.modeling_gstvla import GSTVLAPolicy
 
     f = 615.0 * width / 640  # a D435's colour focal length at this width
     cfg = GSTVLAConfig.tiny(
@@ -92,7 +92,7 @@ def _yaml(ckpt: Path, port: int, height: int, width: int, path: Path) -> Path:
 
 
 def _observation(height: int, width: int) -> dict[str, np.ndarray]:
-    from lerobot_gstvla.depth import pack_depth
+    from lerobot_gstvla.data.depth import pack_depth
 
     rng = np.random.default_rng(0)
     depth = np.full((height, width), 800, np.uint16)

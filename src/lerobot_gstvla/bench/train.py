@@ -94,7 +94,7 @@ def _record(rng: np.random.Generator):
 
 def _frame(rng: np.random.Generator, episode: int, t: int) -> dict:
     """A table plane at 0.9 m with a cube in front of it that moves with the episode and time."""
-    from lerobot_gstvla.depth import depth_as_recorded
+    from lerobot_gstvla.data.depth import depth_as_recorded
     from lerobot_gstvla.keys import ACTION, OBS_DACOT, OBS_DACOT_VALID, OBS_STATE, CameraKeys
 
     keys = CameraKeys(CAMERA)
@@ -122,8 +122,8 @@ def make_dataset(root: Path, episodes: int, frames: int, chunk: int):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from lerobot_gstvla.dacot.schema import DACOT_DIM
+    from lerobot_gstvla.data.writer import camera_features
     from lerobot_gstvla.keys import ACTION, OBS_DACOT, OBS_DACOT_VALID, OBS_STATE
-    from lerobot_gstvla.writer import camera_features
 
     features = {
         **camera_features(CAMERA, SIZE, SIZE, video=False),
@@ -169,7 +169,7 @@ def tiny_policy(ds, stage: int, path: str = "plain"):
     with the speed switches of ``path`` (speed_overrides)."""
     from lerobot.policies.factory import make_policy, make_pre_post_processors
 
-    from lerobot_gstvla.configuration_gstvla import GSTVLAConfig
+    from lerobot_gstvla.policy.configuration_gstvla import GSTVLAConfig
 
     cfg = GSTVLAConfig.tiny(device="cpu", push_to_hub=False, stage=stage)
     cfg = GSTVLAConfig.tiny(device="cpu", push_to_hub=False, stage=stage, **speed_overrides(cfg, path))
@@ -524,7 +524,7 @@ def loss_check(
 
 if __name__ == "__main__":
     if sys.argv[1:2] == ["losses"]:  # python -m lerobot_gstvla.bench.train losses [steps]
-        from lerobot_gstvla.tables import format_table
+        from lerobot_gstvla.analysis.tables import format_table
 
         steps = int(sys.argv[2]) if len(sys.argv) > 2 else 200
         checked = loss_check(steps, paths=tuple(sys.argv[3].split(",")) if len(sys.argv) > 3 else PATHS)

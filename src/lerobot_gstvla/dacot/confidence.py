@@ -10,7 +10,7 @@ with D(u, v) the median valid depth in a 5 x 5 pixel window around the projectio
 behind the camera, outside the image or over invalid depth scores 0 (and r is NaN). A centroid sits
 behind the surface by about the object's half-depth (2.5 cm for the Fetch cubes, 1 cm for the reach
 target), so a perfect c1 scores about 0.6-0.8, not 1. The score checks depth consistency only: a c1 on
-the wrong object's surface scores high; its use is measured by ``python -m lerobot_gstvla.experiments.confidence``.
+the wrong object's surface scores high; its use is measured by ``python -m lerobot_gstvla.experiments.cot_success``.
 """
 
 from __future__ import annotations

@@ -29,8 +29,8 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
+from lerobot_gstvla.data.poses import camera_from_world, world_from_mujoco_camera
 from lerobot_gstvla.envs.fetch_scene import MJ_CAMERAS, FetchScene
-from lerobot_gstvla.envs.poses import camera_from_world, world_from_mujoco_camera
 from lerobot_gstvla.envs.tasks import (
     CUBE_HALF,
     FPS,

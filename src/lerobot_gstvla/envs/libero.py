@@ -23,7 +23,7 @@ from gymnasium import spaces
 from lerobot.sim.integrations.libero import LiberoEnv
 from libero.libero.envs import OffScreenRenderEnv
 
-from lerobot_gstvla.envs.poses import world_from_mujoco_camera
+from lerobot_gstvla.data.poses import world_from_mujoco_camera
 from lerobot_gstvla.model.geometry import intrinsics_from_fovy
 
 CAMERA = "image"  # LeRobot's LIBERO datasets call the agentview camera "image"

@@ -13,7 +13,7 @@ the 500-step limit and success ending the episode are LeRobot's. What it adds, f
 Frames are rendered at the size asked for (``observation_height/width``; LeRobot's env always renders
 480 x 480). :meth:`world_from_camera` is the
 camera's pose (OpenCV axes, for the flipped image) and :meth:`sim_state` the simulator's ground truth that
-the recorder stores and the DA-CoT annotator reads (:mod:`lerobot_gstvla.dacot.state`).
+the recorder stores and the DA-CoT annotator reads (:mod:`lerobot_gstvla.data.annotation.state`).
 
 ``render_profile="lerobot"`` renders with Meta-World's own quality settings, so the RGB equals LeRobot's
 env's pixel for pixel at 480 x 480 (and a policy trained on ``lerobot/metaworld_mt50`` sees its images);
@@ -30,13 +30,13 @@ import mujoco
 import numpy as np
 from lerobot.sim.integrations.metaworld import MetaworldEnv
 
+from lerobot_gstvla.data.poses import mat_to_quat, world_from_mujoco_camera
 from lerobot_gstvla.envs.metaworld_tasks import (
     CAMERA,
     CORNER2_FOVY,
     EPISODE_LENGTH,
     RENDER_PROFILES,
 )
-from lerobot_gstvla.envs.poses import mat_to_quat, world_from_mujoco_camera
 from lerobot_gstvla.model.geometry import intrinsics_from_fovy
 
 MAX_DEPTH_M = 10.0  # LeRobot's depth codec spans 0.01-10 m; the background (about 80 m) is no return

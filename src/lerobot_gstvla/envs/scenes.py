@@ -8,7 +8,7 @@ sphere around a point of the table top, looking at it. Each frame is an exact pi
 (H, W, 3) uint8, z-depth (H, W) float32 metres (0 where the ray hits nothing), K (3, 3) and the pose
 world_from_camera (4, 4, OpenCV axes).
 
-``render_scene(seed)`` is deterministic in its seed; :mod:`lerobot_gstvla.rgbd` writes the frames in the
+``render_scene(seed)`` is deterministic in its seed; :mod:`lerobot_gstvla.data.rgbd` writes the frames in the
 ScanNet layout that ``gstvla-convert-rgbd`` reads.
 """
 
@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from lerobot_gstvla.envs.poses import world_from_mujoco_camera
+from lerobot_gstvla.data.poses import world_from_mujoco_camera
 from lerobot_gstvla.model.geometry import intrinsics_from_fovy
 
 SHAPES = ("box", "sphere", "cylinder", "capsule", "ellipsoid")

@@ -52,7 +52,7 @@ def load_run(run: Path, measure_missing: bool = True) -> dict:
         raise KeyError(f"{path}: no {policy} evaluation (eval has {sorted(r['eval'])})")
     c, d, losses = r["config"], r["dacot_and_latency"], r.get("loss_terms") or {}
     if not losses and measure_missing:
-        from lerobot_gstvla.metrics import loss_terms
+        from lerobot_gstvla.analysis.metrics import loss_terms
 
         logging.info("%s: results.json predates the loss terms; measuring them on its checkpoint", run)
         data = {name: run / "data" / name for name in ("train", "heldout")}

@@ -29,7 +29,7 @@ import lerobot_policy_gstvla  # noqa: F401  (registers --env.type=gstvla_fetch)
 from lerobot_gstvla.envs.configs import GstvlaFetchEnvConfig
 from lerobot_gstvla.envs.experts import make_expert
 from lerobot_gstvla.envs.fetch import POSITION_STATE_NAMES, STATE_NAMES, GstvlaFetchEnv
-from lerobot_gstvla.rollout import PolicyDriver
+from lerobot_gstvla.envs.rollout import PolicyDriver
 
 # ee_vx, ee_vy, ee_vz, gripper_width_vel: the entries of the 8-D state that the positions-only one leaves out
 VELOCITY_DIMS = [i for i, name in enumerate(STATE_NAMES) if name not in POSITION_STATE_NAMES]

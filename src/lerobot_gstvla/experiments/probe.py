@@ -33,10 +33,10 @@ from torch import Tensor, nn
 from tqdm import tqdm
 
 import lerobot_policy_gstvla  # noqa: F401  (registers the policy config)
+from lerobot_gstvla.analysis.tables import format_table
 from lerobot_gstvla.dacot.schema import SLICES, DaCoT, median_errors, parse, thought_errors
 from lerobot_gstvla.keys import OBS_DACOT, OBS_DACOT_VALID
 from lerobot_gstvla.scripts.cli_args import CheckpointArg, LocalDatasetArg
-from lerobot_gstvla.tables import format_table
 
 MAX_OFFSET_M = 0.05  # the soft-argmax's correction of the weighted Gaussian mean
 
@@ -90,7 +90,7 @@ class Tokens(NamedTuple):
 
 def frame_tokens(policy, ds, indices: list[int]) -> Tokens:
     """The raw tokens, their Gaussians' means and the annotated c1 of these frames."""
-    from lerobot_gstvla.processor_gstvla import camera_inputs
+    from lerobot_gstvla.policy.processor_gstvla import camera_inputs
 
     rows = []
     for i in tqdm(indices, desc=f"tokens of {Path(ds.root).name}", unit="frame"):
@@ -197,7 +197,7 @@ def probe(cfg: ProbeConfig) -> tuple[list[dict], dict | None]:
     """The probes' table rows and, with ``policy_cot``, the policy's own c1 error on the held-out frames."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from lerobot_gstvla.metrics import load_policy
+    from lerobot_gstvla.analysis.metrics import load_policy
 
     cfg.validate()
     policy, pre = load_policy(cfg.policy.pretrained_path, cfg.policy)

@@ -3,7 +3,7 @@
 These are the only source of sizes in :mod:`lerobot_gstvla.model`: no module hard-codes a width,
 a count or a loss weight. The defaults are the paper's numbers (the ``paper`` preset); the other
 presets are in :mod:`lerobot_gstvla.model.presets`. :class:`ModelSections` groups the six
-sections; :class:`lerobot_gstvla.configuration_gstvla.GSTVLAConfig` inherits it, so every field is also a
+sections; :class:`lerobot_gstvla.policy.configuration_gstvla.GSTVLAConfig` inherits it, so every field is also a
 LeRobot CLI flag (``--policy.gst.num_queries=64``).
 
 Every field is JSON/draccus encodable (no tensors, no callables), because LeRobot serialises the

@@ -31,8 +31,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .config import GSTConfig
-from .geometry import backproject, patch_anchors, patch_normals, transform_points
+from lerobot_gstvla.model.config import GSTConfig
+from lerobot_gstvla.model.geometry import backproject, patch_anchors, patch_normals, transform_points
 
 TOKEN_TYPES = ("gaussian", "dense_depth", "surface_normal", "point", "rgb")
 # Side of the square grid of depth bins per patch in the dense-depth token ablation.

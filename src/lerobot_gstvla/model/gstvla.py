@@ -24,13 +24,13 @@ import torch
 from torch import Tensor, nn
 from torch.profiler import record_function
 
-from .action_expert import FlowMatchingActionExpert
-from .config import GSTVLAModelConfig
-from .encoders import FrozenFeatureCache, build_depth_expert, build_semantic_encoder
-from .geometry import shift_views
-from .gst import GaussianSpatialTokenizer, GSTOutput
-from .reasoning import ReasoningCore, ReasoningInputs, ReasoningOutput
-from .render import depth_render_loss, draw_rays
+from lerobot_gstvla.model.action_expert import FlowMatchingActionExpert
+from lerobot_gstvla.model.config import GSTVLAModelConfig
+from lerobot_gstvla.model.encoders import FrozenFeatureCache, build_depth_expert, build_semantic_encoder
+from lerobot_gstvla.model.geometry import shift_views
+from lerobot_gstvla.model.gst import GaussianSpatialTokenizer, GSTOutput
+from lerobot_gstvla.model.reasoning import ReasoningCore, ReasoningInputs, ReasoningOutput
+from lerobot_gstvla.model.render import depth_render_loss, draw_rays
 
 LOSS_KEYS = ("loss", "flow_loss", "cot_loss", "depth_loss", "load_balance")
 # Parameter roles that train in each stage (the stage table of docs/design.md); "encoder" never trains.

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 
-from .config import (
+from lerobot_gstvla.model.config import (
     ActionExpertConfig,
     EncoderConfig,
     GSTConfig,
@@ -109,6 +109,21 @@ def paper_model_config(
         cfg.encoder = replace(cfg.encoder, semantic_random_init=True, depth_random_init=True)
         cfg.reasoning = replace(cfg.reasoning, lm_config=dict(QWEN25_05B_CONFIG), tokenizer="dacot_bpe")
     return cfg
+
+
+def fast_training(cfg: GSTVLAModelConfig) -> GSTVLAModelConfig:
+    """``cfg`` on the training path measured fastest on a 2-core CPU (docs/speed.md §4.2, 1.3-1.9x per
+    step, the same losses: §4.4): the fused renderer, the dense MoE dispatch and AdamW's fused kernel.
+    The tiny preset's training files (``policies_config/tiny_stage1.json``) are written with it;
+    ``GSTVLAConfig.tiny()`` keeps the plain path, because the fused renderer compiles for 5-8 s per batch
+    shape in every process (more than a short script or a test trains). The paper preset keeps the plain
+    path too: none of the three has been timed on a GPU yet (``make bench-gpu`` prints them)."""
+    return replace(
+        cfg,
+        render=replace(cfg.render, fused=True),
+        expert=replace(cfg.expert, moe_dispatch="dense"),
+        loss=replace(cfg.loss, fused_adamw=True),
+    )
 
 
 def tiny_model_config(state_dim: int = 7, action_dim: int = 7) -> GSTVLAModelConfig:

@@ -27,9 +27,9 @@ from peft import LoraConfig, inject_adapter_in_model
 from torch import nn
 from transformers import AutoConfig, AutoModelForCausalLM, DynamicCache, PreTrainedModel
 
-from .config import ReasoningConfig
-from .decoding import LeanDecoder, require_lean_support
-from .text import build_tokenizer, decode_cot
+from lerobot_gstvla.model.config import ReasoningConfig
+from lerobot_gstvla.model.decoding import LeanDecoder, require_lean_support
+from lerobot_gstvla.model.text import build_tokenizer, decode_cot
 
 
 class CrossAttention(nn.Module):

@@ -30,9 +30,9 @@ import functools
 import torch
 import torch.nn.functional as F
 
-from .config import RenderConfig
-from .geometry import pixel_rays_at, valid_depth_mask
-from .gst import GaussianField
+from lerobot_gstvla.model.config import RenderConfig
+from lerobot_gstvla.model.geometry import pixel_rays_at, valid_depth_mask
+from lerobot_gstvla.model.gst import GaussianField
 
 
 def sort_front_to_back(field: GaussianField) -> GaussianField:

@@ -18,8 +18,8 @@ import torch
 from tokenizers import Regex, Tokenizer, decoders, models, pre_tokenizers, trainers
 from transformers import AutoTokenizer, PreTrainedTokenizerBase, PreTrainedTokenizerFast
 
-from ..dacot.schema import DaCoT, render, render_batch
-from .config import ReasoningConfig
+from lerobot_gstvla.dacot.schema import DaCoT, render, render_batch
+from lerobot_gstvla.model.config import ReasoningConfig
 
 PAD, EOS = "<pad>", "<eos>"
 BYTE_VOCAB = 256 + 2  # byte alphabet + <pad>, <eos>

@@ -5,7 +5,7 @@ rollout carries them to ``gstvla-serve`` exactly: ``--robot.type=so101_follower_
 LeRobot's remote rollout declares every camera feature of a robot as an HWC uint8 RGB image and refuses a
 depth camera's (H, W, 1) uint16 frame before the first request. :class:`PackedDepthMixin` adds, for each
 depth stream ``<cam>_depth`` of the robot, the feature ``<cam>_depth_packed`` (H, W, 3) uint8
-(:func:`lerobot_gstvla.depth.pack_depth`: high byte, low byte and a check byte of the millimetres). The
+(:func:`lerobot_gstvla.data.depth.pack_depth`: high byte, low byte and a check byte of the millimetres). The
 server declares that feature; the policy's processor unpacks it to ``observation.images.<cam>_depth`` in
 millimetres, bit for bit. Everything else (motors, calibration files, hold, the RGB and the depth map a
 recording keeps) is the robot's own::
@@ -29,7 +29,7 @@ from typing import Any
 from lerobot.robots.config import RobotConfig
 from lerobot.robots.so_follower import SOFollower, SOFollowerRobotConfig
 
-from lerobot_gstvla.depth import pack_depth
+from lerobot_gstvla.data.depth import pack_depth
 from lerobot_gstvla.keys import DEPTH_PACKED_SUFFIX, DEPTH_SUFFIX
 
 PACKED_SUFFIX = DEPTH_PACKED_SUFFIX.removeprefix(DEPTH_SUFFIX)  # "<cam>_depth" -> "<cam>_depth_packed"

@@ -10,7 +10,7 @@ dataset with depth, RGB-D scenes included. The attention analysis (on by default
 ``gstvla-record`` writes it) and the names of its ids (recorded in that feature, or ``--labels``). Frames
 are taken evenly over the dataset; those whose instruction names no segmented object (reach) are
 skipped from it. Writes ``analysis.json``, ``analysis.md`` and ``analysis.png`` (the measured shares beside the
-paper's ranges, opacity histograms) to ``--out``; the method is in :mod:`lerobot_gstvla.analysis`.
+paper's ranges, opacity histograms) to ``--out``; the method is in :mod:`lerobot_gstvla.analysis.attention`.
 """
 
 import json
@@ -23,11 +23,17 @@ from lerobot.configs import parser
 from tqdm import tqdm
 
 import lerobot_policy_gstvla  # noqa: F401  (registers the policy config)
-from lerobot_gstvla.analysis import NULL_OPACITY, AttentionStats, DepthStats, patch_surfaces, shares_figure
-from lerobot_gstvla.dacot.locators import SegmentationLocator, parse_instruction
+from lerobot_gstvla.analysis.attention import (
+    NULL_OPACITY,
+    AttentionStats,
+    DepthStats,
+    patch_surfaces,
+    shares_figure,
+)
+from lerobot_gstvla.analysis.tables import format_table
+from lerobot_gstvla.data.annotation.locators import SegmentationLocator, parse_instruction
 from lerobot_gstvla.keys import CameraKeys
 from lerobot_gstvla.scripts.cli_args import CheckpointArg, LocalDatasetArg
-from lerobot_gstvla.tables import format_table
 
 
 @dataclass
@@ -50,8 +56,8 @@ def analyze(cfg: AnalyzeConfig) -> tuple[list[dict], Path]:
 
     cfg.validate()
     from lerobot_gstvla.model.render import depth_render_loss
-    from lerobot_gstvla.modeling_gstvla import GSTVLAPolicy
-    from lerobot_gstvla.processor_gstvla import camera_inputs
+    from lerobot_gstvla.policy.modeling_gstvla import GSTVLAPolicy
+    from lerobot_gstvla.policy.processor_gstvla import camera_inputs
 
     policy = GSTVLAPolicy.from_pretrained(cfg.policy.pretrained_path, config=cfg.policy).to(cfg.device).eval()
     pc = policy.config

@@ -29,10 +29,11 @@ import torch
 from lerobot.configs import parser
 from tqdm import tqdm
 
-from lerobot_gstvla.dacot.annotator import AnnotatorConfig, annotate_episode
-from lerobot_gstvla.dacot.episodes import EpisodeBuilder, EpisodeSourceConfig, pose_key
 from lerobot_gstvla.dacot.schema import DACOT_DIM, FIELDS, THOUGHTS, in_frame
-from lerobot_gstvla.dacot.state import StateAnnotatorConfig, annotate_state_episode
+from lerobot_gstvla.data.annotation.annotator import AnnotatorConfig, annotate_episode
+from lerobot_gstvla.data.annotation.episodes import EpisodeBuilder, EpisodeSourceConfig, pose_key
+from lerobot_gstvla.data.annotation.state import StateAnnotatorConfig, annotate_state_episode
+from lerobot_gstvla.data.writer import COMMIT_EVERY, EpisodeWriter, carried_info, frame_from_item
 from lerobot_gstvla.keys import (
     INFO_INTRINSICS,
     OBS_DACOT,
@@ -41,7 +42,6 @@ from lerobot_gstvla.keys import (
 )
 from lerobot_gstvla.scripts.cli_args import LocalDatasetArg
 from lerobot_gstvla.scripts.interrupt import StopRequest
-from lerobot_gstvla.writer import COMMIT_EVERY, EpisodeWriter, carried_info, frame_from_item
 
 PROGRESS_FILE = "meta/gstvla_annotate.json"
 DEFAULT_FEATURES = ("timestamp", "frame_index", "episode_index", "index", "task_index")
@@ -54,7 +54,7 @@ THOUGHT_COLUMNS = {
 @dataclass
 class AnnotateConfig(EpisodeSourceConfig):
     """The input and output datasets; the episode settings (camera, locator, depth, K, trajectory keys)
-    are those of :class:`lerobot_gstvla.dacot.episodes.EpisodeSourceConfig`."""
+    are those of :class:`lerobot_gstvla.data.annotation.episodes.EpisodeSourceConfig`."""
 
     dataset: LocalDatasetArg = field(default_factory=LocalDatasetArg)
     output_root: str | None = None  # new dataset directory (must not exist); required unless in_place

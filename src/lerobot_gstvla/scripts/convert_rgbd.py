@@ -7,7 +7,7 @@ One episode per sequence; every frame holds ``observation.images.<camera>`` (RGB
 ``observation.images.<camera>_depth`` (z-depth in metres, 0 = invalid) and ``observation.intrinsics.<camera>``
 (K of the stored image), with an empty task and no state or action. ``--image_size`` centre-crops to a
 square and resizes (K follows), as a robot dataset to mix with needs (``gstvla-mix-rgbd``). The layouts
-and their files: :mod:`lerobot_gstvla.rgbd`. A missing or unreadable file is an error naming it.
+and their files: :mod:`lerobot_gstvla.data.rgbd`. A missing or unreadable file is an error naming it.
 """
 
 from dataclasses import dataclass, field
@@ -22,7 +22,7 @@ from lerobot_gstvla.scripts.cli_args import LocalDatasetArg
 @dataclass
 class ConvertRGBDConfig:
     input: str = ""  # the RGB-D folder
-    layout: str = "scannet"  # scannet | paired (lerobot_gstvla.rgbd.LAYOUTS)
+    layout: str = "scannet"  # scannet | paired (lerobot_gstvla.data.rgbd.LAYOUTS)
     dataset: LocalDatasetArg = field(default_factory=lambda: LocalDatasetArg(repo_id="local/rgbd_scenes"))
     depth_scale: float = 1000.0  # stored depth units per metre (ScanNet, NYU exports: 1000; TUM: 5000)
     depth_kind: str = "z"  # z: z-depth; ray: distance from the camera centre (Hypersim)
@@ -43,14 +43,14 @@ class ConvertRGBDConfig:
 
 
 def convert(cfg: ConvertRGBDConfig) -> Path:
-    from lerobot_gstvla.rgbd import (
+    from lerobot_gstvla.data.rgbd import (
         load_frame,
         read_layout,
         scene_frames,
         square_crop_resize,
         write_new_dataset,
     )
-    from lerobot_gstvla.writer import camera_features
+    from lerobot_gstvla.data.writer import camera_features
 
     cfg.validate()
     sequences = read_layout(Path(cfg.input), cfg.layout, cfg.color_dir, cfg.depth_dir)

@@ -32,7 +32,7 @@ class Suite:
     annotate_flags: tuple[str, ...] = ()  # gstvla-annotate's flags beyond the datasets
     segmentation: bool = True  # the recordings carry sim.segmentation masks (dropped for training)
     fetch_scene: bool = False  # the Fetch scene's flags apply (cameras, goal marker, state velocity, DART)
-    confidence: bool = False  # the DA-CoT-at-reset experiment (experiments.confidence) runs on it
+    confidence: bool = False  # the DA-CoT-at-reset experiment (experiments.cot_success) runs on it
     # the published rows printed beside the measured table, and the groups of tasks they report
     # (group -> tasks), read when the table is made
     published: tuple[PublishedRow, ...] = ()

@@ -7,7 +7,7 @@ Every robot frame (RGB, depth, K, state, action of ``--camera``) and as many sce
 ``--scene_fraction`` of the output (cycling through the scenes when it holds fewer). A scene frame's
 state and action are NaN and its ``frame.action_is_pad`` is true: in training it gives L_depth only.
 Train stage 1 on it with ``lerobot-train --dataset.root=DIR3 --policy.stage=1 ...``; stages 2 and 3 read
-the robot dataset. How and why: :mod:`lerobot_gstvla.rgbd`.
+the robot dataset. How and why: :mod:`lerobot_gstvla.data.rgbd`.
 """
 
 from dataclasses import dataclass, field
@@ -36,7 +36,7 @@ class MixRGBDConfig:
 def mix(cfg: MixRGBDConfig) -> Path:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from lerobot_gstvla.rgbd import mix_robot_and_scenes
+    from lerobot_gstvla.data.rgbd import mix_robot_and_scenes
 
     cfg.validate()
     robot = LeRobotDataset(cfg.robot.repo_id, root=cfg.robot.root, depth_output_unit="m")

@@ -27,7 +27,7 @@ Episode ``k`` of a run is the env reset with seed ``--seed + k``. Only successfu
 unless ``--keep_failed=true``. Restarting with the same root resumes: the seeds already tried are
 skipped (``meta/gstvla_record.json``), so episodes are neither duplicated nor lost; Ctrl-C (SIGINT) or
 SIGTERM drops only the episode in progress, finalizes the dataset and exits with status 130. Each saved
-episode is durable (:mod:`lerobot_gstvla.writer`): after a hard kill the dataset loads with every
+episode is durable (:mod:`lerobot_gstvla.data.writer`): after a hard kill the dataset loads with every
 episode saved before it, and the same command resumes.
 
 Two settings make the demonstrations cover what a learned policy meets (both off by default):
@@ -73,10 +73,12 @@ from lerobot.envs.configs import EnvConfig
 from tqdm import tqdm
 
 import lerobot_policy_gstvla  # noqa: F401  (registers --env.type=gstvla_fetch)
-from lerobot_gstvla.depth import depth_as_recorded
+from lerobot_gstvla.data.depth import depth_as_recorded
+from lerobot_gstvla.data.writer import COMMIT_EVERY, EpisodeWriter, camera_features
 from lerobot_gstvla.envs.configs import CAMERA, GstvlaFetchEnvConfig, GstvlaMetaworldEnvConfig
 from lerobot_gstvla.envs.experts import make_expert
 from lerobot_gstvla.envs.fetch import GstvlaFetchEnv
+from lerobot_gstvla.envs.rollout import PolicyDriver
 from lerobot_gstvla.envs.tasks import FPS, GOAL_MARKER_RADIUS
 from lerobot_gstvla.keys import (
     ACTION,
@@ -92,9 +94,7 @@ from lerobot_gstvla.keys import (
     SIM_TARGET_OBJECT,
     CameraKeys,
 )
-from lerobot_gstvla.rollout import PolicyDriver
 from lerobot_gstvla.scripts.interrupt import StopRequest
-from lerobot_gstvla.writer import COMMIT_EVERY, EpisodeWriter, camera_features
 
 PROGRESS_FILE = "meta/gstvla_record.json"
 MIN_EPISODE_FRAMES = 2  # a 1-frame episode's statistics have other shapes than LeRobot aggregates

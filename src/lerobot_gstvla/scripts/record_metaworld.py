@@ -17,7 +17,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from lerobot_gstvla.depth import depth_as_recorded
+from lerobot_gstvla.data.depth import depth_as_recorded
+from lerobot_gstvla.data.writer import camera_features
 from lerobot_gstvla.envs.metaworld import GstvlaMetaworldEnv
 from lerobot_gstvla.keys import (
     ACTION,
@@ -31,7 +32,6 @@ from lerobot_gstvla.keys import (
     SIM_TARGET_OBJECT,
     CameraKeys,
 )
-from lerobot_gstvla.writer import camera_features
 
 STATE_NAMES = ["eef.x", "eef.y", "eef.z", "gripper.opening"]  # LeRobot's Meta-World names
 ACTION_NAMES = ["eef.delta.x", "eef.delta.y", "eef.delta.z", "gripper.command"]

@@ -32,8 +32,8 @@ class RenderScenesConfig:
 
 
 def render_scenes(cfg: RenderScenesConfig) -> Path:
+    from lerobot_gstvla.data.rgbd import write_scannet_sequence
     from lerobot_gstvla.envs.scenes import render_scene
-    from lerobot_gstvla.rgbd import write_scannet_sequence
 
     cfg.validate()
     out = Path(cfg.out)

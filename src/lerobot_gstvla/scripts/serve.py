@@ -20,7 +20,7 @@ import signal
 
 import numpy as np
 
-from lerobot_gstvla.depth import pack_depth
+from lerobot_gstvla.data.depth import pack_depth
 from lerobot_gstvla.keys import OBS_INTRINSICS, CameraKeys
 
 WARMUP_DEPTH_M = 1.0  # the warm-up plane's distance

@@ -85,10 +85,10 @@ def env_observation(cfg: VisualizeConfig) -> dict:
 
 
 def main_config(cfg: VisualizeConfig) -> Path:
+    from lerobot_gstvla.analysis.figures import capture, log_rerun, save_field_figure, single_frame_batch
     from lerobot_gstvla.dacot.schema import DaCoT
-    from lerobot_gstvla.figures import capture, log_rerun, save_field_figure, single_frame_batch
-    from lerobot_gstvla.modeling_gstvla import GSTVLAPolicy
-    from lerobot_gstvla.processor_gstvla import make_gstvla_pre_post_processors_from_pretrained
+    from lerobot_gstvla.policy.modeling_gstvla import GSTVLAPolicy
+    from lerobot_gstvla.policy.processor_gstvla import make_gstvla_pre_post_processors_from_pretrained
 
     cfg.validate()
     if cfg.rerun:  # fail before the slow part

@@ -24,8 +24,8 @@ from pathlib import Path
 import draccus
 from lerobot.configs.policies import PreTrainedConfig
 
-from lerobot_gstvla.configuration_gstvla import GSTVLAConfig
 from lerobot_gstvla.model.presets import STAGE_SCHEDULES
+from lerobot_gstvla.policy.configuration_gstvla import GSTVLAConfig
 
 OUT = Path(__file__).resolve().parents[3] / "policies_config"
 PAPER_STAGES, TINY_STAGES = STAGE_SCHEDULES["paper"], STAGE_SCHEDULES["tiny"]  # steps, batch per process
@@ -71,7 +71,7 @@ def files() -> dict[str, dict]:
     out = {}
     for preset, stages, make in (
         ("paper", PAPER_STAGES, GSTVLAConfig.paper),
-        ("tiny", TINY_STAGES, GSTVLAConfig.tiny),
+        ("tiny", TINY_STAGES, GSTVLAConfig.tiny_training),  # the fastest measured CPU path
     ):
         for stage, (steps, batch) in stages.items():
             train = {**TRAIN_COMMON, "steps": steps, "batch_size": batch, "save_freq": steps, "log_freq": 50}

@@ -1,7 +1,7 @@
 """Reading one demonstration of a LeRobotDataset for DA-CoT annotation (docs/annotation.md).
 
 :class:`EpisodeBuilder` turns the dataset frames of an episode into the :class:`Episode` that
-:func:`lerobot_gstvla.dacot.annotator.annotate_episode` annotates: depth (from the data, or the frozen
+:func:`lerobot_gstvla.data.annotation.annotator.annotate_episode` annotates: depth (from the data, or the frozen
 metric depth expert), K (from the data, or a constant one), the object masks of the instruction's target
 (the simulator's segmentation, or an open-vocabulary detector), the place target, and the end-effector
 trajectory in the camera frame. :class:`EpisodeSourceConfig` holds the settings, which ``gstvla-annotate``
@@ -17,16 +17,16 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from lerobot_gstvla.dacot.annotator import Episode
-from lerobot_gstvla.dacot.locators import (
+from lerobot_gstvla.data.annotation.annotator import Episode
+from lerobot_gstvla.data.annotation.locators import (
     DetectorLocator,
     SegmentationLocator,
     backproject_depth,
     box_centre_point,
     parse_instruction,
 )
-from lerobot_gstvla.dacot.state import StateEpisode
-from lerobot_gstvla.depth import metric_depth
+from lerobot_gstvla.data.annotation.state import StateEpisode
+from lerobot_gstvla.data.depth import metric_depth
 from lerobot_gstvla.keys import (
     INFO_INTRINSICS,
     SIM_EE_POSE,
@@ -108,7 +108,7 @@ class EpisodeSourceConfig:
     # sim.camera_extrinsics.<cam>), so any camera's masks can annotate a policy of another first camera
     reference_camera: str | None = None
     # "segmentation" (simulator masks), "detector" (open-vocabulary) or "state" (the simulator's object,
-    # goal and end-effector positions, no image: the Meta-World recordings; dacot/state.py)
+    # goal and end-effector positions, no image: the Meta-World recordings; data/annotation/state.py)
     locator: str = "segmentation"
     segmentation: SegmentationConfig = field(default_factory=SegmentationConfig)
     detector: DetectorConfig = field(default_factory=DetectorConfig)
@@ -204,7 +204,7 @@ class EpisodeBuilder:
 
     def state_episode(self, frames: list[dict]) -> StateEpisode:
         """The simulator's ground truth of one episode (``--locator=state``), world frame."""
-        from lerobot_gstvla.envs.poses import quat_to_mat
+        from lerobot_gstvla.data.poses import quat_to_mat
 
         def stack(key: str) -> np.ndarray:
             return np.stack([f[key].numpy() for f in frames]).astype(np.float64)
@@ -313,7 +313,7 @@ class EpisodeBuilder:
         return np.einsum("tji,tj->ti", T[:, :3, :3], p - T[:, :3, 3])  # R^T (p - t)
 
     def _ee(self, frames):
-        from lerobot_gstvla.envs.poses import quat_to_mat
+        from lerobot_gstvla.data.poses import quat_to_mat
 
         key = self.cfg.demo.ee_key
         if key not in frames[0]:

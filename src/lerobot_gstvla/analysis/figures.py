@@ -24,8 +24,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.patches import Ellipse  # noqa: E402
 
-from .dacot.schema import WAYPOINTS, DaCoT, parse, render  # noqa: E402
-from .envs.poses import project  # noqa: E402
+from lerobot_gstvla.dacot.schema import WAYPOINTS, DaCoT, parse, render  # noqa: E402
+from lerobot_gstvla.data.poses import project  # noqa: E402
 
 MIN_DEPTH_M = 1e-3  # Gaussians closer than this (or behind the camera) are not projected
 OPACITY_CMAP = "viridis"
@@ -137,8 +137,8 @@ def capture(
     resolution of the same camera: K is rescaled to it). With several cameras, what is drawn is the
     reference (first) camera's: its Gaussians and the pooling attention on its patches."""
 
-    from .keys import CameraKeys
-    from .model.geometry import resize_intrinsics
+    from lerobot_gstvla.keys import CameraKeys
+    from lerobot_gstvla.model.geometry import resize_intrinsics
 
     keys = CameraKeys(policy.config.camera_name)
     images, K = batch[keys.image], batch[keys.intrinsics]

@@ -287,7 +287,7 @@ def mix_robot_and_scenes(
     when more are needed than it holds, until the scene frames reach ``scene_count``."""
     from tqdm import tqdm
 
-    from lerobot_gstvla.writer import frame_from_item
+    from lerobot_gstvla.data.writer import frame_from_item
 
     feats = mixed_features(robot_ds.meta.features, camera)
     keys = CameraKeys(camera)

@@ -15,7 +15,6 @@ from collections import deque
 from pathlib import Path
 
 import torch
-from lerobot.configs.types import FeatureType
 from lerobot.policies.common.flow_matching import FlowConvention, euler_integrate
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.policies.rtc.modeling_rtc import RTCProcessor
@@ -23,14 +22,16 @@ from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LAN
 from lerobot.utils.device_utils import resolve_safetensors_device
 from torch import Tensor, nn
 
-from .configuration_gstvla import ARCHITECTURE_FILE, GSTVLAConfig
-from .dacot.confidence import depth_agreement
-from .dacot.schema import ParseResult, parse
-from .keys import FRAME_ACTION_IS_PAD, OBS_DACOT_MASK, OBS_DACOT_TOKENS, CameraKeys
-from .model.encoders import FrozenFeatureCache
-from .model.ensembling import TemporalEnsembler
-from .model.geometry import reference_from_cameras
-from .model.gstvla import LOSS_KEYS, STAGE_ROLES, GSTVLAModel, ModelInputs, Perception
+from lerobot_gstvla.dacot.confidence import depth_agreement
+from lerobot_gstvla.dacot.schema import ParseResult, parse
+from lerobot_gstvla.keys import FRAME_ACTION_IS_PAD, OBS_DACOT_MASK, OBS_DACOT_TOKENS, CameraKeys
+from lerobot_gstvla.model.encoders import FrozenFeatureCache
+from lerobot_gstvla.model.ensembling import TemporalEnsembler
+from lerobot_gstvla.model.geometry import reference_from_cameras
+from lerobot_gstvla.model.gstvla import LOSS_KEYS, STAGE_ROLES, GSTVLAModel, ModelInputs, Perception
+from lerobot_gstvla.policy.checks import check_served_features
+from lerobot_gstvla.policy.configuration_gstvla import ARCHITECTURE_FILE, GSTVLAConfig
+from lerobot_gstvla.policy.model_card import install_model_card_hook
 
 # Optimizer groups (all at the stage learning rate; named so logs and checkpoints say what is what).
 OPTIM_GROUPS = {
@@ -356,49 +357,8 @@ class GSTVLAPolicy(PreTrainedPolicy):
         return super().chunk_inference_spec()
 
     def validate_chunk_input_features(self, features) -> None:
-        """What a policy server may feed this policy: every input feature; RGB (HWC uint8) and depth
-        ((1, H, W) float, or packed into an HWC uint8 image as ``observation.images.<cam>_depth_packed``,
-        the form a robot sends through LeRobot's remote rollout) at any resolution, since the preprocessor
-        resizes both and rescales K; K and the state with the checkpoint's shapes."""
-        expected = self.config.input_features
-        # a packed depth map stands for the depth map of its camera
-        supplied = {
-            (
-                CameraKeys(CameraKeys.camera_of(f.name)).depth
-                if CameraKeys.is_packed_depth(f.name)
-                else f.name
-            ): f
-            for f in features
-        }
-        if len(supplied) != len(features) or supplied.keys() != expected.keys():
-            raise ValueError(
-                f"served features {sorted(f.name for f in features)} must be this policy's input features "
-                f"{sorted(expected)} (a depth map <cam>_depth either as a (1, H, W) tensor or as "
-                f"<cam>_depth_packed, not both)"
-            )
-        for name, feature in expected.items():
-            f = supplied[name]
-            if CameraKeys.is_packed_depth(f.name):
-                ok, want = (
-                    f.kind == "rgb" and len(f.shape) == 3 and f.shape[-1] == 3 and f.dtype == "uint8",
-                    "a packed depth image, HWC uint8 with three channels",
-                )
-            elif CameraKeys.is_depth(name):
-                ok, want = (
-                    f.kind == "tensor" and len(f.shape) == 3 and f.shape[0] == 1,
-                    "a (1, H, W) float depth map",
-                )
-            elif feature.type is FeatureType.VISUAL:
-                ok, want = f.kind == "rgb", "an HWC uint8 RGB image"
-            else:
-                ok, want = (
-                    f.kind == "tensor" and f.shape == tuple(feature.shape),
-                    f"a tensor of shape {tuple(feature.shape)}",
-                )
-            if not ok:
-                raise ValueError(
-                    f"served feature {f.name} is {f.kind} {f.shape} {f.dtype}; GST-VLA needs {want}"
-                )
+        """What a policy server may feed this policy (:func:`~lerobot_gstvla.policy.checks.check_served_features`)."""
+        check_served_features(self.config, features)
 
     def _rtc_integrator(
         self, inference_delay: int | None, prev_chunk_left_over: Tensor | None, execution_horizon: int | None
@@ -507,44 +467,4 @@ class GSTVLAPolicy(PreTrainedPolicy):
         return self._action_queue.popleft()
 
 
-# ---- model card -----------------------------------------------------------------------------------
-
-
-def gstvla_model_card(model_cfg, cfg=None, dataset_meta=None, results=None):
-    """GST-VLA's Hub card: LeRobot's own card for its metadata header (license, tags, library_name,
-    pipeline_tag, datasets, base_model, exactly as LeRobot sets them), GST-VLA's text
-    (:mod:`lerobot_gstvla.model_card`) as the body. ``results``: measured numbers, metric -> value."""
-    from huggingface_hub import ModelCard
-    from lerobot.common import train_utils
-
-    from .model_card import card_body, card_text
-
-    base = getattr(train_utils.generate_model_card, "lerobot_generate_model_card", None)
-    base = base or train_utils.generate_model_card
-    header = base(model_cfg, cfg=cfg, dataset_meta=dataset_meta).data
-    return ModelCard(card_text(header.to_yaml(), card_body(model_cfg, cfg, dataset_meta, results)))
-
-
-def install_model_card_hook() -> None:
-    """LeRobot 0.7.1 has no per-policy card method: ``publish_trained_model`` (what ``lerobot-train
-    --policy.push_to_hub`` and the deprecated ``push_model_to_hub`` call) and ``lerobot-convert-dcp``
-    render the card with the free function ``lerobot.common.train_utils.generate_model_card``, looked
-    up at call time. Wrap it once so a ``gstvla`` config gets GST-VLA's card; every other policy keeps
-    LeRobot's card unchanged."""
-    from lerobot.common import train_utils
-
-    lerobot_card = train_utils.generate_model_card
-    if getattr(lerobot_card, "lerobot_generate_model_card", None) is not None:
-        return  # installed already
-
-    def generate_model_card(model_cfg, cfg=None, dataset_meta=None):
-        if getattr(model_cfg, "type", None) == GSTVLAPolicy.name:
-            return gstvla_model_card(model_cfg, cfg=cfg, dataset_meta=dataset_meta)
-        return lerobot_card(model_cfg, cfg=cfg, dataset_meta=dataset_meta)
-
-    generate_model_card.__doc__ = lerobot_card.__doc__
-    generate_model_card.lerobot_generate_model_card = lerobot_card
-    train_utils.generate_model_card = generate_model_card
-
-
-install_model_card_hook()
+install_model_card_hook()  # a gstvla config gets GST-VLA's Hub card (policy/model_card.py)

@@ -1,10 +1,10 @@
 """Does the DA-CoT predict success? The paper's two statistics and a run-time score
-(``python -m lerobot_gstvla.experiments.confidence``).
+(``python -m lerobot_gstvla.experiments.cot_success``).
 
     lerobot-eval --policy.path=CKPT --policy.cot_log=OUT/cot.jsonl --env.type=gstvla_fetch \\
         --env.task=reach,push,pick_place,pick_color --eval.n_episodes=20 --eval.batch_size=5 \\
         --seed=100000 --output_dir=OUT
-    python -m lerobot_gstvla.experiments.confidence --eval_dir=OUT --env.type=gstvla_fetch \\
+    python -m lerobot_gstvla.experiments.cot_success --eval_dir=OUT --env.type=gstvla_fetch \\
         --env.task=reach,push,pick_place,pick_color --seed=100000 --batch_size=5
 
 lerobot-eval writes each episode's success (``eval_info.json``) and, with ``--policy.cot_log``, every
@@ -30,8 +30,8 @@ from lerobot.configs import parser
 from lerobot.envs.configs import EnvConfig
 
 import lerobot_policy_gstvla  # noqa: F401  (registers the env config)
+from lerobot_gstvla.analysis.tables import format_table
 from lerobot_gstvla.dacot.schema import composite_accuracy, parse, pearson
-from lerobot_gstvla.tables import format_table
 
 C1_FAIL_CM = 5.0  # the paper's threshold
 
@@ -71,7 +71,7 @@ def first_thoughts(log: Path) -> list[dict[int, dict]]:
 
 def true_centroid(env, seed: int) -> np.ndarray:
     """c1 at the reset of ``seed``: the target object's centre (reach: the target), camera frame."""
-    from lerobot_gstvla.envs.poses import camera_from_world
+    from lerobot_gstvla.data.poses import camera_from_world
 
     env.reset(seed=seed)
     s = env.sim_state()

@@ -24,8 +24,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lerobot_gstvla.dacot.annotator import EpisodeResult, _put, closing_onset, waypoint_delta
 from lerobot_gstvla.dacot.schema import DACOT_DIM, WAYPOINTS
+from lerobot_gstvla.data.annotation.annotator import EpisodeResult, _put, closing_onset, waypoint_delta
 
 
 @dataclass

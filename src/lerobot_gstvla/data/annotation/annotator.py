@@ -1,5 +1,5 @@
 """Offline DA-CoT annotation of one demonstration (docs/method.md §5): c1-c4 per frame from depth, K,
-object masks and the end-effector trajectory. Pure NumPy; reading an episode from a dataset is ``dacot/episodes.py``, the command ``scripts/annotate.py``.
+object masks and the end-effector trajectory. Pure NumPy; reading an episode from a dataset is ``data/annotation/episodes.py``, the command ``scripts/annotate.py``.
 
 Everything is in the camera frame (OpenCV axes, metres, radians); layout in :mod:`lerobot_gstvla.dacot.schema`.
 
@@ -34,8 +34,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from lerobot_gstvla.dacot.locators import Plane, backproject_depth, support_plane
 from lerobot_gstvla.dacot.schema import DACOT_DIM, SLICES, WAYPOINTS
+from lerobot_gstvla.data.annotation.locators import Plane, backproject_depth, support_plane
 
 
 @dataclass

@@ -1,7 +1,7 @@
 """Object localisation for DA-CoT annotation (docs/method.md §5): which pixels are the task object.
 
 A locator turns one frame and a phrase of the instruction ("red cube") into a boolean pixel mask, from
-which :mod:`lerobot_gstvla.dacot.annotator` back-projects the object's points with the depth map and K.
+which :mod:`lerobot_gstvla.data.annotation.annotator` back-projects the object's points with the depth map and K.
 
 - :class:`SegmentationLocator`: the simulator's instance segmentation stored by ``gstvla-record``
   (``sim.segmentation.<cam>``, id i + 1 for object i); the phrase is matched against the object labels.

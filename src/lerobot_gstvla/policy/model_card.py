@@ -1,8 +1,9 @@
-"""The GST-VLA model card of a Hub push: text building only (pure functions, no maths, no Hub calls).
+"""The GST-VLA model card of a Hub push: the card's text (pure functions, no maths, no Hub calls) and the
+wrapper of LeRobot's card function that gives a ``gstvla`` config this card.
 
 LeRobot 0.7.1 renders every pushed card with the free function
 ``lerobot.common.train_utils.generate_model_card(model_cfg, cfg, dataset_meta)`` (the policy method of
-earlier versions is gone); :mod:`lerobot_gstvla.modeling_gstvla` wraps it so a ``gstvla`` config gets
+earlier versions is gone); importing :mod:`lerobot_gstvla.policy.modeling_gstvla` wraps it so a ``gstvla`` config gets
 this card. The card keeps LeRobot's metadata header as LeRobot sets it (license, tags, library_name,
 pipeline_tag, datasets, base_model) and replaces the body with GST-VLA's: what the policy is, its preset
 and backbones, the stage it was trained in, the data, camera and K, the features, how to run it, the
@@ -14,8 +15,8 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
-from .keys import CameraKeys
-from .model.config import EncoderConfig, ReasoningConfig
+from lerobot_gstvla.keys import CameraKeys
+from lerobot_gstvla.model.config import EncoderConfig, ReasoningConfig
 
 PAPER_TITLE = "GST-VLA: Structured Gaussian Spatial Tokens for 3D Depth-Aware Vision-Language-Action Models"
 PAPER_ARXIV = "2603.09079"  # docs/method.md
@@ -164,7 +165,7 @@ def card_body(
         "```",
         "",
         "```python",
-        "from lerobot_gstvla.modeling_gstvla import GSTVLAPolicy",
+        "from lerobot_gstvla.policy.modeling_gstvla import GSTVLAPolicy",
         "",
         f'policy = GSTVLAPolicy.from_pretrained("{repo}")',
         "```",
@@ -179,3 +180,41 @@ def card_body(
 def card_text(card_data_yaml: str, body: str) -> str:
     """The README: LeRobot's metadata header (``ModelCardData.to_yaml()``) then the body."""
     return f"---\n{card_data_yaml}\n---\n\n{body}"
+
+
+# ---- LeRobot's card function, wrapped for gstvla configs ----------------------------------------------
+
+
+def gstvla_model_card(model_cfg, cfg=None, dataset_meta=None, results=None):
+    """GST-VLA's Hub card: LeRobot's own card for its metadata header (license, tags, library_name,
+    pipeline_tag, datasets, base_model, exactly as LeRobot sets them), GST-VLA's text
+    (:mod:`lerobot_gstvla.policy.model_card`) as the body. ``results``: measured numbers, metric -> value."""
+    from huggingface_hub import ModelCard
+    from lerobot.common import train_utils
+
+    base = getattr(train_utils.generate_model_card, "lerobot_generate_model_card", None)
+    base = base or train_utils.generate_model_card
+    header = base(model_cfg, cfg=cfg, dataset_meta=dataset_meta).data
+    return ModelCard(card_text(header.to_yaml(), card_body(model_cfg, cfg, dataset_meta, results)))
+
+
+def install_model_card_hook() -> None:
+    """LeRobot 0.7.1 has no per-policy card method: ``publish_trained_model`` (what ``lerobot-train
+    --policy.push_to_hub`` and the deprecated ``push_model_to_hub`` call) and ``lerobot-convert-dcp``
+    render the card with the free function ``lerobot.common.train_utils.generate_model_card``, looked
+    up at call time. Wrap it once so a ``gstvla`` config gets GST-VLA's card; every other policy keeps
+    LeRobot's card unchanged."""
+    from lerobot.common import train_utils
+
+    lerobot_card = train_utils.generate_model_card
+    if getattr(lerobot_card, "lerobot_generate_model_card", None) is not None:
+        return  # installed already
+
+    def generate_model_card(model_cfg, cfg=None, dataset_meta=None):
+        if getattr(model_cfg, "type", None) == "gstvla":
+            return gstvla_model_card(model_cfg, cfg=cfg, dataset_meta=dataset_meta)
+        return lerobot_card(model_cfg, cfg=cfg, dataset_meta=dataset_meta)
+
+    generate_model_card.__doc__ = lerobot_card.__doc__
+    generate_model_card.lerobot_generate_model_card = lerobot_card
+    train_utils.generate_model_card = generate_model_card

@@ -24,7 +24,7 @@ from lerobot.optim.optimizers import AdamWConfig
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 from lerobot.policies.rtc.configuration_rtc import RTCConfig
 
-from .keys import (
+from lerobot_gstvla.keys import (
     ACTION,
     DEPTH_SUFFIX,
     INFO_DEPTH_SCALE,
@@ -36,8 +36,8 @@ from .keys import (
     TRAINING_ONLY_KEYS,
     CameraKeys,
 )
-from .model.config import GSTVLAModelConfig, ModelSections
-from .model.presets import TINY_POLICY, paper_model_config, tiny_model_config
+from lerobot_gstvla.model.config import GSTVLAModelConfig, ModelSections
+from lerobot_gstvla.model.presets import TINY_POLICY, fast_training, paper_model_config, tiny_model_config
 
 DEPTH_UNITS = ("auto", "m", "mm")
 # A principal point this far from the image centre (as a fraction of the image size) is a K made for
@@ -90,7 +90,7 @@ class GSTVLAConfig(PreTrainedConfig, ModelSections):
     # frame index (model.encoders.FrozenFeatureCache); 0 = encode every frame at every step.
     feature_cache_mb: int = 0
     # Inference: append every generated DA-CoT, with its run-time confidence (dacot/confidence.py), to
-    # this JSON-lines file (lerobot-eval --policy.cot_log=<eval dir>/cot.jsonl; python -m lerobot_gstvla.experiments.confidence reads it).
+    # this JSON-lines file (lerobot-eval --policy.cot_log=<eval dir>/cot.jsonl; python -m lerobot_gstvla.experiments.cot_success reads it).
     cot_log: str | None = None
     weight_decay: float = 1e-2
     grad_clip_norm: float = 1.0
@@ -203,6 +203,12 @@ class GSTVLAConfig(PreTrainedConfig, ModelSections):
     def tiny(cls, **overrides) -> GSTVLAConfig:
         """The offline CPU preset (lerobot_gstvla.model.presets); keyword arguments override fields."""
         return cls(**{**tiny_model_config().sections(), **TINY_POLICY, **overrides})
+
+    @classmethod
+    def tiny_training(cls, **overrides) -> GSTVLAConfig:
+        """The tiny preset on its fastest measured training path (``model.presets.fast_training``), as
+        ``policies_config/tiny_stage1.json`` holds it."""
+        return cls(**{**fast_training(tiny_model_config()).sections(), **TINY_POLICY, **overrides})
 
     # ---- what LeRobot reads ----------------------------------------------------------------------
 

@@ -11,11 +11,11 @@ another resolution with the same aspect ratio is rescaled), into ``meta/info.jso
 ``features["observation.images.<camera>"]["info"]["camera.intrinsics"]``, with
 ``camera.intrinsics_source`` saying where it came from, and the depth scale (metres per raw depth unit)
 on ``observation.images.<camera>_depth`` when the dataset has it and the source or ``--depth_scale``
-gives one. Give exactly one source of K. The formats and conventions: :mod:`lerobot_gstvla.intrinsics`.
+gives one. Give exactly one source of K. The formats and conventions: :mod:`lerobot_gstvla.data.intrinsics` and :mod:`lerobot_gstvla.data.calibration`.
 
 GST-VLA reads the depth at the colour pixel, so depth must be aligned to the colour image. When the
 dataset has ``observation.images.<camera>_depth``, a few frames spread over the episodes are checked
-first (:mod:`lerobot_gstvla.alignment`: do the depth edges lie on the colour edges, and at which
+first (:mod:`lerobot_gstvla.data.alignment`: do the depth edges lie on the colour edges, and at which
 shift?): one line gives the verdict and the scores; "misaligned" is a ValueError and nothing is
 written (LeRobot 0.7.1's RealSense class records depth unaligned: align it in the capture with
 ``rs.align(rs.stream.color)`` and re-record); "undetermined" is a warning. ``--check_alignment=false``
@@ -76,15 +76,15 @@ class IntrinsicsConfig:
 
 def read_source(cfg: IntrinsicsConfig, height: int, width: int):
     """The CameraIntrinsics of the source given; ``height`` x ``width`` is the stored images' size."""
-    from lerobot_gstvla import intrinsics
+    from lerobot_gstvla.data import calibration, intrinsics
 
     if cfg.fov is not None:
         return intrinsics.from_fov(cfg.fov, height, width, cfg.fov_axis)
     if cfg.opencv is not None:
-        return intrinsics.from_opencv(cfg.opencv)
+        return calibration.from_opencv(cfg.opencv)
     if cfg.ros is not None:
-        return intrinsics.from_ros_camera_info(cfg.ros)
-    return intrinsics.from_realsense(cfg.realsense, cfg.stream, width=width, height=height)
+        return calibration.from_ros_camera_info(cfg.ros)
+    return calibration.from_realsense(cfg.realsense, cfg.stream, width=width, height=height)
 
 
 def _sample_indices(episode_ranges: list[tuple[int, int]], n: int) -> list[int]:
@@ -109,8 +109,8 @@ def read_alignment_frames(cfg: IntrinsicsConfig, root: Path, n: int = ALIGNMENT_
     import cv2
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from lerobot_gstvla.depth import metric_depth
-    from lerobot_gstvla.intrinsics import IMAGES_PREFIX
+    from lerobot_gstvla.data.depth import metric_depth
+    from lerobot_gstvla.data.intrinsics import IMAGES_PREFIX
 
     ds = LeRobotDataset(cfg.dataset.repo_id, root=root, depth_output_unit="m")
     eps = ds.meta.episodes
@@ -130,10 +130,10 @@ def read_alignment_frames(cfg: IntrinsicsConfig, root: Path, n: int = ALIGNMENT_
 
 
 def check_alignment(cfg: IntrinsicsConfig, root: Path):
-    """The :class:`~lerobot_gstvla.alignment.AlignmentReport` of ``cfg.camera``'s depth against its
+    """The :class:`~lerobot_gstvla.data.alignment.AlignmentReport` of ``cfg.camera``'s depth against its
     colour image; prints it in one line, warns on "undetermined", ValueError on "misaligned"."""
-    from lerobot_gstvla.alignment import edge_agreement
-    from lerobot_gstvla.intrinsics import IMAGES_PREFIX
+    from lerobot_gstvla.data.alignment import edge_agreement
+    from lerobot_gstvla.data.intrinsics import IMAGES_PREFIX
 
     report = edge_agreement(read_alignment_frames(cfg, root))
     print(f"{cfg.camera}{DEPTH_SUFFIX} alignment to {cfg.camera}: {report.summary()}")
@@ -165,7 +165,7 @@ def attach_intrinsics(cfg: IntrinsicsConfig) -> tuple[list[list[float]], str]:
 
     With a depth feature and ``cfg.check_alignment``, :func:`check_alignment` runs first: a misaligned
     depth is a ValueError and nothing is written."""
-    from lerobot_gstvla import intrinsics
+    from lerobot_gstvla.data import intrinsics
 
     cfg.validate()
     root = cfg.dataset_root()

@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from lerobot_gstvla.depth import depth_as_recorded, metric_depth
+from lerobot_gstvla.data.depth import depth_as_recorded, metric_depth
 from lerobot_gstvla.keys import CameraKeys
 
 COMMIT_EVERY = 16  # episodes written per durable commit (the module docstring)

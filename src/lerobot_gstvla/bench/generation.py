@@ -10,7 +10,7 @@ compares it with reading every LM weight once per token at this machine's measur
 Weights are random (the paper-size LM is Qwen2.5-0.5B's architecture built from its config), which
 changes nothing about speed.
 
-    python -m lerobot_gstvla.bench.decoding [--quick]
+    python -m lerobot_gstvla.bench.generation [--quick]
 """
 
 from __future__ import annotations
@@ -19,12 +19,12 @@ from dataclasses import replace
 
 import torch
 
-from ..model.config import ReasoningConfig
-from ..model.presets import QWEN25_05B_CONFIG, tiny_reasoning_config
-from ..model.reasoning import ReasoningCore, ReasoningInputs
-from ..model.text import build_tokenizer, encode_instructions
-from .cli import section_main
-from .timing import memory_bandwidth_gbs, time_ms
+from lerobot_gstvla.bench.cli import section_main
+from lerobot_gstvla.bench.timing import memory_bandwidth_gbs, time_ms
+from lerobot_gstvla.model.config import ReasoningConfig
+from lerobot_gstvla.model.presets import QWEN25_05B_CONFIG, tiny_reasoning_config
+from lerobot_gstvla.model.reasoning import ReasoningCore, ReasoningInputs
+from lerobot_gstvla.model.text import build_tokenizer, encode_instructions
 
 INSTRUCTION = "pick up the red cube and place it in the bowl"
 

@@ -13,7 +13,7 @@ something reads it or ``--policy.cot_log`` is set. Rows, on the tiny preset at b
 
 The two inference rows alternate call by call, so a load that changes during the run reaches both.
 
-    python -m lerobot_gstvla.bench.confidence [--quick]
+    python -m lerobot_gstvla.bench.confidence_cost [--quick]
 """
 
 from __future__ import annotations

@@ -27,8 +27,8 @@ def load_policy(ckpt: Path, config=None):
     """The checkpoint's policy (eval mode) and its preprocessor (registered steps only); ``config``: the
     checkpoint's config as a command parsed it (with its ``--policy.*`` overrides), else the saved one."""
     import lerobot_policy_gstvla  # noqa: F401
-    from lerobot_gstvla.modeling_gstvla import GSTVLAPolicy
-    from lerobot_gstvla.processor_gstvla import make_gstvla_pre_post_processors_from_pretrained
+    from lerobot_gstvla.policy.modeling_gstvla import GSTVLAPolicy
+    from lerobot_gstvla.policy.processor_gstvla import make_gstvla_pre_post_processors_from_pretrained
 
     policy = GSTVLAPolicy.from_pretrained(ckpt, config=config).eval()
     pre, _ = make_gstvla_pre_post_processors_from_pretrained(policy.config, ckpt)
