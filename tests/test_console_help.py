@@ -36,7 +36,7 @@ EXPERIMENTS = sorted(
 
 
 def test_the_experiments_are_modules_not_console_commands():
-    assert {"compare", "confidence", "handover", "probe", "visibility"} <= set(EXPERIMENTS)
+    assert {"compare", "cot_success", "handover", "probe", "visibility"} <= set(EXPERIMENTS)
     targets = {target.split(":")[0] for target in SCRIPTS.values()}
     assert not {f"lerobot_gstvla.experiments.{name}" for name in EXPERIMENTS} & targets
 
