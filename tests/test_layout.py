@@ -99,3 +99,8 @@ def test_policy_and_data_modules_are_short_or_say_why():
 
 def test_the_package_root_holds_only_the_contract():
     assert sorted(p.name for p in PACKAGE.glob("*.py")) == ["__init__.py", "keys.py"]
+
+
+def test_every_module_says_what_it_holds():
+    bare = [str(p.relative_to(PACKAGE)) for p in modules() if not ast.get_docstring(ast.parse(p.read_text()))]
+    assert bare == []
