@@ -65,7 +65,10 @@ NOT_ARCHITECTURE = (
 )  # the LM's weights are in the checkpoint; the encoders' are not
 
 
-@PreTrainedConfig.register_subclass("gstvla")
+POLICY_TYPE = "gstvla"  # --policy.type, the config's registered name and the policy's name
+
+
+@PreTrainedConfig.register_subclass(POLICY_TYPE)
 @dataclass
 class GSTVLAConfig(PreTrainedConfig, ModelSections):
     # The model's six sections (encoder, gst, render, reasoning, expert, loss) are inherited from

@@ -17,6 +17,7 @@ from typing import Any
 
 from lerobot_gstvla.keys import CameraKeys
 from lerobot_gstvla.model.config import EncoderConfig, ReasoningConfig
+from lerobot_gstvla.policy.configuration_gstvla import POLICY_TYPE
 
 PAPER_TITLE = "GST-VLA: Structured Gaussian Spatial Tokens for 3D Depth-Aware Vision-Language-Action Models"
 PAPER_ARXIV = "2603.09079"  # docs/method.md
@@ -211,7 +212,7 @@ def install_model_card_hook() -> None:
         return  # installed already
 
     def generate_model_card(model_cfg, cfg=None, dataset_meta=None):
-        if getattr(model_cfg, "type", None) == "gstvla":
+        if getattr(model_cfg, "type", None) == POLICY_TYPE:
             return gstvla_model_card(model_cfg, cfg=cfg, dataset_meta=dataset_meta)
         return lerobot_card(model_cfg, cfg=cfg, dataset_meta=dataset_meta)
 

@@ -30,7 +30,7 @@ from lerobot_gstvla.model.ensembling import TemporalEnsembler
 from lerobot_gstvla.model.geometry import reference_from_cameras
 from lerobot_gstvla.model.gstvla import LOSS_KEYS, STAGE_ROLES, GSTVLAModel, ModelInputs, Perception
 from lerobot_gstvla.policy.checks import check_served_features
-from lerobot_gstvla.policy.configuration_gstvla import ARCHITECTURE_FILE, GSTVLAConfig
+from lerobot_gstvla.policy.configuration_gstvla import ARCHITECTURE_FILE, POLICY_TYPE, GSTVLAConfig
 from lerobot_gstvla.policy.model_card import install_model_card_hook
 
 # Optimizer groups (all at the stage learning rate; named so logs and checkpoints say what is what).
@@ -48,7 +48,7 @@ def _idx(mask: Tensor) -> list[int]:
 
 class GSTVLAPolicy(PreTrainedPolicy):
     config_class = GSTVLAConfig
-    name = "gstvla"
+    name = POLICY_TYPE
 
     def __init__(self, config: GSTVLAConfig, **kwargs):
         super().__init__(config)

@@ -49,7 +49,6 @@ DEMO_SEED, DAGGER_SEED, HELDOUT_SEED, EVAL_SEED = 0, 20_000, 50_000, 100_000
 CHILD_BAR = re.compile(r"^\s*(?P<desc>[^|\n]*?):?\s+\d+%\|[^|]*\|\s*(?P<n>\d+)/(?P<total>\d+)")
 
 
-# progress bars of datasets (a "Map:" bar per episode saved) and huggingface_hub, in the children and here
 # GST-VLA's training path (DemoConfig.fast_step; docs/speed.md §4): the fast one is the tiny preset's default
 # (model.presets.fast_training), the plain one is asked for by name; passed at every stage (a checkpoint's
 # config keeps its own otherwise)
@@ -62,6 +61,7 @@ def step_flags(fast: bool) -> list[str]:
     ]
 
 
+# progress bars of datasets (a "Map:" bar per episode saved) and huggingface_hub, in the children and here
 QUIET_ENV = {"HF_DATASETS_DISABLE_PROGRESS_BARS": "1", "HF_HUB_DISABLE_PROGRESS_BARS": "1"}
 
 
